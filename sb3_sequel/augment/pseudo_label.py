@@ -1,0 +1,64 @@
+"""SURF's pseudo-labels (Eq. 3): confident predictions of the reward model on unlabeled pairs."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from sb3_sequel.reward_model import PairBatch, RewardModel
+from sb3_sequel.selection import random_pairs
+from sb3_sequel.trainer import PairTensors, central_window
+
+
+class PseudoLabeler:
+    """An unlabeled pool of uniformly drawn segment pairs, labeled on the fly by the model being trained.
+
+    At every gradient step each member draws its own μB pairs; the member's own prediction p = P[σ1 ≻ σ0] on the
+    *uncropped* (central) segments gives ŷ = 1 if p > 0.5 else 0 (Eq. 3), and the pair enters the loss only where
+    max(p, 1 − p) ≥ τ (weight 1, else 0). The masked loss is averaged over the whole unlabeled batch (SURF). Labels
+    are recomputed at every step, so they follow the model as it trains.
+
+    :param pool: the unlabeled pairs (labels are ignored)
+    :param tau: confidence threshold τ in [0.5, 1)
+    :param segment_length: l
+    :param crop_window: w (the central window is used for labeling)
+    """
+
+    name = "pseudo_label"
+
+    def __init__(self, pool: PairTensors, tau: float, segment_length: int, crop_window: int) -> None:
+        self.pool = pool
+        self.tau = tau
+        self.segment_length = segment_length
+        self.crop_window = crop_window
+        self._accepted = 0.0
+        self._seen = 0.0
+
+    def batch(self, model: RewardModel, batch_size: int) -> PairBatch | None:
+        if len(self.pool) == 0:
+            return None
+        idx = model.member_indices(len(self.pool), batch_size)
+        raw = self.pool.gather(idx)
+        with torch.no_grad():
+            p = torch.sigmoid(central_window(raw, self.crop_window, self.segment_length).logits(model.ensemble))
+        labels, weights = pseudo_labels(p, self.tau)
+        self._accepted += float(weights.sum())
+        self._seen += float(weights.numel())
+        return PairBatch(raw.f0, raw.m0, raw.f1, raw.m1, labels, weights)
+
+    def stats(self) -> dict[str, float]:
+        rate = self._accepted / self._seen if self._seen else float("nan")
+        return {"pseudo_label_acceptance": rate, "unlabeled_pool_size": float(len(self.pool))}
+
+
+def pseudo_labels(p: torch.Tensor, tau: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 3: labels ŷ (1 where P[σ1 ≻ σ0] > 0.5) and the 0/1 mask of pairs whose confidence is ≥ τ."""
+    labels = (p > 0.5).float()
+    weights = (torch.maximum(p, 1 - p) >= tau).float()
+    return labels, weights
+
+
+def uniform_pool(features: np.ndarray, mask: np.ndarray, n_pairs: int, rng: np.random.Generator) -> PairTensors:
+    """``n_pairs`` uniformly drawn pairs of distinct segments as an unlabeled pool."""
+    i, j = random_pairs(len(features), n_pairs, rng)
+    return PairTensors.from_numpy(features[i], mask[i], features[j], mask[j], np.zeros(n_pairs, np.float32))

@@ -1,0 +1,457 @@
+"""PreferenceCallback: the feedback loop (collect → select → ask → fit VAE → augment → train reward → relabel)."""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.vec_env import unwrap_vec_wrapper
+from gymnasium import spaces
+
+from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
+from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
+from sb3_sequel.augment.temporal_crop import TemporalCrop
+from sb3_sequel.dataset import PreferenceDataset
+from sb3_sequel.reward_model import RewardModel
+from sb3_sequel.segments import SegmentBuffer, SegmentRecorder, Segments
+from sb3_sequel.selection import SELECTION_METHODS, random_pairs, select_queries
+from sb3_sequel.teachers.base import Teacher
+from sb3_sequel.teachers.scripted import ScriptedTeacher
+from sb3_sequel.trainer import PairTensors, RewardTrainer, UnlabeledSource
+from sb3_sequel.utils import atomic_write_json, check_choice, check_range
+from sb3_sequel.wrapper import PreferenceRewardWrapper
+
+AUGMENTATIONS = ("none", "surf", "sequel")
+#: What each ``augmentation`` value switches on: (pseudo_labels, temporal_crop, latent_interpolation).
+AUGMENTATION_SWITCHES = {"none": (False, False, False), "surf": (True, True, False), "sequel": (False, False, True)}
+#: τ defaults of the paper: SURF 0.99, SEQUEL 0.9.
+DEFAULT_TAU = {"none": 0.99, "surf": 0.99, "sequel": 0.9}
+
+
+class PreferenceCallback(BaseCallback):
+    """Runs preference-based reward learning alongside any SB3 algorithm.
+
+    Schedule: a first feedback session as soon as ``min_segments`` segments exist (at the end of the first rollout),
+    then one every ``feedback_freq`` timesteps, each asking ``queries_per_session`` queries, until ``max_feedback``
+    queries have been asked (skipped queries count against the budget: they cost the teacher's time too).
+
+    A session: (1) measure the current reward model's accuracy on ``eval_queries`` fresh pairs from the segments
+    collected since the last session, judged by the noiseless oracle (the paper's Fig. 3); (2) fine-tune the segment
+    VAE on all collected segments D_σ (SEQUEL); (3) select queries from the most recent segments and ask the
+    teacher; (4) synthesize interpolated queries for the new labels (SEQUEL) and/or draw an unlabeled pool (SURF);
+    (5) train the reward ensemble on Eq. 4; (6) relabel the replay buffer of off-policy algorithms; (7) write the
+    reward model, VAE, preference data and progress to ``save_path``.
+
+    With on-policy algorithms sessions run at rollout end; off-policy algorithms end a "rollout" every
+    ``train_freq`` steps, so the same hook serves both.
+
+    :param teacher: who answers the queries (default: the noiseless :class:`ScriptedTeacher`)
+    :param max_feedback: total queries to ask
+    :param queries_per_session: queries per session (M in Algorithm 1)
+    :param feedback_freq: timesteps between sessions (paper: 20,000)
+    :param segment_length: l, steps per segment shown to the teacher (SURF/B-Pref: 50)
+    :param selection: ``uniform``, ``disagreement`` (paper) or ``entropy``
+    :param uniform_fraction: fraction of each session's queries drawn uniformly (paper's human study: 0.3)
+    :param oversample: candidates drawn per kept query for active selection (SURF/B-Pref: 10)
+    :param query_pool_size: queries are drawn from this many most recent segments
+    :param buffer_capacity: the most segments kept in D_σ (FIFO)
+    :param min_segments: the first session waits until this many segments exist
+    :param augmentation: ``none`` (plain preference learning after Christiano et al.), ``surf`` (pseudo-labels +
+        temporal cropping) or ``sequel`` (latent interpolation); the three switches below override it
+    :param pseudo_labels: SURF pseudo-labels on/off (None: from ``augmentation``)
+    :param temporal_crop: temporal cropping on/off (None: from ``augmentation``)
+    :param latent_interpolation: SEQUEL query synthesis on/off (None: from ``augmentation``)
+    :param tau: confidence threshold τ (None: 0.99 for SURF, 0.9 for SEQUEL, as the paper)
+    :param mu: unlabeled batch ratio μ (paper: 4)
+    :param lambda_u: unlabeled loss weight λ (paper: 1)
+    :param delta: interpolation increment δ (paper: 0.025)
+    :param crop_window: w, crop lengths are drawn from [l − w, l + w] (SURF: 5)
+    :param unlabeled_ratio: SURF's unlabeled pool size per session, as a multiple of the session's queries
+    :param synthesized_capacity: the most synthesized pairs kept in D_u
+    :param n_members: reward ensemble size
+    :param hidden_sizes: hidden widths of each reward network
+    :param reward_lr: Adam learning rate of the reward model
+    :param reward_batch_size: labeled pairs per reward gradient step
+    :param reward_epochs: passes over D_l per session
+    :param max_reward_steps: cap on reward gradient steps per session
+    :param vae_latent_dim: latent size of the segment VAE
+    :param vae_beta: β of the VAE loss (Eq. 5)
+    :param vae_epochs: VAE fine-tuning epochs over D_σ per session
+    :param vae_max_steps: cap on VAE gradient steps per session
+    :param eval_queries: fresh pairs judged by the oracle to measure accuracy each session (0: off)
+    :param relabel_buffer: relabel an off-policy replay buffer with the new reward after each session
+    :param save_path: run directory for reward model, VAE and preference data; ``"auto"`` uses the logger's
+        folder (or ``./runs/preference-<time>``); None saves nothing
+    :param seed: seed of the reward model, the VAE and the query draws
+    :param device: torch device of the reward model and VAE
+    :param verbose: 0 silent, 1 one line per session
+    """
+
+    def __init__(
+        self,
+        teacher: Teacher | None = None,
+        max_feedback: int = 1000,
+        queries_per_session: int = 50,
+        feedback_freq: int = 20_000,
+        segment_length: int = 50,
+        selection: str = "disagreement",
+        uniform_fraction: float = 0.0,
+        oversample: int = 10,
+        query_pool_size: int = 2000,
+        buffer_capacity: int = 10_000,
+        min_segments: int = 20,
+        augmentation: str = "none",
+        pseudo_labels: bool | None = None,
+        temporal_crop: bool | None = None,
+        latent_interpolation: bool | None = None,
+        tau: float | None = None,
+        mu: int = 4,
+        lambda_u: float = 1.0,
+        delta: float = 0.025,
+        crop_window: int = 5,
+        unlabeled_ratio: int = 10,
+        synthesized_capacity: int = 20_000,
+        n_members: int = 3,
+        hidden_sizes: tuple[int, ...] | list[int] = (256, 256, 256),
+        reward_lr: float = 3e-4,
+        reward_batch_size: int = 128,
+        reward_epochs: float = 10.0,
+        max_reward_steps: int = 60,
+        vae_latent_dim: int = 16,
+        vae_beta: float = 0.01,
+        vae_epochs: int = 5,
+        vae_max_steps: int = 200,
+        eval_queries: int = 1000,
+        relabel_buffer: bool = True,
+        save_path: str | os.PathLike | None = "auto",
+        seed: int = 0,
+        device: str = "cpu",
+        verbose: int = 1,
+    ) -> None:
+        super().__init__(verbose)
+        if teacher is None:
+            teacher = ScriptedTeacher()
+        if not isinstance(teacher, Teacher):
+            raise ValueError(f"teacher must be a sb3_sequel Teacher (e.g. ScriptedTeacher()), got {type(teacher).__name__}")
+        check_range("max_feedback", max_feedback, 1, None, integer=True)
+        check_range("queries_per_session", queries_per_session, 1, None, integer=True)
+        if max_feedback < queries_per_session:
+            raise ValueError(
+                f"max_feedback ({max_feedback}) must be at least queries_per_session ({queries_per_session}): "
+                "the first session alone would exceed the budget"
+            )
+        check_range("feedback_freq", feedback_freq, 1, None, integer=True)
+        check_range("segment_length", segment_length, 2, None, integer=True)
+        check_choice("selection", selection, SELECTION_METHODS)
+        check_range("uniform_fraction", uniform_fraction, 0.0, 1.0)
+        check_range("oversample", oversample, 1, None, integer=True)
+        check_range("query_pool_size", query_pool_size, 2, None, integer=True)
+        check_range("buffer_capacity", buffer_capacity, 2, None, integer=True)
+        check_range("min_segments", min_segments, 2, None, integer=True)
+        check_choice("augmentation", augmentation, AUGMENTATIONS)
+        use_pl, use_crop, use_interp = AUGMENTATION_SWITCHES[augmentation]
+        for name, value in (("pseudo_labels", pseudo_labels), ("temporal_crop", temporal_crop),
+                            ("latent_interpolation", latent_interpolation)):
+            if value is not None and not isinstance(value, bool):
+                raise ValueError(f"{name} must be True, False or None, got {value!r}")
+        self.use_pseudo_labels = use_pl if pseudo_labels is None else pseudo_labels
+        self.use_temporal_crop = use_crop if temporal_crop is None else temporal_crop
+        self.use_latent_interpolation = use_interp if latent_interpolation is None else latent_interpolation
+        tau = DEFAULT_TAU["sequel" if self.use_latent_interpolation else "surf"] if tau is None else tau
+        check_range("tau", tau, 0.5, 1.0, high_inclusive=False)
+        check_range("mu", mu, 1, None, integer=True)
+        check_range("lambda_u", lambda_u, 0.0, None)
+        check_range("delta", delta, 0.0, 0.5, low_inclusive=False, high_inclusive=False)
+        check_range("crop_window", crop_window, 0, segment_length - 1, integer=True)
+        if self.use_temporal_crop and crop_window == 0:
+            raise ValueError("crop_window must be >= 1 when temporal_crop is on, got 0")
+        check_range("unlabeled_ratio", unlabeled_ratio, 1, None, integer=True)
+        check_range("synthesized_capacity", synthesized_capacity, 1, None, integer=True)
+        check_range("n_members", n_members, 1, None, integer=True)
+        check_range("reward_lr", reward_lr, 0.0, None, low_inclusive=False)
+        check_range("reward_batch_size", reward_batch_size, 1, None, integer=True)
+        check_range("reward_epochs", reward_epochs, 0.0, None, low_inclusive=False)
+        check_range("max_reward_steps", max_reward_steps, 1, None, integer=True)
+        check_range("vae_latent_dim", vae_latent_dim, 1, None, integer=True)
+        check_range("vae_beta", vae_beta, 0.0, None)
+        check_range("vae_epochs", vae_epochs, 1, None, integer=True)
+        check_range("vae_max_steps", vae_max_steps, 1, None, integer=True)
+        check_range("eval_queries", eval_queries, 0, None, integer=True)
+        check_range("seed", seed, 0, None, integer=True)
+        self.teacher = teacher
+        self.max_feedback = int(max_feedback)
+        self.queries_per_session = int(queries_per_session)
+        self.feedback_freq = int(feedback_freq)
+        self.segment_length = int(segment_length)
+        self.selection = selection
+        self.uniform_fraction = float(uniform_fraction)
+        self.oversample = int(oversample)
+        self.query_pool_size = int(query_pool_size)
+        self.buffer_capacity = int(buffer_capacity)
+        self.min_segments = int(min_segments)
+        self.augmentation = augmentation
+        self.tau = float(tau)
+        self.mu = int(mu)
+        self.lambda_u = float(lambda_u)
+        self.delta = float(delta)
+        self.crop_window = int(crop_window) if self.use_temporal_crop else 0
+        self.unlabeled_ratio = int(unlabeled_ratio)
+        self.synthesized_capacity = int(synthesized_capacity)
+        self.n_members = int(n_members)
+        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        self.reward_lr = float(reward_lr)
+        self.reward_batch_size = int(reward_batch_size)
+        self.reward_epochs = float(reward_epochs)
+        self.max_reward_steps = int(max_reward_steps)
+        self.vae_latent_dim = int(vae_latent_dim)
+        self.vae_beta = float(vae_beta)
+        self.vae_epochs = int(vae_epochs)
+        self.vae_max_steps = int(vae_max_steps)
+        self.eval_queries = int(eval_queries)
+        self.relabel_buffer = bool(relabel_buffer)
+        self.save_path_arg = save_path
+        self.seed = int(seed)
+        self.device = device
+        self.oracle = ScriptedTeacher.oracle(seed=seed)
+        self.rng = np.random.default_rng(seed)
+        self.torch_generator = torch.Generator().manual_seed(seed + 7)
+        # state, created in _init_callback
+        self.wrapper: PreferenceRewardWrapper | None = None
+        self.reward_model: RewardModel | None = None
+        self.buffer: SegmentBuffer | None = None
+        self.dataset: PreferenceDataset | None = None
+        self.vae: Any = None
+        self.synthesized = SynthesizedPool(self.synthesized_capacity)
+        self.labels_used = 0
+        self.n_sessions = 0
+        self.next_session_at = 0
+        self.last_session_serial = -1
+        self.save_path: str | None = None
+        self.history: list[dict[str, float]] = []
+        self._training_ended = False
+
+    # ------------------------------------------------------------------------------------------------ settings
+    @property
+    def stored_length(self) -> int:
+        return self.segment_length + 2 * self.crop_window
+
+    @property
+    def labels_left(self) -> int:
+        return self.max_feedback - self.labels_used
+
+    # ------------------------------------------------------------------------------------------------ SB3 hooks
+    def _init_callback(self) -> None:
+        wrapper = unwrap_vec_wrapper(self.training_env, PreferenceRewardWrapper)
+        if wrapper is None:
+            raise ValueError(
+                "PreferenceCallback needs the training env to contain a PreferenceRewardWrapper (below VecNormalize), "
+                f"got {type(self.training_env).__name__}; wrap it with sb3_sequel.PreferenceRewardWrapper(env)"
+            )
+        self.wrapper = wrapper  # type: ignore[assignment]
+        self._check_episode_limit()
+        fl = wrapper.flattener  # type: ignore[attr-defined]
+        if self.reward_model is None:
+            if wrapper.reward_model is not None:  # type: ignore[attr-defined]
+                self.reward_model = wrapper.reward_model  # type: ignore[attr-defined]
+            else:
+                self.reward_model = RewardModel(
+                    fl.obs_dim, fl.act_dim, self.n_members, self.hidden_sizes, self.reward_lr, self.reward_batch_size,
+                    seed=self.seed, device=self.device, space_description=fl.describe(),
+                )
+        if self.buffer is None:
+            self.buffer = SegmentBuffer(self.buffer_capacity, self.stored_length, fl.obs_dim, fl.act_dim)
+            self.dataset = PreferenceDataset(self.stored_length, fl.obs_dim, fl.act_dim, fl.describe())
+        wrapper.recorder = SegmentRecorder(wrapper.num_envs, self.buffer)  # type: ignore[attr-defined]
+        self.trainer = RewardTrainer(
+            self.reward_model, self.segment_length, self.crop_window, self.reward_epochs, self.max_reward_steps,
+            mu=self.mu, lambda_u=self.lambda_u,
+        )
+        self.crop = TemporalCrop(self.segment_length, self.crop_window, self.torch_generator) if self.use_temporal_crop else None
+        if self.use_latent_interpolation and self.vae is None:
+            from sb3_sequel.vae import SegmentVAE
+
+            self.vae = SegmentVAE(fl.obs_dim + fl.act_dim, self.stored_length, latent_dim=self.vae_latent_dim,
+                                  beta=self.vae_beta, device=self.device, seed=self.seed)
+        self.save_path = self._resolve_save_path()
+        self._training_ended = False
+
+    def _check_episode_limit(self) -> None:
+        assert self.wrapper is not None
+        try:
+            spec = self.wrapper.venv.get_attr("spec", [0])[0]
+        except Exception:  # some VecEnvs cannot answer; then there is nothing to check
+            spec = None
+        limit = getattr(spec, "max_episode_steps", None)
+        if limit is not None and self.stored_length > limit:
+            raise ValueError(
+                f"segment_length + 2 * crop_window = {self.stored_length} is longer than the environment's episode limit "
+                f"({limit} steps for {spec.id}); choose segment_length <= {limit - 2 * self.crop_window}"
+            )
+
+    def _resolve_save_path(self) -> str | None:
+        if self.save_path_arg is None:
+            return None
+        if self.save_path_arg != "auto":
+            return os.fspath(self.save_path_arg)
+        folder = self.logger.get_dir() if self.logger is not None else None
+        if folder:
+            return os.path.join(folder, "preference")
+        return os.path.join("runs", time.strftime("preference-%Y%m%d-%H%M%S"))
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        assert self.wrapper is not None and self.buffer is not None
+        if self.wrapper.true_episode_returns:
+            self.logger.record("preference/true_return", float(np.mean(self.wrapper.true_episode_returns)))
+        if self.labels_left <= 0 or self.num_timesteps < self.next_session_at or len(self.buffer) < self.min_segments:
+            return
+        self.run_session()
+
+    def _on_training_end(self) -> None:
+        # RL Zoo calls this a second time from a `finally`: the second call must do nothing.
+        if self._training_ended:
+            return
+        self._training_ended = True
+        self.save()
+
+    # -------------------------------------------------------------------------------------------------- session
+    def run_session(self) -> dict[str, float]:
+        """One feedback session (see the class docstring); returns the numbers it logged."""
+        assert self.buffer is not None and self.reward_model is not None and self.dataset is not None
+        t0 = time.perf_counter()
+        stats: dict[str, float] = {}
+        l, w = self.segment_length, self.crop_window
+        recent = self.buffer.indices(most_recent=self.query_pool_size)
+        pool = self.buffer.get(recent)
+        judged = pool.window(w, l)
+
+        if self.eval_queries and self.reward_model.n_updates > 0:
+            stats["eval_accuracy"] = self.evaluate(self.buffer.get(self._fresh_slots()))
+        self.teacher.set_margin(float(np.mean(judged.returns())))
+
+        if self.vae is not None:
+            all_segments = self.buffer.all()
+            fit = self.vae.fit(all_segments.features(), all_segments.mask, epochs=self.vae_epochs, max_steps=self.vae_max_steps)
+            stats.update({f"vae_{k}": float(v) for k, v in fit.items()})
+
+        n_queries = min(self.queries_per_session, self.labels_left)
+        i0, i1 = select_queries(judged, n_queries, self.selection, self.reward_model, self.rng, self.oversample,
+                                self.uniform_fraction)
+        seg0, seg1 = pool[i0], pool[i1]
+        labels = np.asarray(self.teacher.label(seg0.window(w, l), seg1.window(w, l)), dtype=np.float64)
+        if labels.shape != (n_queries,):
+            raise ValueError(f"the teacher returned labels of shape {labels.shape} for {n_queries} queries")
+        self.labels_used += n_queries
+        answered = np.flatnonzero(~np.isnan(labels))
+        new0, new1, new_labels = seg0[answered], seg1[answered], labels[answered].astype(np.float32)
+        self.dataset.add(new0, new1, new_labels, teacher=self.teacher.name, timestep=self.num_timesteps,
+                         session=self.n_sessions)
+        stats["labels_used"] = float(self.labels_used)
+        stats["labels_left"] = float(self.labels_left)
+        stats["labels_answered"] = float(len(answered))
+        stats["D_l_size"] = float(len(self.dataset))
+
+        sources: list[UnlabeledSource] = []
+        if self.use_latent_interpolation and len(answered):
+            pairs, syn = synthesize(self.vae, self.reward_model, new0.features(), new0.mask, new1.features(), new1.mask,
+                                    new_labels, self.tau, self.delta, generator=self.torch_generator)
+            self.synthesized.add(pairs)
+            self.synthesized.last_stats = syn
+        if self.use_latent_interpolation:
+            sources.append(self.synthesized)
+        if self.use_pseudo_labels:
+            feats = pool.features()
+            sources.append(PseudoLabeler(uniform_pool(feats, pool.mask, self.unlabeled_ratio * n_queries, self.rng),
+                                         self.tau, l, w))
+
+        d0, d1 = self.dataset.segments(0), self.dataset.segments(1)
+        labeled = PairTensors.from_numpy(d0.features(), d0.mask, d1.features(), d1.mask, self.dataset.labels)
+        stats.update(self.trainer.train(labeled, sources, self.crop))
+        for source in sources:
+            stats.update(source.stats())
+        if isinstance(self.model, OffPolicyAlgorithm) and self.relabel_buffer:
+            stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
+
+        self.n_sessions += 1
+        self.next_session_at = self.num_timesteps + self.feedback_freq
+        self.last_session_serial = self.buffer.total_added - 1
+        stats["sessions"] = float(self.n_sessions)
+        stats["session_seconds"] = time.perf_counter() - t0
+        for key, value in stats.items():
+            self.logger.record(f"preference/{key}", value)
+        self.history.append({"timesteps": float(self.num_timesteps), **stats})
+        self.save()
+        if self.verbose:
+            acc = stats.get("eval_accuracy", float("nan"))
+            print(f"[sb3-sequel] session {self.n_sessions} at {self.num_timesteps} steps: {self.labels_used}/{self.max_feedback} "
+                  f"labels, loss {stats.get('loss', float('nan')):.3f}, train acc {stats.get('train_accuracy', float('nan')):.3f}, "
+                  f"eval acc {acc:.3f}, {stats['session_seconds']:.1f}s")
+        return stats
+
+    def _fresh_slots(self) -> np.ndarray:
+        assert self.buffer is not None
+        fresh = self.buffer.indices(newer_than=self.last_session_serial)
+        return fresh if len(fresh) >= 2 else self.buffer.indices(most_recent=self.query_pool_size)
+
+    def evaluate(self, segments: Segments, n_queries: int | None = None) -> float:
+        """Accuracy of the current reward model on uniformly drawn pairs of ``segments`` judged by the oracle."""
+        assert self.reward_model is not None
+        judged = segments.window(self.crop_window, self.segment_length)
+        n = self.eval_queries if n_queries is None else n_queries
+        i, j = random_pairs(len(judged), n, self.rng)
+        return self.reward_model.accuracy(judged[i], judged[j], self.oracle.label(judged[i], judged[j]))
+
+    # ------------------------------------------------------------------------------------------------ relabel
+    def relabel_replay_buffer(self) -> int:
+        """Recompute every stored reward of the off-policy replay buffer with the current reward model."""
+        assert self.wrapper is not None and self.reward_model is not None
+        rb = getattr(self.model, "replay_buffer", None)
+        if rb is None:
+            return 0
+        n = rb.buffer_size if rb.full else rb.pos
+        if n == 0:
+            return 0
+        n_envs = rb.n_envs
+        obs = rb.observations
+        if isinstance(obs, dict):
+            flat_obs = self.wrapper.flattener.flatten_obs({k: v[:n].reshape(n * n_envs, *v.shape[2:]) for k, v in obs.items()},
+                                                          n * n_envs)
+        else:
+            flat_obs = self.wrapper.flattener.flatten_obs(obs[:n].reshape(n * n_envs, *obs.shape[2:]), n * n_envs)
+        actions = rb.actions[:n].reshape(n * n_envs, -1)
+        action_space = self.wrapper.action_space
+        if isinstance(action_space, spaces.Box):
+            # SB3 stores off-policy actions scaled to [-1, 1]; the reward model saw the env's actions.
+            actions = self.model.policy.unscale_action(actions)  # type: ignore[union-attr]
+        flat_act = self.wrapper.flattener.flatten_actions(actions, n * n_envs)
+        rb.rewards[:n] = self.reward_model.predict_reward_chunked(flat_obs, flat_act).reshape(n, n_envs)
+        return n * n_envs
+
+    # ------------------------------------------------------------------------------------------------ save
+    def save(self, path: str | os.PathLike | None = None) -> str | None:
+        """Write reward model, VAE, preference data and progress into the run directory."""
+        folder = os.fspath(path) if path is not None else self.save_path
+        if folder is None or self.reward_model is None or self.dataset is None:
+            return None
+        os.makedirs(folder, exist_ok=True)
+        self.reward_model.save(os.path.join(folder, "reward_model.pt"))
+        self.dataset.save(os.path.join(folder, "preferences"))
+        if self.vae is not None:
+            self.vae.save(os.path.join(folder, "vae.pt"))
+        atomic_write_json(os.path.join(folder, "progress.json"), {
+            "labels_used": self.labels_used,
+            "max_feedback": self.max_feedback,
+            "sessions": self.n_sessions,
+            "next_session_at": self.next_session_at,
+            "num_timesteps": self.num_timesteps,
+            "augmentation": self.augmentation,
+            "history": self.history,
+        })
+        return folder

@@ -1,0 +1,359 @@
+"""The reward ensemble r̂_ψ(s, a) and its Bradley-Terry training (Eq. 1, 2 and the semi-supervised Eq. 4).
+
+Conventions used everywhere in the package:
+
+- a query is a pair of segments (σ0, σ1) with a label y ∈ {0, 0.5, 1}; y = 1 means σ1 is preferred;
+- ``p = P[σ1 ≻ σ0] = sigmoid(R̂(σ1) − R̂(σ0))`` where R̂ is the segment's predicted return (Eq. 1);
+- the cross-entropy of Eq. 2 is ``−[y log p + (1 − y) log(1 − p)]``.
+
+Absorbing steps (padding after an episode terminated, see :mod:`sb3_sequel.segments`) get a learned reward
+``r̂_abs`` per member. The wrapper pays ``r̂(s, a) − r̂_abs``: the Bradley-Terry model is unchanged by this shift
+(both segments have the same length), and the absorbing state is then worth exactly 0, which is what a policy
+receives after its episode ends. Dying early is therefore neither rewarded nor punished by the sign of the
+reward, only by what the labels said about segments that end in a fall (REFERENCE §3b).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sb3_sequel.segments import Segments
+from sb3_sequel.utils import atomic_write_bytes
+
+
+class EnsembleLinear(nn.Module):
+    """M independent linear layers evaluated as one batched matmul."""
+
+    def __init__(self, n_members: int, in_features: int, out_features: int, generator: torch.Generator) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter((torch.rand(n_members, in_features, out_features, generator=generator) * 2 - 1) * bound)
+        self.bias = nn.Parameter((torch.rand(n_members, 1, out_features, generator=generator) * 2 - 1) * bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # x: (M, B, in) or (B, in), broadcast to every member
+        if x.dim() == 2:
+            return torch.matmul(x, self.weight) + self.bias
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class RewardEnsemble(nn.Module):
+    """M reward networks r̂_m(s, a) = tanh(MLP([s, a])), fused so that one call evaluates all members."""
+
+    def __init__(
+        self,
+        input_dim: int,
+        n_members: int = 3,
+        hidden_sizes: tuple[int, ...] = (256, 256, 256),
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        gen = torch.Generator().manual_seed(seed)
+        sizes = (input_dim, *hidden_sizes, 1)
+        self.layers = nn.ModuleList(EnsembleLinear(n_members, a, b, gen) for a, b in zip(sizes[:-1], sizes[1:]))
+        # Absorbing-state reward, kept in (-1, 1) like the step rewards.
+        self.absorbing_logit = nn.Parameter(torch.zeros(n_members))
+        self.n_members = n_members
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-member step rewards: x (B, D) or (M, B, D) → (M, B)."""
+        h = x
+        for layer in self.layers[:-1]:
+            h = F.leaky_relu(layer(h))
+        return torch.tanh(self.layers[-1](h)).squeeze(-1)
+
+    def absorbing_reward(self) -> torch.Tensor:
+        return torch.tanh(self.absorbing_logit)
+
+    def segment_returns(self, features: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Predicted returns R̂ of segments.
+
+        :param features: (N, L, D) shared by all members, or (M, N, L, D) one batch per member
+        :param mask: (N, L) or (M, N, L), 1 on real steps, 0 on absorbing steps (soft values allowed, e.g. decoded)
+        :param valid: optional (N, L) or (M, N, L) 0/1 weights of the steps that belong to the segment at all
+            (temporal cropping marks the steps outside the crop with 0)
+        :return: (M, N)
+        """
+        m = self.n_members
+        if features.dim() == 3:
+            n, length, d = features.shape
+            r = self.forward(features.reshape(n * length, d)).reshape(m, n, length)
+        else:
+            _, n, length, d = features.shape
+            r = self.forward(features.reshape(m, n * length, d)).reshape(m, n, length)
+        r_abs = self.absorbing_reward().view(m, 1, 1)
+        mask = mask.to(r.dtype)
+        step = mask * r + (1.0 - mask) * r_abs
+        if valid is not None:
+            step = step * valid
+        return step.sum(-1)
+
+
+def preference_logits(
+    model: RewardEnsemble,
+    f0: torch.Tensor,
+    m0: torch.Tensor,
+    f1: torch.Tensor,
+    m1: torch.Tensor,
+    v0: torch.Tensor | None = None,
+    v1: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """logit of P[σ1 ≻ σ0] per member, (M, N): both segments go through the network in one call."""
+    feats = torch.cat([f0, f1], dim=-3)
+    masks = torch.cat([m0, m1], dim=-2)
+    valid = None if v0 is None or v1 is None else torch.cat([v0, v1], dim=-2)
+    returns = model.segment_returns(feats, masks, valid)
+    n = f0.shape[-3]
+    return returns[:, n:] - returns[:, :n]
+
+
+def bradley_terry_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 2 per member: mean over the batch of −[y log p + (1 − y) log(1 − p)], p = sigmoid(logits).
+
+    :param logits: (M, N)
+    :param labels: (N,) or (M, N) in [0, 1]
+    :param weights: optional (N,) or (M, N) per-pair weights (e.g. the pseudo-label confidence mask); the
+        weighted sum is divided by N, the full batch size, not by the sum of weights
+    :return: (M,)
+    """
+    labels = labels.expand_as(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
+    if weights is not None:
+        ce = ce * weights.expand_as(logits)
+    return ce.mean(dim=-1)
+
+
+@dataclass
+class PairBatch:
+    """Torch tensors of a batch of queries, per member: features (M, N, L, D), masks (M, N, L), labels (M, N).
+
+    ``weights`` are per-pair loss weights (the pseudo-label confidence mask); ``v0``/``v1`` mark with 1 the steps
+    inside a temporal crop (None: all steps count).
+    """
+
+    f0: torch.Tensor
+    m0: torch.Tensor
+    f1: torch.Tensor
+    m1: torch.Tensor
+    labels: torch.Tensor
+    weights: torch.Tensor | None = None
+    v0: torch.Tensor | None = None
+    v1: torch.Tensor | None = None
+
+    def logits(self, model: RewardEnsemble) -> torch.Tensor:
+        return preference_logits(model, self.f0, self.m0, self.f1, self.m1, self.v0, self.v1)
+
+
+class RewardModel:
+    """The learned reward: an ensemble, its optimizer, and the Bradley-Terry training loop.
+
+    :param obs_dim: flattened observation size
+    :param act_dim: flattened action size
+    :param n_members: ensemble size (SURF/B-Pref: 3)
+    :param hidden_sizes: hidden layer widths of every member (SURF/B-Pref: 3 × 256)
+    :param lr: Adam learning rate (SURF/B-Pref: 3e-4)
+    :param batch_size: labeled pairs per gradient step (SURF/B-Pref: 128)
+    :param seed: seed of the initial weights and of the per-member shuffles
+    :param device: torch device
+    :param space_description: description of the env spaces the model was trained for (checked on load)
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        n_members: int = 3,
+        hidden_sizes: tuple[int, ...] | list[int] = (256, 256, 256),
+        lr: float = 3e-4,
+        batch_size: int = 128,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        space_description: dict[str, Any] | None = None,
+    ) -> None:
+        if obs_dim < 1 or act_dim < 0:
+            raise ValueError(f"obs_dim must be >= 1 and act_dim >= 0, got obs_dim={obs_dim}, act_dim={act_dim}")
+        if n_members < 1:
+            raise ValueError(f"n_members must be >= 1, got {n_members}")
+        hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        if len(hidden_sizes) == 0 or min(hidden_sizes) < 1:
+            raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes}")
+        if not lr > 0:
+            raise ValueError(f"lr must be > 0, got {lr}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.n_members = n_members
+        self.hidden_sizes = hidden_sizes
+        self.lr = lr
+        self.batch_size = batch_size
+        self.seed = seed
+        self.device = torch.device(device)
+        self.space_description = space_description
+        self.ensemble = RewardEnsemble(obs_dim + act_dim, n_members, hidden_sizes, seed).to(self.device)
+        self.optimizer = torch.optim.Adam(self.ensemble.parameters(), lr=lr)
+        self.generator = torch.Generator().manual_seed(seed + 1)
+        self.n_updates = 0
+        # Reused input buffer for the hot path (one row per env).
+        self._input: torch.Tensor | None = None
+
+    @property
+    def input_dim(self) -> int:
+        return self.obs_dim + self.act_dim
+
+    # ----------------------------------------------------------------------------------------------- inference
+    @torch.no_grad()
+    def predict_reward(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Ensemble-mean reward minus the absorbing reward for a batch of flat (obs, action) rows: (B,) float32."""
+        n = obs.shape[0]
+        if self._input is None or self._input.shape[0] != n:
+            self._input = torch.empty((n, self.input_dim), dtype=torch.float32)
+        self._input[:, : self.obs_dim].copy_(torch.from_numpy(np.asarray(obs, dtype=np.float32)))
+        self._input[:, self.obs_dim :].copy_(torch.from_numpy(np.asarray(actions, dtype=np.float32)))
+        x = self._input if self.device.type == "cpu" else self._input.to(self.device)
+        r = self.ensemble(x) - self.ensemble.absorbing_reward()[:, None]
+        return r.mean(0).cpu().numpy()
+
+    @torch.no_grad()
+    def predict_reward_chunked(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65536) -> np.ndarray:
+        """:meth:`predict_reward` for many rows (e.g. relabelling a replay buffer), in chunks to bound memory."""
+        out = np.empty(obs.shape[0], dtype=np.float32)
+        r_abs = self.ensemble.absorbing_reward()[:, None]
+        for start in range(0, obs.shape[0], chunk):
+            x = torch.from_numpy(np.concatenate([obs[start : start + chunk], actions[start : start + chunk]], axis=1))
+            out[start : start + chunk] = (self.ensemble(x.float().to(self.device)) - r_abs).mean(0).cpu().numpy()
+        return out
+
+    def _tensor(self, x: np.ndarray | torch.Tensor) -> torch.Tensor:
+        if isinstance(x, torch.Tensor):
+            return x.to(self.device, torch.float32)
+        return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+
+    @torch.no_grad()
+    def preference_probs(
+        self,
+        f0: np.ndarray | torch.Tensor,
+        m0: np.ndarray | torch.Tensor,
+        f1: np.ndarray | torch.Tensor,
+        m1: np.ndarray | torch.Tensor,
+        chunk: int = 1024,
+    ) -> np.ndarray:
+        """P[σ1 ≻ σ0] per member for N pairs of segment features (N, L, D) and masks (N, L): (M, N)."""
+        n = f0.shape[0]
+        out = np.empty((self.n_members, n), dtype=np.float32)
+        for s in range(0, n, chunk):
+            sl = slice(s, s + chunk)
+            logits = preference_logits(
+                self.ensemble, self._tensor(f0[sl]), self._tensor(m0[sl]), self._tensor(f1[sl]), self._tensor(m1[sl])
+            )
+            out[:, sl] = torch.sigmoid(logits).cpu().numpy()
+        return out
+
+    def segment_probs(self, seg0: Segments, seg1: Segments) -> np.ndarray:
+        """P[σ1 ≻ σ0] per member for two :class:`Segments` batches: (M, N)."""
+        return self.preference_probs(seg0.features(), seg0.mask, seg1.features(), seg1.mask)
+
+    def accuracy(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> float:
+        """Fraction of non-equal labels that the ensemble mean predicts correctly (ties y = 0.5 are left out)."""
+        labels = np.asarray(labels, dtype=np.float32)
+        keep = labels != 0.5
+        if not keep.any():
+            return float("nan")
+        p = self.segment_probs(seg0[np.flatnonzero(keep)], seg1[np.flatnonzero(keep)]).mean(0)
+        return float(np.mean((p > 0.5) == (labels[keep] > 0.5)))
+
+    # ------------------------------------------------------------------------------------------------ training
+    def member_indices(self, n_pairs: int, batch_size: int) -> torch.Tensor:
+        """(M, batch) indices: every member draws its own batch (its own shuffle of the data)."""
+        return torch.randint(0, n_pairs, (self.n_members, batch_size), generator=self.generator)
+
+    def train_step(self, labeled: PairBatch, unlabeled: PairBatch | None = None, lambda_u: float = 1.0) -> dict[str, float]:
+        """One Adam step on Eq. 4: L = L_CE(D_l) + λ · L_CE(D_u), summed over members."""
+        self.ensemble.train()
+        logits_l = labeled.logits(self.ensemble)
+        loss_l = bradley_terry_loss(logits_l, labeled.labels, labeled.weights)
+        loss = loss_l.sum()
+        info = {"loss_labeled": float(loss_l.detach().mean())}
+        if unlabeled is not None:
+            logits_u = unlabeled.logits(self.ensemble)
+            loss_u = bradley_terry_loss(logits_u, unlabeled.labels, unlabeled.weights)
+            loss = loss + lambda_u * loss_u.sum()
+            info["loss_unlabeled"] = float(loss_u.detach().mean())
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.n_updates += 1
+        with torch.no_grad():
+            agree = ((logits_l > 0) == (labeled.labels > 0.5)).float()
+            decided = (labeled.labels != 0.5).float().expand_as(agree)
+            info["train_accuracy"] = float((agree * decided).sum() / decided.sum().clamp(min=1))
+        info["loss"] = float(loss.detach()) / self.n_members
+        return info
+
+    # ----------------------------------------------------------------------------------------------- save/load
+    def state(self) -> dict[str, Any]:
+        return {
+            "format": "sb3_sequel.reward_model",
+            "version": 1,
+            "config": {
+                "obs_dim": self.obs_dim,
+                "act_dim": self.act_dim,
+                "n_members": self.n_members,
+                "hidden_sizes": list(self.hidden_sizes),
+                "lr": self.lr,
+                "batch_size": self.batch_size,
+                "seed": self.seed,
+                "space_description": self.space_description,
+            },
+            "ensemble": self.ensemble.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "n_updates": self.n_updates,
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write weights, optimizer state and config atomically (temporary file, fsync, rename)."""
+        buf = io.BytesIO()
+        torch.save(self.state(), buf)
+        atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any], device: str | torch.device = "cpu") -> RewardModel:
+        model = cls(**state["config"], device=device)
+        model.ensemble.load_state_dict(state["ensemble"])
+        model.optimizer.load_state_dict(state["optimizer"])
+        model.generator.set_state(state["generator"])
+        model.n_updates = int(state["n_updates"])
+        return model
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> RewardModel:
+        """Load a reward model written by :meth:`save`; a truncated or foreign file raises a clear ValueError."""
+        try:
+            state = torch.load(path, map_location=device, weights_only=False)
+        except FileNotFoundError:
+            raise
+        except Exception as exc:  # torch raises many types for corrupted zips
+            raise ValueError(f"{path} is not a readable sb3-sequel reward model (truncated or corrupted file): {exc}") from exc
+        if not isinstance(state, dict) or state.get("format") != "sb3_sequel.reward_model":
+            raise ValueError(f"{path} is not an sb3-sequel reward model file")
+        return cls.from_state(state, device)
+
+    def check_compatible(self, space_description: dict[str, Any]) -> None:
+        """Raise ValueError when this model was trained for other observation/action spaces."""
+        if self.obs_dim != space_description["obs_dim"] or self.act_dim != space_description["act_dim"]:
+            raise ValueError(
+                "the reward model was trained for observation/action spaces "
+                f"{self.space_description or (self.obs_dim, self.act_dim)} but the environment has "
+                f"{space_description['observation_space']} / {space_description['action_space']} "
+                f"(flat sizes {space_description['obs_dim']} / {space_description['act_dim']})"
+            )

@@ -1,0 +1,180 @@
+"""PreferenceRewardWrapper: where the learned reward enters the environment stack."""
+
+from __future__ import annotations
+
+import io
+import os
+from collections import deque
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
+
+from sb3_sequel.reward_model import RewardModel
+from sb3_sequel.segments import SegmentRecorder
+from sb3_sequel.spaces import SpaceFlattener
+from sb3_sequel.utils import atomic_write_bytes
+
+
+class PreferenceRewardWrapper(VecEnvWrapper):
+    """Replaces the environment's reward with the learned reward r̂(s_t, a_t), for all envs in one batched forward.
+
+    Place it directly above the (Monitor-wrapped) environments and *below* ``VecNormalize``: it must see raw
+    observations, Monitor below it keeps reporting the true return, and VecNormalize above it normalizes the
+    learned reward. A plain ``gym.Env`` (or a string id) is accepted and put in a ``DummyVecEnv``.
+
+    What it returns:
+
+    - the reward is the ensemble mean of ``r̂(s_t, a_t) − r̂_abs`` (see :mod:`sb3_sequel.reward_model`; the
+      absorbing state after termination is worth 0);
+    - **before any reward model exists** (no model given and no feedback session has run yet) the reward is 0.0
+      for every step, so the first rollout is pure exploration guided by the policy's entropy;
+    - ``info["true_reward"]`` holds the environment's own reward, and finished episodes' true returns are kept in
+      :attr:`true_episode_returns` (also without Monitor).
+
+    When a :class:`~sb3_sequel.PreferenceCallback` is attached it adds a segment recorder; then every transition
+    (s_t, a_t, r_t) is recorded, along with ``info["render_state"]`` when the env provides one.
+
+    :param venv: a VecEnv, a gymnasium env, or an env id for ``gym.make``
+    :param reward_model: a :class:`~sb3_sequel.reward_model.RewardModel`, the path of a saved one, or None
+    :param training: when False (evaluation), no transitions are recorded
+    :param check_finite: raise a ValueError naming the env index and step when an observation or reward is NaN/inf
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv | gym.Env | str,
+        reward_model: RewardModel | str | os.PathLike | None = None,
+        training: bool = True,
+        check_finite: bool = True,
+    ) -> None:
+        if isinstance(venv, str):
+            env_id = venv
+            venv = DummyVecEnv([lambda: gym.make(env_id)])
+        elif isinstance(venv, gym.Env):
+            env = venv
+            venv = DummyVecEnv([lambda: env])
+        elif not isinstance(venv, VecEnv):
+            raise ValueError(f"venv must be a gymnasium Env, an SB3 VecEnv or an env id, got {type(venv).__name__}")
+        super().__init__(venv)
+        self.flattener = SpaceFlattener(self.observation_space, self.action_space)
+        if isinstance(reward_model, (str, os.PathLike)):
+            reward_model = RewardModel.load(reward_model)
+        if reward_model is not None:
+            if not isinstance(reward_model, RewardModel):
+                raise ValueError(f"reward_model must be a RewardModel, a path or None, got {type(reward_model).__name__}")
+            reward_model.check_compatible(self.flattener.describe())
+        self.reward_model: RewardModel | None = reward_model
+        self.training = training
+        self.check_finite = check_finite
+        self.recorder: SegmentRecorder | None = None
+        n = self.num_envs
+        self._last_obs = np.zeros((n, self.flattener.obs_dim), dtype=np.float32)
+        self._actions = np.zeros((n, self.flattener.act_dim), dtype=np.float32)
+        self._zeros = np.zeros(n, dtype=np.float32)
+        self._episode_true_return = np.zeros(n, dtype=np.float64)
+        self.true_episode_returns: deque[float] = deque(maxlen=100)
+        self.total_steps = 0
+
+    # ------------------------------------------------------------------------------------------------ VecEnv API
+    def reset(self) -> VecEnvObs:
+        obs = self.venv.reset()
+        self._last_obs = self.flattener.flatten_obs(obs, self.num_envs)
+        self._episode_true_return[:] = 0.0
+        if self.recorder is not None:
+            self.recorder.reset()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = self.flattener.flatten_actions(actions, self.num_envs)
+        self.venv.step_async(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, true_rewards, dones, infos = self.venv.step_wait()
+        n = self.num_envs
+        if self.reward_model is None:
+            rewards = self._zeros.copy()
+        else:
+            rewards = self.reward_model.predict_reward(self._last_obs, self._actions)
+        if self.check_finite:
+            self._check_finite(obs, true_rewards)
+        for i in range(n):
+            infos[i]["true_reward"] = float(true_rewards[i])
+        if self.recorder is not None and self.training:
+            truncated = np.fromiter((info.get("TimeLimit.truncated", False) for info in infos), dtype=bool, count=n)
+            states = None
+            if "render_state" in infos[0]:
+                states = np.stack([info["render_state"] for info in infos])
+            self.recorder.add(self._last_obs, self._actions, true_rewards, dones & ~truncated, dones & truncated, states)
+        self._episode_true_return += true_rewards
+        if dones.any():
+            for i in np.flatnonzero(dones):
+                self.true_episode_returns.append(float(self._episode_true_return[i]))
+            self._episode_true_return[dones] = 0.0
+        self._last_obs = self.flattener.flatten_obs(obs, n)
+        self.total_steps += n
+        return obs, rewards, dones, infos
+
+    def _check_finite(self, obs: VecEnvObs, rewards: np.ndarray) -> None:
+        if not np.all(np.isfinite(rewards)):
+            i = int(np.flatnonzero(~np.isfinite(rewards))[0])
+            raise ValueError(f"env {i} returned a non-finite reward {rewards[i]} at step {self.total_steps // self.num_envs}")
+        flat = self.flattener.flatten_obs(obs, self.num_envs)
+        if not np.all(np.isfinite(flat)):
+            i = int(np.flatnonzero(~np.isfinite(flat).all(axis=1))[0])
+            raise ValueError(
+                f"env {i} returned a non-finite observation at step {self.total_steps // self.num_envs}: {flat[i]}; "
+                "set check_finite=False to let such values through"
+            )
+
+    # --------------------------------------------------------------------------------------------- persistence
+    def set_reward_model(self, reward_model: RewardModel | None) -> None:
+        if reward_model is not None:
+            reward_model.check_compatible(self.flattener.describe())
+        self.reward_model = reward_model
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Save the wrapper's settings and reward model (not the env), like ``VecNormalize.save``."""
+        state = {
+            "format": "sb3_sequel.wrapper",
+            "version": 1,
+            "training": self.training,
+            "check_finite": self.check_finite,
+            "reward_model": None if self.reward_model is None else self.reward_model.state(),
+        }
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, venv: VecEnv | gym.Env | str) -> PreferenceRewardWrapper:
+        """Rebuild a wrapper saved with :meth:`save` around ``venv``."""
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+        except FileNotFoundError:
+            raise
+        except Exception as exc:
+            raise ValueError(f"{path} is not a readable sb3-sequel wrapper file (truncated or corrupted): {exc}") from exc
+        if not isinstance(state, dict) or state.get("format") != "sb3_sequel.wrapper":
+            raise ValueError(f"{path} is not an sb3-sequel wrapper file")
+        model = None if state["reward_model"] is None else RewardModel.from_state(state["reward_model"])
+        return cls(venv, reward_model=model, training=state["training"], check_finite=state["check_finite"])
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        del state["venv"]
+        del state["class_attributes"]
+        state["recorder"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        assert "venv" not in state
+        self.venv = None  # type: ignore[assignment]
+
+    def set_venv(self, venv: VecEnv) -> None:
+        """Attach an unpickled wrapper to an env (as ``VecNormalize.set_venv``)."""
+        VecEnvWrapper.__init__(self, venv)
