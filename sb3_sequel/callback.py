@@ -6,12 +6,14 @@ import os
 import time
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.vec_env import DummyVecEnv, unwrap_vec_wrapper
 
 from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
 from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
@@ -50,7 +52,9 @@ class PreferenceCallback(BaseCallback):
     With on-policy algorithms sessions run at rollout end; off-policy algorithms end a "rollout" every
     ``train_freq`` steps, so the same hook serves both.
 
-    :param teacher: who answers the queries (default: the noiseless :class:`ScriptedTeacher`)
+    :param teacher: who answers the queries: a :class:`Teacher`, the name of a :class:`ScriptedTeacher` preset
+        (``"oracle"``, ``"mistake"``, ...) or a dict of ScriptedTeacher arguments (both as written in an RL Zoo YAML
+        file, seeded with ``seed`` unless the dict sets one); default: the noiseless oracle
     :param max_feedback: total queries to ask
     :param queries_per_session: queries per session (M in Algorithm 1)
     :param feedback_freq: timesteps between sessions (paper: 20,000)
@@ -85,8 +89,9 @@ class PreferenceCallback(BaseCallback):
     :param vae_max_steps: cap on VAE gradient steps per session
     :param eval_queries: fresh pairs judged by the oracle to measure accuracy each session (0: off)
     :param relabel_buffer: relabel an off-policy replay buffer with the new reward after each session
-    :param save_path: run directory for reward model, VAE and preference data; ``"auto"`` uses the logger's
-        folder (or ``./runs/preference-<time>``); None saves nothing
+    :param save_path: run directory for reward model, VAE and preference data; ``"auto"`` uses ``preference/`` in
+        the folder of the training env's Monitor files (RL Zoo's run directory), else in the logger's folder (or
+        ``./runs/preference-<time>``); None saves nothing
     :param seed: seed of the reward model, the VAE and the query draws
     :param device: torch device of the reward model and VAE
     :param verbose: 0 silent, 1 one line per session
@@ -123,9 +128,9 @@ class PreferenceCallback(BaseCallback):
         reward_epochs: float = 10.0,
         max_reward_steps: int = 60,
         vae_latent_dim: int = 16,
-        vae_beta: float = 0.01,
-        vae_epochs: int = 5,
-        vae_max_steps: int = 200,
+        vae_beta: float = 0.1,
+        vae_epochs: int = 10,
+        vae_max_steps: int = 100,
         eval_queries: int = 1000,
         relabel_buffer: bool = True,
         save_path: str | os.PathLike | None = "auto",
@@ -135,9 +140,16 @@ class PreferenceCallback(BaseCallback):
     ) -> None:
         super().__init__(verbose)
         if teacher is None:
-            teacher = ScriptedTeacher()
+            teacher = ScriptedTeacher(seed=seed)
+        elif isinstance(teacher, str):  # YAML files can only name a preset ...
+            teacher = ScriptedTeacher(teacher, seed=seed)
+        elif isinstance(teacher, dict):  # ... or give its arguments
+            teacher = ScriptedTeacher(**{"seed": seed, **teacher})
         if not isinstance(teacher, Teacher):
-            raise ValueError(f"teacher must be a sb3_sequel Teacher (e.g. ScriptedTeacher()), got {type(teacher).__name__}")
+            raise ValueError(
+                "teacher must be a sb3_sequel Teacher (e.g. ScriptedTeacher()), a ScriptedTeacher preset name or a dict of "
+                f"ScriptedTeacher arguments, got {type(teacher).__name__}"
+            )
         check_range("max_feedback", max_feedback, 1, None, integer=True)
         check_range("queries_per_session", queries_per_session, 1, None, integer=True)
         if max_feedback < queries_per_session:
@@ -298,10 +310,23 @@ class PreferenceCallback(BaseCallback):
             return None
         if self.save_path_arg != "auto":
             return os.fspath(self.save_path_arg)
-        folder = self.logger.get_dir() if self.logger is not None else None
+        folder = self._monitor_dir() or (self.logger.get_dir() if self.logger is not None else None)
         if folder:
             return os.path.join(folder, "preference")
         return os.path.join("runs", time.strftime("preference-%Y%m%d-%H%M%S"))
+
+    def _monitor_dir(self) -> str | None:
+        """Folder of the first training env's Monitor file: RL Zoo's run directory (only for envs in this process)."""
+        assert self.wrapper is not None
+        if not isinstance(self.wrapper.venv, DummyVecEnv):
+            return None  # the Monitor of a SubprocVecEnv lives in another process
+        env = self.wrapper.venv.envs[0]
+        while isinstance(env, gym.Wrapper):
+            writer = getattr(env, "results_writer", None) if isinstance(env, Monitor) else None
+            if writer is not None:
+                return os.path.dirname(writer.file_handler.name) or "."
+            env = env.env
+        return None
 
     def _on_step(self) -> bool:
         return True
@@ -374,6 +399,8 @@ class PreferenceCallback(BaseCallback):
         d0, d1 = self.dataset.segments(0), self.dataset.segments(1)
         labeled = PairTensors.from_numpy(d0.features(), d0.mask, d1.features(), d1.mask, self.dataset.labels)
         stats.update(self.trainer.train(labeled, sources, self.crop))
+        if self.wrapper is not None and self.wrapper.reward_model is not self.reward_model:
+            self.wrapper.set_reward_model(self.reward_model)  # from now on the env pays the learned reward
         for source in sources:
             stats.update(source.stats())
         if isinstance(self.model, OffPolicyAlgorithm) and self.relabel_buffer:

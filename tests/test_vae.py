@@ -99,7 +99,8 @@ def test_reconstruction_error_drops(trained: dict, data: dict[str, np.ndarray]) 
     vae = trained["vae"]
     after = vae.reconstruction_error(data["features"], data["mask"])
     after_heldout = vae.reconstruction_error(data["heldout_features"], data["heldout_mask"])
-    # Untrained: ~1.0 (decoder outputs ~0 in normalized units). Trained: ~0.22 on training data, ~0.28 held out.
+    # Untrained: ~1.0 (decoder outputs ~0 in normalized units); trained: ~0.22 on training data.
+    # Held out: ~0.74 untrained, ~0.21 trained.
     assert trained["before"] > 0.8
     assert after < 0.5 * trained["before"]
     assert after_heldout < 0.6 * trained["before_heldout"]
@@ -129,7 +130,7 @@ def test_decoded_mean_is_closest_to_own_segment(trained: dict, data: dict[str, n
     keep = both.sum(1) > 0
     own_mse = (((x_hat - x) ** 2).sum(-1) * both).sum(1)[keep] / both.sum(1)[keep]
     other_mse = (((x_hat - x[other]) ** 2).sum(-1) * both).sum(1)[keep] / both.sum(1)[keep]
-    # Measured ~6.8x; the own segment must be at least 3x closer on average.
+    # Measured ~7.4x (98% of segments closer to their own); the own segment must be at least 3x closer on average.
     assert other_mse.mean() >= 3.0 * own_mse.mean()
     assert (other_mse > own_mse).float().mean() > 0.9
 

@@ -55,7 +55,9 @@ class SocialNavEnv(gym.Env[np.ndarray, np.ndarray]):
 
     The episode terminates, with ``info["is_success"] = True``, when the robot reaches ``x >= length - 0.5``.
     There is no other termination; ``SocialNav-v0`` (see :func:`sb3_sequel.envs.register_envs`) truncates
-    after 250 steps. Crossing takes at least 90 steps at the default ``max_speed``.
+    after 250 steps. Crossing takes at least 90 steps at the default ``max_speed``. Besides
+    ``reward_components`` and ``is_success``, ``info`` holds ``stars_collected`` (this episode so far),
+    ``pedestrian_collisions`` (this step) and ``wall_collision``.
 
     :param n_pedestrians: number of pedestrians, in ``[0, 10]``
     :param n_stars: number of stars, placed one per equal-length stretch of the corridor, in ``[0, 20]``
@@ -247,7 +249,7 @@ class SocialNavEnv(gym.Env[np.ndarray, np.ndarray]):
         self._ped_pos = np.clip(pos, low, high)
 
     def _get_obs(self) -> np.ndarray:
-        obs = np.zeros(self.observation_space.shape, dtype=np.float64)
+        obs = np.zeros(self._obs_low.shape)
         obs[0:2] = self._robot_pos
         obs[2:4] = self._robot_vel
         k = self.n_observed_stars

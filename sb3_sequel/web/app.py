@@ -1,0 +1,205 @@
+"""The FastAPI application of the labeling page, and a uvicorn server that runs it in a background thread.
+
+The HTTP API is documented in :mod:`sb3_sequel.web`.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import secrets
+import socket
+import threading
+import time
+from importlib import resources
+from typing import Any, Literal
+
+from fastapi import FastAPI, Request
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
+from pydantic import BaseModel, ConfigDict
+
+from sb3_sequel.web.clips import ClipWorker
+from sb3_sequel.web.store import CLIP_RE, SESSION_RE, AnswerRejected, LabelStore
+
+MEDIA_TYPES = {"webp": "image/webp", "gif": "image/gif"}
+_NO_STORE = {"Cache-Control": "no-store"}
+
+
+class AnswerIn(BaseModel):
+    """Body of ``POST /api/answer``; anything else (extra keys, strings for numbers) is rejected with 422."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    session: int
+    query: int
+    choice: Literal["left", "right", "equal", "skip"]
+
+
+def _token_of(request: Request) -> str:
+    token = request.query_params.get("token") or request.headers.get("x-token") or ""
+    auth = request.headers.get("authorization", "")
+    if not token and auth.lower().startswith("bearer "):
+        token = auth[7:].strip()
+    return token
+
+
+def _page() -> str:
+    return resources.files("sb3_sequel.web").joinpath("static/index.html").read_text(encoding="utf-8")
+
+
+def create_app(store: LabelStore, clips: ClipWorker, token: str, task: str | None = None) -> FastAPI:
+    """The labeling app over ``store``; every request must carry ``token`` (see :mod:`sb3_sequel.web`).
+
+    :param store: the sessions to serve
+    :param clips: the worker that draws their clips
+    :param token: the access token (compared in constant time)
+    :param task: task description shown on the page; None: the one stored with each session
+    """
+    if len(token) < 16:
+        raise ValueError(f"token must be at least 16 characters long, got {len(token)}")
+    app = FastAPI(title="sb3-sequel labeling", docs_url=None, redoc_url=None, openapi_url=None)
+    page = _page()
+    expected = token.encode()
+
+    @app.middleware("http")
+    async def check_token(request: Request, call_next: Any) -> Response:
+        if not secrets.compare_digest(_token_of(request).encode(), expected):
+            return JSONResponse({"detail": "missing or wrong access token"}, status_code=401, headers=_NO_STORE)
+        return await call_next(request)
+
+    def session_task(meta: dict[str, Any]) -> str:
+        return task if task is not None else str(meta.get("task") or "")
+
+    @app.get("/", response_class=HTMLResponse)
+    def index() -> HTMLResponse:
+        return HTMLResponse(page, headers=_NO_STORE)
+
+    @app.get("/api/query")
+    def next_query() -> JSONResponse:
+        found = store.next_query()
+        if found is None:
+            return JSONResponse({"done": True, "task": task or "", "progress": store.progress()}, headers=_NO_STORE)
+        session, query = found
+        base = f"/clips/{session.name}/"
+        body = {
+            "done": False,
+            "session": session.index,
+            "query": query,
+            "segment_length": int(session.meta["segment_length"]),
+            "task": session_task(session.meta),
+            "clips": {side: base + clips.path(session, query, i).name for i, side in enumerate(("left", "right"))},
+            "progress": store.progress(session),
+        }
+        return JSONResponse(body, headers=_NO_STORE)
+
+    @app.post("/api/answer")
+    def post_answer(answer: AnswerIn) -> JSONResponse:
+        try:
+            record = store.answer(answer.session, answer.query, answer.choice)
+        except AnswerRejected as exc:
+            return JSONResponse({"detail": exc.message}, status_code=exc.status, headers=_NO_STORE)
+        session = store.sessions[answer.session]
+        return JSONResponse({"ok": True, "answer": record, "progress": store.progress(session)}, headers=_NO_STORE)
+
+    @app.get("/api/status")
+    def status() -> JSONResponse:
+        sessions = [
+            {
+                "session": s.index,
+                "n_queries": s.n_queries,
+                "answered": len(s.answers),
+                "pending": len(s.pending()),
+                "closed": None if s.closed is None else s.closed.get("reason"),
+                "task": session_task(s.meta),
+                "env_id": s.meta.get("env_id"),
+            }
+            for s in sorted(store.sessions.values(), key=lambda s: s.index)
+        ]
+        return JSONResponse({"progress": store.progress(), "sessions": sessions}, headers=_NO_STORE)
+
+    @app.get("/clips/{path:path}")
+    def clip(path: str) -> Response:
+        not_found = JSONResponse({"detail": "no such clip"}, status_code=404, headers=_NO_STORE)
+        # Resolve first, then require exactly root/session_NNNN/qNNNN_S.<suffix>: no '..', links or absolute paths.
+        target = (store.root / path).resolve()
+        if target.parent.parent != store.root or not target.is_relative_to(store.root):
+            return not_found
+        session_match, clip_match = SESSION_RE.match(target.parent.name), CLIP_RE.match(target.name)
+        if session_match is None or clip_match is None:
+            return not_found
+        session = store.sessions.get(int(session_match.group(1)))
+        query, side = int(clip_match.group(1)), int(clip_match.group(2))
+        if session is None or not 0 <= query < session.n_queries or target != clips.path(session, query, side):
+            return not_found
+        try:
+            found = clips.get(session, query, side)
+        except TimeoutError as exc:
+            return JSONResponse({"detail": str(exc)}, status_code=503, headers=_NO_STORE)
+        return FileResponse(found, media_type=MEDIA_TYPES[clip_match.group(3)], headers={"Cache-Control": "private, max-age=3600"})
+
+    return app
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class LabelServer:
+    """Runs an app with uvicorn on a background thread, on a socket bound before start (so port 0 picks a free port).
+
+    :param app: the ASGI app
+    :param token: the access token, put into :attr:`url`
+    :param host: the address to bind; loopback (127.0.0.1) by default, anything else is reachable by other machines
+    :param port: the TCP port, 0 for any free one
+    """
+
+    def __init__(self, app: FastAPI, token: str, host: str = "127.0.0.1", port: int = 0) -> None:
+        import uvicorn
+
+        if not 0 <= port <= 65535:
+            raise ValueError(f"port must be in [0, 65535], got {port}")
+        self.token = token
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.sock = socket.socket(family, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind((host, port))
+        self.host = host
+        self.port = int(self.sock.getsockname()[1])
+        config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", timeout_graceful_shutdown=2)
+        self.server = uvicorn.Server(config)
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        shown = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{shown}:{self.port}/?token={self.token}"
+
+    def start(self, timeout: float = 30.0) -> None:
+        self._thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, name="sb3-sequel-web",
+                                        daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + timeout
+        while not self.server.started:
+            if not self._thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"the labeling server did not start on {self.host}:{self.port}")
+            time.sleep(0.02)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+        self.sock.close()
+
+
+def new_token() -> str:
+    """A fresh random access token for the page URL."""
+    return secrets.token_urlsafe(24)

@@ -1,0 +1,338 @@
+"""The on-disk state of human labeling: sessions of queries, their answers, and their clips.
+
+Layout under ``RUN_DIR/human/`` (one folder per feedback session)::
+
+    session_0000/
+      queries.npz     seg0_* / seg1_* arrays of Segments (obs, actions, rewards, mask, states): written atomically
+      answers.jsonl   one JSON object per answer, appended, flushed and fsynced before the answer is acknowledged
+      meta.json       {"format": "sb3_sequel.human_session", "version": 1, "session", "n_queries", "segment_length",
+                       "env_id", "env_kwargs", "task", "teacher", "created"}: written atomically, last, so a folder
+                       without it is an interrupted creation and is ignored
+      closed.json     written when the training loop took the labels (``reason``: complete / timeout / closed)
+      q0003_0.webp    clip of query 3, left segment (σ0); ``_1`` is the right one (σ1); rendered on demand
+
+An answer line is ``{"query": 3, "choice": "left", "label": 0.0, "time": <unix>, "response_seconds": 4.2}`` with
+choice/label left/0, right/1, equal/0.5 and skip/null. The first answer of a query counts; a torn last line (the
+process was killed while writing it) is cut off when the file is opened again, so at most the answer being written
+is lost. A query is *pending* while its session is not closed and it has no answer.
+
+Only one process serves a run directory at a time (an exclusive ``flock`` on ``human/.lock``, released by the
+kernel even when the process is killed).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import io
+import json
+import math
+import os
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_sequel.segments import Segments
+from sb3_sequel.utils import atomic_write_bytes, atomic_write_json
+
+FORMAT_NAME = "sb3_sequel.human_session"
+FORMAT_VERSION = 1
+#: The answers a person can give, and the label each one becomes (NaN: skipped, the query is dropped).
+CHOICES: dict[str, float] = {"left": 0.0, "right": 1.0, "equal": 0.5, "skip": math.nan}
+SESSION_RE = re.compile(r"^session_(\d{4,})$")
+CLIP_RE = re.compile(r"^q(\d{4,})_([01])\.(webp|gif)$")
+
+
+class AnswerRejected(Exception):
+    """An answer that must change nothing; ``status`` is the HTTP status that says why (404 unknown, 409 conflict)."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+@dataclass
+class Session:
+    """One feedback session on disk: its queries' metadata and the answers given so far."""
+
+    index: int
+    path: Path
+    meta: dict[str, Any]
+    answers: dict[int, dict[str, Any]] = field(default_factory=dict)
+    closed: dict[str, Any] | None = None
+    _segments: tuple[Segments, Segments] | None = None
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def n_queries(self) -> int:
+        return int(self.meta["n_queries"])
+
+    def pending(self) -> list[int]:
+        if self.closed is not None:
+            return []
+        return [q for q in range(self.n_queries) if q not in self.answers]
+
+    def segments(self) -> tuple[Segments, Segments]:
+        """(σ0, σ1) of all queries, read from ``queries.npz`` once."""
+        if self._segments is None:
+            with np.load(self.path / "queries.npz") as data:
+                arrays = {k: data[k] for k in data.files}
+            left, right = (
+                Segments(arrays[p + "obs"], arrays[p + "actions"], arrays[p + "rewards"], arrays[p + "mask"],
+                         arrays.get(p + "states"))
+                for p in ("seg0_", "seg1_")
+            )
+            self._segments = (left, right)
+        return self._segments
+
+    def labels(self) -> np.ndarray:
+        """(n_queries,) labels: 0 / 0.5 / 1 for answered queries, NaN for skipped and unanswered ones."""
+        out = np.full(self.n_queries, np.nan)
+        for q, answer in self.answers.items():
+            out[q] = np.nan if answer["label"] is None else float(answer["label"])
+        return out
+
+    def clip_path(self, query: int, side: int, suffix: str) -> Path:
+        return self.path / f"q{query:04d}_{side}{suffix}"
+
+
+def _read_answers(path: Path) -> dict[int, dict[str, Any]]:
+    answers: dict[int, dict[str, Any]] = {}
+    if not path.exists():
+        return answers
+    with open(path, "rb") as f:
+        for line in f.read().split(b"\n"):
+            try:
+                record = json.loads(line)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                continue  # empty or torn line
+            if isinstance(record, dict) and isinstance(record.get("query"), int) and record.get("choice") in CHOICES:
+                answers.setdefault(record["query"], record)
+    return answers
+
+
+def _open_for_append(path: Path) -> io.BufferedWriter:
+    """Open ``answers.jsonl`` for appending, first cutting off a torn last line left by a killed process."""
+    with open(path, "a+b") as f:
+        f.seek(0, os.SEEK_END)
+        size = f.tell()
+        if size:
+            f.seek(0)
+            data = f.read()
+            if not data.endswith(b"\n"):
+                f.truncate(data.rfind(b"\n") + 1)
+                f.flush()
+                os.fsync(f.fileno())
+    return open(path, "ab")  # noqa: SIM115 - kept open for the session's lifetime
+
+
+class LabelStore:
+    """All labeling sessions of one run directory, safe to use from the web server's threads and the training loop.
+
+    :param root: the ``RUN_DIR/human`` folder (created if missing)
+    :param budget: total feedback budget shown as overall progress (None: unknown)
+    :param lock: take the exclusive lock on the folder (one serving process per run directory)
+    """
+
+    def __init__(self, root: str | os.PathLike, budget: int | None = None, lock: bool = True) -> None:
+        self.root = Path(root).resolve()
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.budget = budget
+        self._lock_file = None
+        if lock:
+            self._lock_file = open(self.root / ".lock", "a")  # noqa: SIM115 - held until close()
+            try:
+                fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                self._lock_file.close()
+                self._lock_file = None
+                raise RuntimeError(f"another sb3-sequel process is serving labeling sessions of {self.root}") from None
+        self.cond = threading.Condition()
+        #: sessions that the server shows (None: every open session, for offline labeling)
+        self.serving: set[int] | None = None
+        self.sessions: dict[int, Session] = {}
+        self._writers: dict[int, io.BufferedWriter] = {}
+        self._shown_at: dict[tuple[int, int], float] = {}
+        for child in sorted(self.root.iterdir()):
+            m = SESSION_RE.match(child.name)
+            if m and (child / "meta.json").exists():
+                session = self._load_session(int(m.group(1)), child)
+                if session is not None:
+                    self.sessions[session.index] = session
+
+    def _load_session(self, index: int, path: Path) -> Session | None:
+        try:
+            meta = json.loads((path / "meta.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
+            return None
+        answers = {q: a for q, a in _read_answers(path / "answers.jsonl").items() if 0 <= q < int(meta["n_queries"])}
+        closed = None
+        if (path / "closed.json").exists():
+            try:
+                closed = json.loads((path / "closed.json").read_text())
+            except json.JSONDecodeError:
+                closed = {"reason": "unknown"}
+        return Session(index, path, meta, answers, closed)
+
+    def close(self) -> None:
+        with self.cond:
+            for writer in self._writers.values():
+                writer.close()
+            self._writers.clear()
+        if self._lock_file is not None:
+            fcntl.flock(self._lock_file, fcntl.LOCK_UN)
+            self._lock_file.close()
+            self._lock_file = None
+
+    # ------------------------------------------------------------------------------------------------ sessions
+    def create_session(self, seg0: Segments, seg1: Segments, **meta: Any) -> Session:
+        """Write a new session (queries first, metadata last) and return it; it is pending from then on."""
+        n = len(seg0)
+        if len(seg1) != n or n == 0:
+            raise ValueError(f"a session needs the same positive number of left and right segments, got {n} and {len(seg1)}")
+        if seg0.length != seg1.length:
+            raise ValueError(f"left and right segments must have the same length, got {seg0.length} and {seg1.length}")
+        with self.cond:
+            existing = [int(m.group(1)) for c in self.root.iterdir() if (m := SESSION_RE.match(c.name))]
+            index = max(existing, default=-1) + 1
+            path = self.root / f"session_{index:04d}"
+            path.mkdir()
+            buf = io.BytesIO()
+            np.savez(buf, **seg0.as_dict("seg0_"), **seg1.as_dict("seg1_"))
+            atomic_write_bytes(path / "queries.npz", buf.getvalue())
+            atomic_write_bytes(path / "answers.jsonl", b"")
+            full_meta = {
+                "format": FORMAT_NAME,
+                "version": FORMAT_VERSION,
+                "session": index,
+                "n_queries": n,
+                "segment_length": seg0.length,
+                "created": time.time(),
+                **meta,
+            }
+            atomic_write_json(path / "meta.json", full_meta)
+            session = Session(index, path, full_meta, _segments=(seg0, seg1))
+            self.sessions[index] = session
+            self.cond.notify_all()
+            return session
+
+    def find_resumable(self, seg0: Segments, seg1: Segments) -> Session | None:
+        """The newest open session holding exactly these queries (a restarted run asking the same again), or None."""
+        with self.cond:
+            for session in sorted(self.sessions.values(), key=lambda s: -s.index):
+                if session.closed is not None or session.n_queries != len(seg0):
+                    continue
+                a, b = session.segments()
+                if all(
+                    np.array_equal(x, y)
+                    for x, y in ((a.obs, seg0.obs), (b.obs, seg1.obs), (a.actions, seg0.actions),
+                                 (b.actions, seg1.actions), (a.mask, seg0.mask), (b.mask, seg1.mask))
+                ):
+                    return session
+        return None
+
+    def close_session(self, session: Session, reason: str) -> None:
+        """Mark a session as consumed: its unanswered queries stop being pending."""
+        with self.cond:
+            session.closed = {"reason": reason, "time": time.time(), "answered": len(session.answers)}
+            atomic_write_json(session.path / "closed.json", session.closed)
+            writer = self._writers.pop(session.index, None)
+            if writer is not None:
+                writer.close()
+            self.cond.notify_all()
+
+    # ------------------------------------------------------------------------------------------------ queries
+    def pending(self) -> list[tuple[Session, int]]:
+        """(session, query) pairs still to be answered, oldest session first, among the sessions being served."""
+        with self.cond:
+            out = []
+            for index in sorted(self.sessions):
+                if self.serving is None or index in self.serving:
+                    session = self.sessions[index]
+                    out.extend((session, q) for q in session.pending())
+            return out
+
+    def next_query(self) -> tuple[Session, int] | None:
+        """The next pending query (and remember when it was shown, for the response time)."""
+        pending = self.pending()
+        if not pending:
+            return None
+        session, query = pending[0]
+        with self.cond:
+            self._shown_at.setdefault((session.index, query), time.time())
+        return session, query
+
+    def answer(self, session_index: int, query: int, choice: str, source: str = "web") -> dict[str, Any]:
+        """Record an answer durably (appended, flushed and fsynced) before returning it.
+
+        :raises AnswerRejected: (nothing is written) for an unknown session or query, a closed session, a session not
+            being served, an already answered query or an unknown choice
+        """
+        if choice not in CHOICES:
+            raise AnswerRejected(422, f"choice must be one of {sorted(CHOICES)}, got {choice!r}")
+        with self.cond:
+            session = self.sessions.get(session_index)
+            if session is None or (self.serving is not None and session_index not in self.serving):
+                raise AnswerRejected(404, f"no session {session_index} is being labeled")
+            if not 0 <= query < session.n_queries:
+                raise AnswerRejected(404, f"session {session_index} has no query {query} (it has {session.n_queries})")
+            if session.closed is not None:
+                raise AnswerRejected(409, f"session {session_index} is closed (reason: {session.closed.get('reason')})")
+            if query in session.answers:
+                raise AnswerRejected(409, f"query {query} of session {session_index} is already answered")
+            label = CHOICES[choice]
+            now = time.time()
+            record = {
+                "query": query,
+                "choice": choice,
+                "label": None if math.isnan(label) else label,
+                "time": now,
+                "source": source,
+            }
+            shown = self._shown_at.pop((session_index, query), None)
+            if shown is not None:
+                record["response_seconds"] = round(now - shown, 3)
+            writer = self._writers.get(session_index)
+            if writer is None:
+                writer = self._writers[session_index] = _open_for_append(session.path / "answers.jsonl")
+            writer.write((json.dumps(record, sort_keys=True) + "\n").encode())
+            writer.flush()
+            os.fsync(writer.fileno())
+            session.answers[query] = record
+            self.cond.notify_all()
+            return record
+
+    def wait(self, session: Session, timeout: float | None) -> bool:
+        """Block until every query of ``session`` is answered (True) or ``timeout`` seconds passed (False)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self.cond:
+            while session.pending():
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self.cond.wait(timeout=1.0 if left is None else min(left, 1.0))
+            return True
+
+    def progress(self, session: Session | None = None) -> dict[str, Any]:
+        """Counts for the page: this session's answered/total and the overall answered/asked/budget."""
+        with self.cond:
+            out: dict[str, Any] = {
+                "overall_answered": sum(len(s.answers) for s in self.sessions.values()),
+                "overall_asked": sum(s.n_queries for s in self.sessions.values()),
+                "overall_budget": self.budget,
+                "pending": len(self.pending()),
+            }
+            if session is not None:
+                out.update({"session": session.index, "session_answered": len(session.answers),
+                            "session_total": session.n_queries})
+            return out

@@ -1,0 +1,188 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_sequel.augment import PseudoLabeler, SynthesizedPool, TemporalCrop, steps_to_keep, synthesize, zeta_schedule
+from sb3_sequel.reward_model import PairBatch, RewardModel
+from sb3_sequel.trainer import PairTensors, RewardTrainer
+
+
+def _ce(logit, y):
+    p = 1 / (1 + math.exp(-logit))
+    return -(y * math.log(p) + (1 - y) * math.log(1 - p))
+
+
+def test_semi_supervised_loss_matches_hand_computation():
+    """Eq. 4 on a one-member, one-layer ensemble with hand-set weights: L = CE(D_l) + λ CE(D_u)."""
+    model = RewardModel(1, 0, n_members=1, hidden_sizes=(1,))
+    lin_in, lin_out = model.ensemble.layers
+    with torch.no_grad():
+        lin_in.weight.fill_(1.0)
+        lin_in.bias.zero_()
+        lin_out.weight.fill_(1.0)
+        lin_out.bias.zero_()
+    # step reward r(x) = tanh(leaky_relu(x)); segments of length 2, all steps real
+    def batch(x0, x1, y, w=None):
+        f0 = torch.tensor(x0, dtype=torch.float32).view(1, -1, 2, 1)
+        f1 = torch.tensor(x1, dtype=torch.float32).view(1, -1, 2, 1)
+        ones = torch.ones(1, f0.shape[1], 2)
+        return PairBatch(f0, ones, f1, ones.clone(), torch.tensor([y], dtype=torch.float32),
+                         None if w is None else torch.tensor([w], dtype=torch.float32))
+
+    r = lambda x: math.tanh(x if x > 0 else 0.01 * x)  # noqa: E731
+    lab = batch([[0.5, 0.2]], [[0.1, -0.3]], [1.0])
+    unl = batch([[0.3, 0.3], [1.0, 0.0], [0.2, 0.1], [-0.5, 0.4]], [[0.0, 0.0], [0.5, 0.5], [0.9, 0.9], [0.1, 0.1]],
+                [0.0, 1.0, 1.0, 0.0], [1.0, 0.0, 1.0, 1.0])
+    lambda_u = 0.7
+    ret = lambda seg: sum(r(v) for v in seg)  # noqa: E731
+    expected_l = _ce(ret([0.1, -0.3]) - ret([0.5, 0.2]), 1.0)
+    u0 = [[0.3, 0.3], [1.0, 0.0], [0.2, 0.1], [-0.5, 0.4]]
+    u1 = [[0.0, 0.0], [0.5, 0.5], [0.9, 0.9], [0.1, 0.1]]
+    yu, wu = [0.0, 1.0, 1.0, 0.0], [1.0, 0.0, 1.0, 1.0]
+    expected_u = sum(w * _ce(ret(b) - ret(a), y) for a, b, y, w in zip(u0, u1, yu, wu)) / 4  # averaged over all 4
+    info = model.train_step(lab, unl, lambda_u)
+    assert info["loss_labeled"] == pytest.approx(expected_l, rel=1e-5)
+    assert info["loss_unlabeled"] == pytest.approx(expected_u, rel=1e-5)
+    assert info["loss"] == pytest.approx(expected_l + lambda_u * expected_u, rel=1e-5)
+
+
+class _CountingSource:
+    name = "counting"
+
+    def __init__(self, pairs):
+        self.pairs, self.requested = pairs, []
+
+    def batch(self, model, batch_size):
+        self.requested.append(batch_size)
+        return self.pairs.gather(model.member_indices(len(self.pairs), batch_size))
+
+    def stats(self):
+        return {}
+
+
+def test_trainer_draws_mu_times_larger_unlabeled_batches():
+    rng = np.random.default_rng(0)
+    f = rng.normal(size=(40, 6, 3)).astype(np.float32)
+    m = np.ones((40, 6), np.float32)
+    pairs = PairTensors.from_numpy(f[:20], m[:20], f[20:], m[20:], (rng.random(20) > 0.5).astype(np.float32))
+    model = RewardModel(2, 1, n_members=2, hidden_sizes=(8,), batch_size=16)
+    source = _CountingSource(pairs)
+    trainer = RewardTrainer(model, segment_length=6, mu=3, max_steps=4, min_steps=4, epochs=1, target_accuracy=2.0)
+    out = trainer.train(pairs, [source])
+    assert out["reward_steps"] == 4 and source.requested == [48] * 4
+    assert "loss_unlabeled" in out
+
+
+def test_pseudo_labels_keep_exactly_the_confident_pairs():
+    """Pool where the model's confidence is known: the step reward is tanh(x) with x = segment constant."""
+    model = RewardModel(1, 0, n_members=1, hidden_sizes=(1,))
+    lin_in, lin_out = model.ensemble.layers
+    with torch.no_grad():
+        lin_in.weight.fill_(1.0), lin_in.bias.zero_(), lin_out.weight.fill_(1.0), lin_out.bias.zero_()
+    x0 = torch.tensor([0.0, 0.0, 0.9, 0.1, 0.0, 0.6])
+    x1 = torch.tensor([0.05, 1.0, 0.0, 0.1, 0.4, 0.0])
+    length = 4
+    f0, f1 = x0.view(-1, 1, 1).expand(-1, length, 1).clone(), x1.view(-1, 1, 1).expand(-1, length, 1).clone()
+    ones = torch.ones(6, length)
+    pool = PairTensors(f0, ones, f1, ones.clone(), torch.zeros(6))
+    labeler = PseudoLabeler(pool, tau=0.8, segment_length=length, crop_window=0)
+    batch = labeler.batch(model, 500)
+    r = lambda v: math.tanh(v)  # noqa: E731
+    p1 = torch.sigmoid(torch.tensor([length * (r(b) - r(a)) for a, b in zip(x0.tolist(), x1.tolist())]))
+    for k in range(batch.f0.shape[1]):
+        # which pool pair this batch entry is, read back from the features
+        pair = next(i for i in range(6) if x0[i] == batch.f0[0, k, 0, 0] and x1[i] == batch.f1[0, k, 0, 0])
+        confident = max(float(p1[pair]), 1 - float(p1[pair])) >= 0.8
+        assert batch.weights[0, k].item() == float(confident)
+        assert batch.labels[0, k].item() == float(p1[pair] > 0.5)
+    kept = {i for i in range(6) if max(float(p1[i]), 1 - float(p1[i])) >= 0.8}
+    assert kept == {1, 2, 4, 5}  # return differences ≥ 1.5 (p ≥ 0.82) are kept; ≤ 0.2 are not
+    assert 0 < labeler.stats()["pseudo_label_acceptance"] < 1
+
+
+def test_crop_shares_its_length_and_stays_inside_the_segment():
+    l, w = 10, 3
+    s = l + 2 * w
+    n = 400
+    f = torch.arange(s, dtype=torch.float32).view(1, 1, s, 1).expand(1, n, s, 1).clone()
+    m = torch.ones(1, n, s)
+    batch = PairBatch(f, m, f.clone(), m.clone(), torch.zeros(1, n))
+    crop = TemporalCrop(l, w, torch.Generator().manual_seed(0))
+    out = crop(batch)
+    assert out.f0.shape == (1, n, l + w, 1)
+    len0, len1 = out.v0.sum(-1), out.v1.sum(-1)
+    assert torch.equal(len0, len1)
+    assert len0.min() == l - w and len0.max() == l + w
+    for k in range(n):
+        n_valid = int(len0[0, k])
+        t0 = out.f0[0, k, :n_valid, 0]
+        t1 = out.f1[0, k, :n_valid, 0]
+        # contiguous and inside [0, s)
+        assert torch.all(torch.diff(t0) == 1) and torch.all(torch.diff(t1) == 1)
+        assert t0.min() >= 0 and t0.max() <= s - 1 and t1.max() <= s - 1
+    # independent offsets
+    assert (out.f0[0, :, 0, 0] != out.f1[0, :, 0, 0]).float().mean() > 0.5
+
+
+def test_zeta_schedule_stays_below_one_half():
+    z = zeta_schedule(0.025)
+    assert z[0] == pytest.approx(0.025) and z.max() < 0.5 and len(z) == 19
+    assert zeta_schedule(0.1).tolist() == pytest.approx([0.1, 0.2, 0.3, 0.4])
+    with pytest.raises(ValueError, match="delta"):
+        zeta_schedule(0.5)
+
+
+class _LineVAE:
+    """z is 1-d; decode(z) puts z into every step's single feature, so decoded segments reveal their ζ."""
+
+    def sample_latent(self, features, mask, generator=None):
+        return torch.as_tensor(np.asarray(features)[:, :1, 0], dtype=torch.float32)
+
+    def decode(self, z):
+        z = torch.as_tensor(z, dtype=torch.float32)
+        return z.view(-1, 1, 1).expand(-1, 3, 1).clone(), torch.ones(z.shape[0], 3)
+
+
+class _KnownModel:
+    """P[σ1 ≻ σ0] = 0.95 while the decoded σ0 is at ζ ≤ 0.1, then 0.6 — i.e. a known function of ζ."""
+
+    def preference_probs(self, f0, m0, f1, m1):
+        zeta = np.asarray(f0[:, 0, 0])  # z0 = 0, z1 = 1 → decoded σ0 sits at ζ
+        p1 = np.where(zeta <= 0.1 + 1e-6, 0.95, 0.6)
+        return p1[None, :]
+
+
+def test_interpolation_stores_pairs_up_to_the_first_below_tau_in_the_labels_direction():
+    f0 = np.zeros((3, 3, 1), np.float32)
+    f1 = np.ones((3, 3, 1), np.float32)
+    m = np.ones((3, 3), np.float32)
+    labels = np.array([1.0, 0.0, 0.5], np.float32)
+    pairs, stats = synthesize(_LineVAE(), _KnownModel(), f0, m, f1, m, labels, tau=0.9, delta=0.025)
+    zeta0 = pairs.f0[:, 0, 0].numpy()
+    out_labels = pairs.labels.numpy()
+    # y = 1: confidence P[σ1 ≻ σ0] = 0.95 for ζ = 0.025 … 0.1 (4 steps), first below τ at ζ = 0.125 → 5 pairs
+    # y = 0: confidence 1 − 0.95 = 0.05 < τ already at ζ = 0.025 → 1 pair (read literally, y = 1 would stop at once)
+    # y = 0.5: not interpolated
+    np.testing.assert_allclose(zeta0[out_labels == 1.0], [0.025, 0.05, 0.075, 0.1, 0.125], atol=1e-6)
+    np.testing.assert_allclose(zeta0[out_labels == 0.0], [0.025], atol=1e-6)
+    assert set(out_labels.tolist()) == {0.0, 1.0} and len(out_labels) == 6
+    np.testing.assert_allclose(pairs.f1[:, 0, 0].numpy(), 1 - zeta0, atol=1e-6)  # Eq. 7 mirrors Eq. 6
+    assert zeta0.max() < 0.5
+    assert stats["synthesized_pairs"] == 6 and stats["synthesized_per_query"] == 3.0
+
+
+def test_interpolation_never_reaches_one_half_when_always_confident():
+    conf = np.full((2, 19), 0.99)
+    assert steps_to_keep(conf, 0.9).tolist() == [19, 19]
+    assert 19 * 0.025 < 0.5
+
+
+def test_synthesized_pool_is_a_bounded_fifo():
+    pool = SynthesizedPool(capacity=5)
+    for k in range(3):
+        f = torch.full((2, 3, 1), float(k))
+        pool.add(PairTensors(f, torch.ones(2, 3), f.clone(), torch.ones(2, 3), torch.ones(2)))
+    assert len(pool) == 5
+    assert pool.pairs.f0[:, 0, 0].tolist() == [0.0, 1.0, 1.0, 2.0, 2.0]

@@ -1,0 +1,115 @@
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, RewardModel, ScriptedTeacher
+
+SMALL = dict(hidden_sizes=(32, 32), eval_queries=100, segment_length=20, min_segments=10, verbose=0)
+
+
+def test_schedule_budget_and_run_directory(tmp_path):
+    env = VecNormalize(PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"))])), norm_reward=True)
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(ScriptedTeacher(), max_feedback=50, queries_per_session=20, feedback_freq=500, save_path=tmp_path,
+                            **SMALL)
+    model.learn(2048, callback=cb)
+    # sessions at 256 (first rollout end), then ≥ 500 steps later: 768, 1280; the last one only gets the 10 labels left
+    assert [h["timesteps"] for h in cb.history] == [256, 768, 1280]
+    assert [h["labels_used"] for h in cb.history] == [20, 40, 50]
+    assert cb.labels_left == 0
+    ds = PreferenceDataset.load(tmp_path / "preferences")
+    assert len(ds) == 50 and set(np.unique(ds.labels)) <= {0.0, 0.5, 1.0}
+    assert ds.segments(0).obs.shape == (50, 20, 3)
+    progress = json.loads((tmp_path / "progress.json").read_text())
+    assert progress["labels_used"] == 50 and progress["sessions"] == 3
+    rm = RewardModel.load(tmp_path / "reward_model.pt")
+    obs, act = np.random.randn(4, 3).astype(np.float32), np.random.randn(4, 1).astype(np.float32)
+    np.testing.assert_array_equal(rm.predict_reward(obs, act), cb.reward_model.predict_reward(obs, act))
+    assert "eval_accuracy" in cb.history[1] and 0.0 <= cb.history[1]["eval_accuracy"] <= 1.0
+    # RL Zoo calls on_training_end twice: the second call is a no-op
+    cb.on_training_end()
+
+
+def test_wrapper_missing_is_a_clear_error():
+    model = PPO("MlpPolicy", gym.make("Pendulum-v1"), n_steps=64, batch_size=32)
+    with pytest.raises(ValueError, match="PreferenceRewardWrapper"):
+        model.learn(64, callback=PreferenceCallback(save_path=None, verbose=0))
+
+
+def test_segment_longer_than_the_episode_limit_is_refused():
+    env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))  # 200-step episodes
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32)
+    with pytest.raises(ValueError, match="episode limit"):
+        model.learn(64, callback=PreferenceCallback(segment_length=250, save_path=None, verbose=0))
+
+
+@pytest.mark.parametrize(
+    "kwargs,name",
+    [
+        ({"max_feedback": 10, "queries_per_session": 20}, "max_feedback"),
+        ({"augmentation": "mixup"}, "augmentation"),
+        ({"selection": "best"}, "selection"),
+        ({"tau": 1.2}, "tau"),
+        ({"delta": 0.5}, "delta"),
+        ({"uniform_fraction": -0.1}, "uniform_fraction"),
+        ({"segment_length": 1}, "segment_length"),
+        ({"teacher": "oracle"}, "teacher"),
+        ({"temporal_crop": True, "crop_window": 0}, "crop_window"),
+        ({"mu": 0}, "mu"),
+    ],
+)
+def test_bad_arguments_name_the_argument(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        PreferenceCallback(**kwargs)
+
+
+def test_augmentation_switches():
+    assert (PreferenceCallback(augmentation="surf").use_pseudo_labels, PreferenceCallback(augmentation="surf").use_temporal_crop) == (
+        True, True)
+    seq = PreferenceCallback(augmentation="sequel")
+    assert seq.use_latent_interpolation and not seq.use_pseudo_labels and seq.tau == 0.9
+    assert PreferenceCallback(augmentation="surf").tau == 0.99
+    abl = PreferenceCallback(augmentation="sequel", temporal_crop=True)
+    assert abl.use_temporal_crop and abl.stored_length == 50 + 2 * 5
+
+
+def test_a_random_policy_cannot_beat_a_good_one_by_dying():
+    """With the absorbing-state shift, ending an episode early is worth 0 - never a gain when labels favour survival."""
+    from sb3_sequel.segments import Segments
+
+    rng = np.random.default_rng(0)
+    n, length = 300, 20
+    obs = rng.normal(size=(2 * n, length, 2)).astype(np.float32)
+    ends = rng.integers(1, length + 1, 2 * n)
+    mask = np.arange(length)[None] < ends[:, None]
+    rewards = np.where(mask, 1.0, 0.0).astype(np.float32)  # CartPole-like: +1 per step alive
+    segs = Segments(obs * mask[..., None], np.zeros((2 * n, length, 1), np.float32), rewards, mask)
+    s0, s1 = segs[np.arange(n)], segs[np.arange(n, 2 * n)]
+    labels = ScriptedTeacher().label(s0, s1)
+    model = RewardModel(2, 1, hidden_sizes=(32, 32), lr=3e-3, batch_size=64, seed=0)
+    from sb3_sequel.trainer import PairTensors, RewardTrainer
+
+    RewardTrainer(model, length, epochs=100, max_steps=400, target_accuracy=2.0).train(
+        PairTensors.from_numpy(s0.features(), s0.mask, s1.features(), s1.mask, labels), [])
+    # the reward the policy sees is positive on alive states: dying (worth 0 afterwards) only loses reward
+    alive = model.predict_reward(obs[mask][:500], np.zeros((500, 1), np.float32))
+    assert (alive > 0).mean() > 0.95
+
+
+@pytest.mark.slow
+def test_ppo_learns_from_preferences_on_cartpole():
+    """PPO trained only on the learned reward with 200 labels beats a random policy (≈ 22) by a wide margin."""
+    env = PreferenceRewardWrapper(gym.make("CartPole-v1"))
+    model = PPO("MlpPolicy", env, n_steps=512, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[64, 64]))
+    cb = PreferenceCallback(ScriptedTeacher(), max_feedback=200, queries_per_session=25, feedback_freq=2000, segment_length=25,
+                            hidden_sizes=(64, 64), eval_queries=200, min_segments=10, save_path=None, verbose=0)
+    model.learn(30_000, callback=cb)
+    mean, _ = evaluate_policy(model, Monitor(gym.make("CartPole-v1")), n_eval_episodes=10)
+    assert mean > 100, mean
+    assert cb.history[-1]["eval_accuracy"] > 0.9

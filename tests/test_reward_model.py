@@ -1,0 +1,95 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from sb3_sequel.reward_model import PairBatch, RewardModel, bradley_terry_loss
+from sb3_sequel.segments import Segments
+
+
+def test_bradley_terry_loss_matches_hand_computation():
+    logits = torch.tensor([[2.0, -1.0, 0.5]])  # R1 - R0 per pair, one member
+    labels = torch.tensor([1.0, 0.0, 0.5])
+    p = [1 / (1 + math.exp(-v)) for v in (2.0, -1.0, 0.5)]
+    expected = -(math.log(p[0]) + math.log(1 - p[1]) + 0.5 * math.log(p[2]) + 0.5 * math.log(1 - p[2])) / 3
+    assert bradley_terry_loss(logits, labels).item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_segment_returns_use_the_absorbing_reward_on_padded_steps():
+    model = RewardModel(2, 1, n_members=2, hidden_sizes=(8,))
+    with torch.no_grad():
+        model.ensemble.absorbing_logit.copy_(torch.tensor([0.3, -0.2]))
+    feats = torch.randn(1, 4, 3)
+    mask = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
+    step = model.ensemble(feats[0])  # (M, 4)
+    r_abs = torch.tanh(torch.tensor([0.3, -0.2]))
+    expected = step[:, :2].sum(1) + 2 * r_abs
+    torch.testing.assert_close(model.ensemble.segment_returns(feats, mask)[:, 0], expected)
+
+
+def test_wrapper_reward_is_shifted_by_the_absorbing_reward():
+    model = RewardModel(3, 2, n_members=3, hidden_sizes=(16, 16))
+    obs, act = np.random.randn(5, 3).astype(np.float32), np.random.randn(5, 2).astype(np.float32)
+    x = torch.from_numpy(np.concatenate([obs, act], 1))
+    with torch.no_grad():
+        expected = (model.ensemble(x) - model.ensemble.absorbing_reward()[:, None]).mean(0).numpy()
+    np.testing.assert_allclose(model.predict_reward(obs, act), expected, rtol=1e-6)
+    np.testing.assert_allclose(model.predict_reward_chunked(obs, act, chunk=2), expected, rtol=1e-6)
+
+
+def _toy_pairs(n, rng, length=10):
+    """Segments whose true step reward is obs[0]; labels from the true returns."""
+    obs0, obs1 = rng.normal(size=(n, length, 2)).astype(np.float32), rng.normal(size=(n, length, 2)).astype(np.float32)
+    act = np.zeros((n, length, 1), np.float32)
+    s0 = Segments(obs0, act, obs0[..., 0], np.ones((n, length), bool))
+    s1 = Segments(obs1, act.copy(), obs1[..., 0], np.ones((n, length), bool))
+    return s0, s1, (s1.returns() > s0.returns()).astype(np.float32)
+
+
+def test_training_learns_a_known_reward_and_members_use_their_own_batches():
+    rng = np.random.default_rng(0)
+    s0, s1, y = _toy_pairs(300, rng)
+    model = RewardModel(2, 1, n_members=3, hidden_sizes=(32, 32), lr=3e-3, batch_size=64, seed=0)
+    idx = model.member_indices(300, 64)
+    assert idx.shape == (3, 64) and not torch.equal(idx[0], idx[1])
+    f0, f1 = torch.tensor(s0.features()), torch.tensor(s1.features())
+    m0, m1 = torch.tensor(s0.mask, dtype=torch.float32), torch.tensor(s1.mask, dtype=torch.float32)
+    yt = torch.tensor(y)
+    for _ in range(300):
+        i = model.member_indices(300, 64)
+        model.train_step(PairBatch(f0[i], m0[i], f1[i], m1[i], yt[i]))
+    t0, t1, ty = _toy_pairs(500, np.random.default_rng(1))
+    assert model.accuracy(t0, t1, ty) > 0.85  # chance is 0.5; 300 labels of a 2-d linear reward
+
+
+def test_save_load_round_trip_is_exact(tmp_path):
+    model = RewardModel(4, 2, n_members=2, hidden_sizes=(8, 8), seed=3)
+    path = tmp_path / "rm.pt"
+    model.save(path)
+    loaded = RewardModel.load(path)
+    x = np.random.randn(7, 4).astype(np.float32), np.random.randn(7, 2).astype(np.float32)
+    np.testing.assert_array_equal(model.predict_reward(*x), loaded.predict_reward(*x))
+    assert loaded.hidden_sizes == (8, 8) and loaded.n_members == 2
+
+
+def test_corrupted_file_gives_a_clear_error(tmp_path):
+    path = tmp_path / "rm.pt"
+    RewardModel(4, 2, hidden_sizes=(8,)).save(path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated or corrupted"):
+        RewardModel.load(path)
+
+
+def test_incompatible_spaces_are_refused():
+    model = RewardModel(4, 2, hidden_sizes=(8,))
+    with pytest.raises(ValueError, match="trained for observation/action spaces"):
+        model.check_compatible({"obs_dim": 5, "act_dim": 2, "observation_space": "Box(5)", "action_space": "Box(2)"})
+
+
+@pytest.mark.parametrize("kwargs,name", [({"n_members": 0}, "n_members"), ({"lr": 0.0}, "lr"),
+                                          ({"hidden_sizes": ()}, "hidden_sizes"), ({"batch_size": 0}, "batch_size")])
+def test_bad_arguments(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        RewardModel(4, 2, **kwargs)

@@ -1,0 +1,161 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+from sb3_sequel import PreferenceRewardWrapper, RewardModel
+from sb3_sequel.segments import SegmentBuffer, SegmentRecorder
+from sb3_sequel.spaces import SpaceFlattener
+
+
+def _model_for(wrapper, seed=0):
+    fl = wrapper.flattener
+    return RewardModel(fl.obs_dim, fl.act_dim, hidden_sizes=(16, 16), seed=seed, space_description=fl.describe())
+
+
+def _rollout(env, steps, seed=0):
+    env.seed(seed)
+    env.action_space.seed(seed)
+    obs = env.reset()
+    out = []
+    for _ in range(steps):
+        actions = np.stack([env.action_space.sample() for _ in range(env.num_envs)])
+        prev = obs
+        obs, rewards, dones, infos = env.step(actions)
+        out.append((prev, actions, rewards, dones, infos))
+    return out
+
+
+def test_rewards_equal_the_model_output_and_true_reward_is_in_info():
+    base = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    wrapper = PreferenceRewardWrapper(base)
+    model = _model_for(wrapper)
+    wrapper.set_reward_model(model)
+    for prev, actions, rewards, dones, infos in _rollout(wrapper, 20):
+        np.testing.assert_allclose(rewards, model.predict_reward(prev.astype(np.float32), actions.astype(np.float32)), rtol=1e-6)
+        assert all("true_reward" in info for info in infos)
+        assert all(info["true_reward"] <= 0 for info in infos)  # Pendulum's reward is a cost
+
+
+def test_reward_is_zero_before_a_model_exists():
+    wrapper = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
+    for _, _, rewards, _, _ in _rollout(wrapper, 5):
+        np.testing.assert_array_equal(rewards, 0.0)
+
+
+def test_monitor_below_reports_the_true_return():
+    base = DummyVecEnv([lambda: Monitor(gym.make("CartPole-v1"))])
+    wrapper = PreferenceRewardWrapper(base)
+    wrapper.set_reward_model(_model_for(wrapper))
+    true_sum, episodes = 0.0, []
+    for _, _, _, dones, infos in _rollout(wrapper, 200):
+        true_sum += infos[0]["true_reward"]
+        if dones[0]:
+            episodes.append((infos[0]["episode"]["r"], true_sum))
+            true_sum = 0.0
+    assert len(episodes) > 3
+    for monitor_return, summed in episodes:
+        assert monitor_return == pytest.approx(summed)
+    assert list(wrapper.true_episode_returns) == pytest.approx([e[0] for e in episodes])
+
+
+def test_discrete_actions_are_one_hot_and_recorded():
+    wrapper = PreferenceRewardWrapper(gym.make("CartPole-v1"))
+    assert wrapper.flattener.act_dim == 2
+    buf = SegmentBuffer(100, 10, wrapper.flattener.obs_dim, wrapper.flattener.act_dim)
+    wrapper.recorder = SegmentRecorder(1, buf)
+    _rollout(wrapper, 100)
+    segs = buf.all()
+    assert len(segs) > 0
+    real = segs.actions[segs.mask]
+    np.testing.assert_array_equal(real.sum(-1), 1.0)
+
+
+def test_dict_observations_are_flattened():
+    pytest.importorskip("gymnasium_robotics")
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    env = gym.make("FetchReach-v4")
+    wrapper = PreferenceRewardWrapper(env)
+    space = env.observation_space
+    assert wrapper.flattener.obs_dim == sum(int(np.prod(s.shape)) for s in space.spaces.values())
+    model = _model_for(wrapper)
+    wrapper.set_reward_model(model)
+    for prev, actions, rewards, _, _ in _rollout(wrapper, 5):
+        flat = np.concatenate([prev[k].reshape(1, -1) for k in space.spaces], axis=1)  # sorted key order
+        np.testing.assert_allclose(rewards, model.predict_reward(flat.astype(np.float32), actions.astype(np.float32)), rtol=1e-6)
+
+
+def test_subproc_vec_env_and_vec_normalize_above():
+    base = make_vec_env("Pendulum-v1", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
+    wrapper = PreferenceRewardWrapper(base)
+    wrapper.set_reward_model(_model_for(wrapper))
+    norm = VecNormalize(wrapper, norm_obs=True, norm_reward=True)
+    buf = SegmentBuffer(100, 20, 3, 1)
+    wrapper.recorder = SegmentRecorder(2, buf)
+    obs = norm.reset()
+    raw = []
+    for _ in range(60):
+        obs, rewards, dones, infos = norm.step(np.zeros((2, 1), np.float32))
+        raw.append(norm.get_original_obs())
+    norm.close()
+    assert len(buf) == 6
+    # the wrapper recorded raw (un-normalized) observations: cos/sin lie in [-1, 1], angular velocity in [-8, 8]
+    segs = buf.all()
+    assert np.abs(segs.obs[..., :2]).max() <= 1.0 + 1e-6
+    assert not np.allclose(obs, raw[-1])
+
+
+def test_save_load_round_trip(tmp_path):
+    wrapper = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
+    wrapper.set_reward_model(_model_for(wrapper, seed=4))
+    wrapper.save(tmp_path / "wrapper.pt")
+    loaded = PreferenceRewardWrapper.load(tmp_path / "wrapper.pt", gym.make("Pendulum-v1"))
+    obs, act = np.random.randn(3, 3).astype(np.float32), np.random.randn(3, 1).astype(np.float32)
+    np.testing.assert_array_equal(wrapper.reward_model.predict_reward(obs, act), loaded.reward_model.predict_reward(obs, act))
+    assert loaded.training is True
+    with pytest.raises(ValueError, match="trained for observation/action spaces"):
+        PreferenceRewardWrapper.load(tmp_path / "wrapper.pt", gym.make("CartPole-v1"))
+
+
+def test_loading_a_reward_model_by_path(tmp_path):
+    wrapper = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
+    model = _model_for(wrapper)
+    model.save(tmp_path / "rm.pt")
+    again = PreferenceRewardWrapper(gym.make("Pendulum-v1"), reward_model=str(tmp_path / "rm.pt"))
+    assert again.reward_model is not None and again.reward_model.obs_dim == 3
+
+
+class _NaNEnv(gym.Env):
+    observation_space = gym.spaces.Box(-1, 1, (2,))
+    action_space = gym.spaces.Box(-1, 1, (1,))
+
+    def reset(self, seed=None, options=None):
+        self.t = 0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        obs = np.array([np.nan if self.t == 3 else 0.0, 0.0], np.float32)
+        return obs, 0.0, False, False, {}
+
+
+def test_non_finite_observation_names_env_and_step():
+    wrapper = PreferenceRewardWrapper(DummyVecEnv([lambda: _NaNEnv(), lambda: _NaNEnv()]))
+    wrapper.reset()
+    wrapper.step(np.zeros((2, 1)))
+    wrapper.step(np.zeros((2, 1)))
+    with pytest.raises(ValueError, match=r"env 0 returned a non-finite observation at step 2"):
+        wrapper.step(np.zeros((2, 1)))
+
+
+def test_unsupported_spaces_are_refused_clearly():
+    with pytest.raises(ValueError, match="MultiBinary"):
+        SpaceFlattener(gym.spaces.MultiBinary(3), gym.spaces.Discrete(2))
+    with pytest.raises(ValueError, match="image"):
+        SpaceFlattener(gym.spaces.Box(0, 255, (32, 32, 3), np.uint8), gym.spaces.Discrete(2))
+    with pytest.raises(ValueError, match="venv must be"):
+        PreferenceRewardWrapper(42)  # type: ignore[arg-type]
