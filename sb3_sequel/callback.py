@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 import time
 from typing import Any
 
@@ -89,6 +90,12 @@ class PreferenceCallback(BaseCallback):
     :param vae_max_steps: cap on VAE gradient steps per session
     :param eval_queries: fresh pairs judged by the oracle to measure accuracy each session (0: off)
     :param relabel_buffer: relabel an off-policy replay buffer with the new reward after each session
+    :param background_training: after the first session, train the reward model in a background thread (on the
+        machine's second core) while the agent keeps collecting with the last published reward; the new reward
+        takes over at the first rollout end ``background_lag`` timesteps after the session (waiting there if
+        training is not done), so runs stay deterministic. The first session always trains in the foreground.
+    :param background_lag: timesteps between a session and the switch to its reward model (None: half of
+        ``feedback_freq``; must be at most ``feedback_freq``)
     :param save_path: run directory for reward model, VAE and preference data; ``"auto"`` uses ``preference/`` in
         the folder of the training env's Monitor files (RL Zoo's run directory), else in the logger's folder (or
         ``./runs/preference-<time>``); None saves nothing
@@ -133,6 +140,8 @@ class PreferenceCallback(BaseCallback):
         vae_max_steps: int = 100,
         eval_queries: int = 1000,
         relabel_buffer: bool = True,
+        background_training: bool = True,
+        background_lag: int | None = None,
         save_path: str | os.PathLike | None = "auto",
         seed: int = 0,
         device: str = "cpu",
@@ -226,6 +235,10 @@ class PreferenceCallback(BaseCallback):
         self.vae_max_steps = int(vae_max_steps)
         self.eval_queries = int(eval_queries)
         self.relabel_buffer = bool(relabel_buffer)
+        self.background_training = bool(background_training)
+        if background_lag is not None:
+            check_range("background_lag", background_lag, 0, feedback_freq, integer=True)
+        self.background_lag = background_lag
         self.save_path_arg = save_path
         self.seed = int(seed)
         self.device = device
@@ -246,6 +259,7 @@ class PreferenceCallback(BaseCallback):
         self.save_path: str | None = None
         self.history: list[dict[str, float]] = []
         self._training_ended = False
+        self._pending: tuple | None = None
 
     # ------------------------------------------------------------------------------------------------ settings
     @property
@@ -335,8 +349,12 @@ class PreferenceCallback(BaseCallback):
         assert self.wrapper is not None and self.buffer is not None
         if self.wrapper.true_episode_returns:
             self.logger.record("preference/true_return", float(np.mean(self.wrapper.true_episode_returns)))
+        if self._pending is not None and self.num_timesteps >= self._pending[-1]:
+            self._join_background()
         if self.labels_left <= 0 or self.num_timesteps < self.next_session_at or len(self.buffer) < self.min_segments:
             return
+        if self._pending is not None:
+            self._join_background()
         self.run_session()
 
     def _on_training_end(self) -> None:
@@ -344,6 +362,8 @@ class PreferenceCallback(BaseCallback):
         if self._training_ended:
             return
         self._training_ended = True
+        if self._pending is not None:
+            self._join_background()
         self.save()
 
     # -------------------------------------------------------------------------------------------------- session
@@ -351,7 +371,7 @@ class PreferenceCallback(BaseCallback):
         """One feedback session (see the class docstring); returns the numbers it logged."""
         assert self.buffer is not None and self.reward_model is not None and self.dataset is not None
         t0 = time.perf_counter()
-        stats: dict[str, float] = {}
+        stats: dict[str, float] = {"timesteps": float(self.num_timesteps)}
         l, w = self.segment_length, self.crop_window
         recent = self.buffer.indices(most_recent=self.query_pool_size)
         pool = self.buffer.get(recent)
@@ -398,22 +418,67 @@ class PreferenceCallback(BaseCallback):
 
         d0, d1 = self.dataset.segments(0), self.dataset.segments(1)
         labeled = PairTensors.from_numpy(d0.features(), d0.mask, d1.features(), d1.mask, self.dataset.labels)
+        stats["prepare_seconds"] = time.perf_counter() - t0
+        self.n_sessions += 1
+        self.next_session_at = self.num_timesteps + self.feedback_freq
+        self.last_session_serial = self.buffer.total_added - 1
+        self._save_dataset()  # the answers are on disk before any training starts
+        if self.background_training and self.reward_model.n_updates > 0:
+            self._start_background(labeled, sources, stats, t0)
+            return stats
         stats.update(self.trainer.train(labeled, sources, self.crop))
+        return self._finish_session(stats, sources, t0)
+
+    def _start_background(self, labeled: PairTensors, sources: list[UnlabeledSource], stats: dict[str, float],
+                          t0: float) -> None:
+        """Train on the second core while the agent keeps collecting with the published reward."""
+        assert self.reward_model is not None
+        self.reward_model.auto_publish = False
+        result: dict[str, Any] = {}
+
+        def work() -> None:
+            try:
+                result["stats"] = self.trainer.train(labeled, sources, self.crop)
+            except BaseException as exc:  # re-raised in the main thread at the join
+                result["error"] = exc
+
+        thread = threading.Thread(target=work, name="sb3-sequel-reward-training", daemon=True)
+        thread.start()
+        lag = self.feedback_freq // 2 if self.background_lag is None else self.background_lag
+        self._pending = (thread, result, sources, stats, t0, self.num_timesteps + lag)
+
+    def _join_background(self) -> None:
+        assert self._pending is not None and self.reward_model is not None
+        thread, result, sources, stats, t0, _ = self._pending
+        wait = time.perf_counter()
+        thread.join()
+        self._pending = None
+        self.reward_model.auto_publish = True
+        if "error" in result:
+            raise RuntimeError("reward training failed; the preference data on disk is complete") from result["error"]
+        stats.update(result["stats"])
+        stats["background_wait_seconds"] = time.perf_counter() - wait
+        self._finish_session(stats, sources, t0, background=True)
+
+    def _finish_session(self, stats: dict[str, float], sources: list[UnlabeledSource], t0: float,
+                        background: bool = False) -> dict[str, float]:
+        assert self.reward_model is not None
+        self.reward_model.publish()
         if self.wrapper is not None and self.wrapper.reward_model is not self.reward_model:
             self.wrapper.set_reward_model(self.reward_model)  # from now on the env pays the learned reward
         for source in sources:
             stats.update(source.stats())
         if isinstance(self.model, OffPolicyAlgorithm) and self.relabel_buffer:
             stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
-
-        self.n_sessions += 1
-        self.next_session_at = self.num_timesteps + self.feedback_freq
-        self.last_session_serial = self.buffer.total_added - 1
         stats["sessions"] = float(self.n_sessions)
-        stats["session_seconds"] = time.perf_counter() - t0
+        stats["published_at"] = float(self.num_timesteps)
+        # in the background the session's cost to the agent is the time spent outside the training thread
+        stats["session_seconds"] = (stats["prepare_seconds"] + stats["background_wait_seconds"]) if background \
+            else time.perf_counter() - t0
+        stats.pop("prepare_seconds", None)
         for key, value in stats.items():
             self.logger.record(f"preference/{key}", value)
-        self.history.append({"timesteps": float(self.num_timesteps), **stats})
+        self.history.append(dict(stats))
         self.save()
         if self.verbose:
             acc = stats.get("eval_accuracy", float("nan"))
@@ -462,6 +527,10 @@ class PreferenceCallback(BaseCallback):
         return n * n_envs
 
     # ------------------------------------------------------------------------------------------------ save
+    def _save_dataset(self) -> None:
+        if self.save_path is not None and self.dataset is not None:
+            self.dataset.save(os.path.join(self.save_path, "preferences"))
+
     def save(self, path: str | os.PathLike | None = None) -> str | None:
         """Write reward model, VAE, preference data and progress into the run directory."""
         folder = os.fspath(path) if path is not None else self.save_path

@@ -203,34 +203,56 @@ class RewardModel:
         self.optimizer = torch.optim.Adam(self.ensemble.parameters(), lr=lr)
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.n_updates = 0
-        # Reused input buffer for the hot path (one row per env).
-        self._input: torch.Tensor | None = None
+        #: when True, :meth:`predict_reward` republishes the weights after every update; the callback turns it off
+        #: while it trains in the background and publishes explicitly
+        self.auto_publish = True
+        self._np_layers: list[tuple[np.ndarray, np.ndarray]] = []
+        self._np_absorbing = np.zeros(n_members, dtype=np.float32)
+        self.publish()
 
     @property
     def input_dim(self) -> int:
         return self.obs_dim + self.act_dim
 
     # ----------------------------------------------------------------------------------------------- inference
-    @torch.no_grad()
+    def publish(self) -> None:
+        """Copy the current weights into the numpy snapshot that :meth:`predict_reward` uses.
+
+        The environment's hot path evaluates one row per env, where numpy's matrix-vector products are several
+        times faster than torch's; the snapshot also lets training run on a copy while the env keeps paying the
+        published reward.
+        """
+        with torch.no_grad():
+            self._np_layers = [
+                (layer.weight.detach().cpu().numpy().copy(), layer.bias.detach().cpu().numpy().copy())
+                for layer in self.ensemble.layers
+            ]
+            self._np_absorbing = self.ensemble.absorbing_reward().cpu().numpy().astype(np.float32)
+        self._published_version = self.n_updates
+
+    def _np_forward(self, x: np.ndarray) -> np.ndarray:
+        if self.auto_publish and self._published_version != self.n_updates:
+            self.publish()
+        h = x
+        last = len(self._np_layers) - 1
+        for i, (w, b) in enumerate(self._np_layers):
+            h = h @ w + b  # (B, in) @ (M, in, out) broadcasts to (M, B, out)
+            if i < last:
+                h = np.maximum(h, 0.01 * h)
+        return np.tanh(h[..., 0]) - self._np_absorbing[:, None]
+
     def predict_reward(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Ensemble-mean reward minus the absorbing reward for a batch of flat (obs, action) rows: (B,) float32."""
-        n = obs.shape[0]
-        if self._input is None or self._input.shape[0] != n:
-            self._input = torch.empty((n, self.input_dim), dtype=torch.float32)
-        self._input[:, : self.obs_dim].copy_(torch.from_numpy(np.asarray(obs, dtype=np.float32)))
-        self._input[:, self.obs_dim :].copy_(torch.from_numpy(np.asarray(actions, dtype=np.float32)))
-        x = self._input if self.device.type == "cpu" else self._input.to(self.device)
-        r = self.ensemble(x) - self.ensemble.absorbing_reward()[:, None]
-        return r.mean(0).cpu().numpy()
+        x = np.concatenate([np.asarray(obs, dtype=np.float32), np.asarray(actions, dtype=np.float32)], axis=1)
+        r = self._np_forward(x)
+        return r.sum(axis=0) * np.float32(1.0 / self.n_members)
 
-    @torch.no_grad()
     def predict_reward_chunked(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65536) -> np.ndarray:
         """:meth:`predict_reward` for many rows (e.g. relabelling a replay buffer), in chunks to bound memory."""
         out = np.empty(obs.shape[0], dtype=np.float32)
-        r_abs = self.ensemble.absorbing_reward()[:, None]
         for start in range(0, obs.shape[0], chunk):
-            x = torch.from_numpy(np.concatenate([obs[start : start + chunk], actions[start : start + chunk]], axis=1))
-            out[start : start + chunk] = (self.ensemble(x.float().to(self.device)) - r_abs).mean(0).cpu().numpy()
+            sl = slice(start, start + chunk)
+            out[sl] = self.predict_reward(obs[sl], actions[sl])
         return out
 
     def _tensor(self, x: np.ndarray | torch.Tensor) -> torch.Tensor:
@@ -333,6 +355,7 @@ class RewardModel:
         model.optimizer.load_state_dict(state["optimizer"])
         model.generator.set_state(state["generator"])
         model.n_updates = int(state["n_updates"])
+        model.publish()
         return model
 
     @classmethod

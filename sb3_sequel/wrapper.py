@@ -99,8 +99,9 @@ class PreferenceRewardWrapper(VecEnvWrapper):
             rewards = self._zeros.copy()
         else:
             rewards = self.reward_model.predict_reward(self._last_obs, self._actions)
+        flat_obs = self.flattener.flatten_obs(obs, n)
         if self.check_finite:
-            self._check_finite(obs, true_rewards)
+            self._check_finite(flat_obs, true_rewards)
         for i in range(n):
             infos[i]["true_reward"] = float(true_rewards[i])
         if self.recorder is not None and self.training:
@@ -114,16 +115,15 @@ class PreferenceRewardWrapper(VecEnvWrapper):
             for i in np.flatnonzero(dones):
                 self.true_episode_returns.append(float(self._episode_true_return[i]))
             self._episode_true_return[dones] = 0.0
-        self._last_obs = self.flattener.flatten_obs(obs, n)
+        self._last_obs = flat_obs
         self.total_steps += n
         return obs, rewards, dones, infos
 
-    def _check_finite(self, obs: VecEnvObs, rewards: np.ndarray) -> None:
-        if not np.all(np.isfinite(rewards)):
+    def _check_finite(self, flat: np.ndarray, rewards: np.ndarray) -> None:
+        if not np.isfinite(rewards).all():
             i = int(np.flatnonzero(~np.isfinite(rewards))[0])
             raise ValueError(f"env {i} returned a non-finite reward {rewards[i]} at step {self.total_steps // self.num_envs}")
-        flat = self.flattener.flatten_obs(obs, self.num_envs)
-        if not np.all(np.isfinite(flat)):
+        if not np.isfinite(flat).all():
             i = int(np.flatnonzero(~np.isfinite(flat).all(axis=1))[0])
             raise ValueError(
                 f"env {i} returned a non-finite observation at step {self.total_steps // self.num_envs}: {flat[i]}; "

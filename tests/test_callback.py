@@ -59,7 +59,8 @@ def test_segment_longer_than_the_episode_limit_is_refused():
         ({"delta": 0.5}, "delta"),
         ({"uniform_fraction": -0.1}, "uniform_fraction"),
         ({"segment_length": 1}, "segment_length"),
-        ({"teacher": "oracle"}, "teacher"),
+        ({"teacher": 42}, "teacher"),
+        ({"teacher": "lazy"}, "preset"),
         ({"temporal_crop": True, "crop_window": 0}, "crop_window"),
         ({"mu": 0}, "mu"),
     ],
@@ -113,3 +114,23 @@ def test_ppo_learns_from_preferences_on_cartpole():
     mean, _ = evaluate_policy(model, Monitor(gym.make("CartPole-v1")), n_eval_episodes=10)
     assert mean > 100, mean
     assert cb.history[-1]["eval_accuracy"] > 0.9
+
+
+@pytest.mark.slow
+def test_sac_learns_from_preferences_on_pendulum_with_relabelling():
+    """SAC on the learned reward (200 labels, replay buffer relabelled each session) beats a random policy (≈ -1200)."""
+    env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
+    model = SAC("MlpPolicy", env, seed=0, learning_starts=500, policy_kwargs=dict(net_arch=[64, 64]))
+    cb = PreferenceCallback(ScriptedTeacher(), max_feedback=200, queries_per_session=25, feedback_freq=1000, segment_length=25,
+                            hidden_sizes=(64, 64), eval_queries=200, reward_epochs=50, max_reward_steps=200, min_segments=10,
+                            save_path=None, verbose=0)
+    model.learn(8000, callback=cb)
+    assert cb.history[-1]["relabelled_transitions"] == cb.history[-1]["timesteps"]
+    # after relabelling, the buffer holds exactly the current model's rewards
+    rb = model.replay_buffer
+    n = rb.pos
+    acts = model.policy.unscale_action(rb.actions[:n, 0])
+    np.testing.assert_allclose(rb.rewards[:n, 0][-100:],
+                               cb.reward_model.predict_reward(rb.observations[:n, 0][-100:], acts[-100:]), rtol=1e-5, atol=1e-6)
+    mean, _ = evaluate_policy(model, Monitor(gym.make("Pendulum-v1")), n_eval_episodes=10)
+    assert mean > -700, mean
