@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 import time
@@ -19,6 +20,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, unwrap_vec_wrapper
 from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
 from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
 from sb3_sequel.augment.temporal_crop import TemporalCrop
+from sb3_sequel.checkpoint import checkpoint_file, read_state, write_checkpoint
 from sb3_sequel.dataset import PreferenceDataset
 from sb3_sequel.reward_model import RewardModel
 from sb3_sequel.segments import SegmentBuffer, SegmentRecorder, Segments
@@ -82,8 +84,11 @@ class PreferenceCallback(BaseCallback):
     :param hidden_sizes: hidden widths of each reward network
     :param reward_lr: Adam learning rate of the reward model
     :param reward_batch_size: labeled pairs per reward gradient step
-    :param reward_epochs: passes over D_l per session
-    :param max_reward_steps: cap on reward gradient steps per session
+    :param reward_epochs: passes over D_l per session (SURF/PEBBLE: 50), stopped early once the training accuracy
+        reaches 97%
+    :param max_reward_steps: cap on reward gradient steps per session: it bounds the wall-clock cost of a session
+        (one step of the default 3 × 3×256 ensemble on 128 pairs of 50 steps takes ~0.5 s on one CPU core, ~5× that
+        with μ = 4 unlabeled pairs per labeled one)
     :param vae_latent_dim: latent size of the segment VAE
     :param vae_beta: β of the VAE loss (Eq. 5)
     :param vae_epochs: VAE fine-tuning epochs over D_σ per session
@@ -132,8 +137,8 @@ class PreferenceCallback(BaseCallback):
         hidden_sizes: tuple[int, ...] | list[int] = (256, 256, 256),
         reward_lr: float = 3e-4,
         reward_batch_size: int = 128,
-        reward_epochs: float = 10.0,
-        max_reward_steps: int = 60,
+        reward_epochs: float = 50.0,
+        max_reward_steps: int = 100,
         vae_latent_dim: int = 16,
         vae_beta: float = 0.1,
         vae_epochs: int = 10,
@@ -143,10 +148,12 @@ class PreferenceCallback(BaseCallback):
         background_training: bool = True,
         background_lag: int | None = None,
         save_path: str | os.PathLike | None = "auto",
+        resume_from: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
         verbose: int = 1,
     ) -> None:
+        init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__", "teacher", "resume_from")}
         super().__init__(verbose)
         if teacher is None:
             teacher = ScriptedTeacher(seed=seed)
@@ -240,6 +247,11 @@ class PreferenceCallback(BaseCallback):
             check_range("background_lag", background_lag, 0, feedback_freq, integer=True)
         self.background_lag = background_lag
         self.save_path_arg = save_path
+        self.resume_from = None if resume_from is None else os.fspath(resume_from)
+        if self.resume_from is not None and not os.path.exists(os.path.join(self.resume_from, "checkpoint", "manifest.json")):
+            raise ValueError(f"resume_from={self.resume_from!r} holds no checkpoint (missing checkpoint/manifest.json)")
+        self._init_kwargs = {k: (list(v) if isinstance(v, tuple) else v) for k, v in init_kwargs.items()}
+        self._init_kwargs["save_path"] = None if save_path is None else os.fspath(save_path)
         self.seed = int(seed)
         self.device = device
         self.oracle = ScriptedTeacher.oracle(seed=seed)
@@ -260,6 +272,7 @@ class PreferenceCallback(BaseCallback):
         self.history: list[dict[str, float]] = []
         self._training_ended = False
         self._pending: tuple | None = None
+        self._resumed = False
 
     # ------------------------------------------------------------------------------------------------ settings
     @property
@@ -304,6 +317,8 @@ class PreferenceCallback(BaseCallback):
             self.vae = SegmentVAE(fl.obs_dim + fl.act_dim, self.stored_length, latent_dim=self.vae_latent_dim,
                                   beta=self.vae_beta, device=self.device, seed=self.seed)
         self.save_path = self._resolve_save_path()
+        if self.resume_from is not None and not self._resumed:
+            self._restore(self.resume_from)
         self._training_ended = False
 
     def _check_episode_limit(self) -> None:
@@ -324,6 +339,8 @@ class PreferenceCallback(BaseCallback):
             return None
         if self.save_path_arg != "auto":
             return os.fspath(self.save_path_arg)
+        if self.resume_from is not None:
+            return self.resume_from
         folder = self._monitor_dir() or (self.logger.get_dir() if self.logger is not None else None)
         if folder:
             return os.path.join(folder, "preference")
@@ -480,9 +497,10 @@ class PreferenceCallback(BaseCallback):
             self.logger.record(f"preference/{key}", value)
         self.history.append(dict(stats))
         self.save()
+        self.checkpoint()
         if self.verbose:
             acc = stats.get("eval_accuracy", float("nan"))
-            print(f"[sb3-sequel] session {self.n_sessions} at {self.num_timesteps} steps: {self.labels_used}/{self.max_feedback} "
+            print(f"[sb3-sequel] session {self.n_sessions} at {int(stats['timesteps'])} steps: {self.labels_used}/{self.max_feedback} "
                   f"labels, loss {stats.get('loss', float('nan')):.3f}, train acc {stats.get('train_accuracy', float('nan')):.3f}, "
                   f"eval acc {acc:.3f}, {stats['session_seconds']:.1f}s")
         return stats
@@ -530,6 +548,22 @@ class PreferenceCallback(BaseCallback):
     def _save_dataset(self) -> None:
         if self.save_path is not None and self.dataset is not None:
             self.dataset.save(os.path.join(self.save_path, "preferences"))
+            self._save_progress(self.save_path)
+
+    def _progress(self) -> dict[str, Any]:
+        return {
+            "labels_used": self.labels_used,
+            "max_feedback": self.max_feedback,
+            "sessions": self.n_sessions,
+            "next_session_at": self.next_session_at,
+            "last_session_serial": self.last_session_serial,
+            "num_timesteps": self.num_timesteps,
+            "augmentation": self.augmentation,
+            "history": self.history,
+        }
+
+    def _save_progress(self, folder: str) -> None:
+        atomic_write_json(os.path.join(folder, "progress.json"), self._progress())
 
     def save(self, path: str | os.PathLike | None = None) -> str | None:
         """Write reward model, VAE, preference data and progress into the run directory."""
@@ -541,13 +575,107 @@ class PreferenceCallback(BaseCallback):
         self.dataset.save(os.path.join(folder, "preferences"))
         if self.vae is not None:
             self.vae.save(os.path.join(folder, "vae.pt"))
-        atomic_write_json(os.path.join(folder, "progress.json"), {
-            "labels_used": self.labels_used,
-            "max_feedback": self.max_feedback,
-            "sessions": self.n_sessions,
-            "next_session_at": self.next_session_at,
-            "num_timesteps": self.num_timesteps,
-            "augmentation": self.augmentation,
-            "history": self.history,
-        })
+        self._save_progress(folder)
         return folder
+
+    # ------------------------------------------------------------------------------------------- checkpoints
+    def _teacher_description(self) -> dict[str, Any] | None:
+        t = self.teacher
+        if isinstance(t, ScriptedTeacher):
+            return {"preset": t.preset, "beta": t.beta, "gamma": t.gamma, "eps_mistake": t.eps_mistake,
+                    "eps_skip": t.eps_skip, "eps_equal": t.eps_equal, "seed": t.seed}
+        return None
+
+    def checkpoint(self) -> int | None:
+        """Write a crash-safe checkpoint of the whole run into ``save_path/checkpoint`` (see :mod:`sb3_sequel.checkpoint`)."""
+        if self.save_path is None or self.reward_model is None or self.buffer is None or self.dataset is None:
+            return None
+        buf = self.buffer
+        rngs: dict[str, Any] = {"callback": self.rng.bit_generator.state, "oracle": self.oracle.rng.bit_generator.state,
+                                "torch": self.torch_generator.get_state()}
+        teacher_rng = getattr(self.teacher, "rng", None)
+        if isinstance(teacher_rng, np.random.Generator):
+            rngs["teacher"] = teacher_rng.bit_generator.state
+        state = {
+            "config": self._init_kwargs,
+            "teacher": self._teacher_description(),
+            "progress": self._progress(),
+            "rng": rngs,
+            "reward_model": self.reward_model.state(),
+            "buffer": {"obs": buf.obs, "actions": buf.actions, "rewards": buf.rewards, "mask": buf.mask, "states": buf.states,
+                       "serial": buf.serial, "total_added": buf.total_added},
+            "synthesized": self.synthesized.state(),
+            "n_labeled": len(self.dataset),
+        }
+        return write_checkpoint(os.path.join(self.save_path, "checkpoint"), state, model=self.model, vae=self.vae,
+                                extra={"labels_used": self.labels_used, "num_timesteps": self.num_timesteps,
+                                       "sessions": self.n_sessions})
+
+    def _restore(self, run_dir: str) -> None:
+        assert self.buffer is not None and self.wrapper is not None
+        folder = os.path.join(run_dir, "checkpoint")
+        state = read_state(folder)
+        progress = state["progress"]
+        self.reward_model = RewardModel.from_state(state["reward_model"], device=self.device)
+        self.reward_model.check_compatible(self.wrapper.flattener.describe())
+        self.trainer.model = self.reward_model
+        b = state["buffer"]
+        if b["obs"].shape[1:] != self.buffer.obs.shape[1:]:
+            raise ValueError(f"the checkpoint in {run_dir} stores segments of shape {b['obs'].shape[1:]}, this run needs "
+                             f"{self.buffer.obs.shape[1:]} (segment_length/crop_window or the env changed)")
+        self.buffer = SegmentBuffer(b["obs"].shape[0], b["obs"].shape[1], b["obs"].shape[2], b["actions"].shape[2])
+        for key in ("obs", "actions", "rewards", "mask", "states", "serial"):
+            setattr(self.buffer, key, b[key])
+        self.buffer.total_added = int(b["total_added"])
+        self.wrapper.recorder = SegmentRecorder(self.wrapper.num_envs, self.buffer)
+        self.synthesized.load_state(state["synthesized"])
+        vae_path = checkpoint_file(folder, "vae")
+        if vae_path is not None:
+            from sb3_sequel.vae import SegmentVAE
+
+            self.vae = SegmentVAE.load(vae_path, device=self.device)
+        self.rng.bit_generator.state = state["rng"]["callback"]
+        self.oracle.rng.bit_generator.state = state["rng"]["oracle"]
+        self.torch_generator.set_state(state["rng"]["torch"])
+        if "teacher" in state["rng"] and isinstance(getattr(self.teacher, "rng", None), np.random.Generator):
+            self.teacher.rng.bit_generator.state = state["rng"]["teacher"]  # type: ignore[attr-defined]
+        # D_l on disk may be newer than the checkpoint (answers are saved before training): keep every answer
+        self.dataset = PreferenceDataset.load(os.path.join(run_dir, "preferences"))
+        latest = progress
+        progress_path = os.path.join(run_dir, "progress.json")
+        if os.path.exists(progress_path):
+            with open(progress_path) as f:
+                on_disk = json.load(f)
+            if on_disk.get("labels_used", 0) > progress["labels_used"]:
+                latest = {**progress, **{k: on_disk[k] for k in ("labels_used", "sessions", "next_session_at",
+                                                                 "last_session_serial") if k in on_disk}}
+        self.labels_used = int(latest["labels_used"])
+        self.n_sessions = int(latest["sessions"])
+        self.next_session_at = int(latest["next_session_at"])
+        self.last_session_serial = int(latest.get("last_session_serial", -1))
+        self.history = list(progress["history"])
+        if self.reward_model.n_updates > 0:
+            self.wrapper.set_reward_model(self.reward_model)
+        if self.model.num_timesteps < progress["num_timesteps"]:
+            # RL Zoo restarts the step counter when it continues an agent; the run's clock must not restart
+            self.model.num_timesteps = int(progress["num_timesteps"])
+        self._resumed = True
+
+    @classmethod
+    def load(cls, run_dir: str | os.PathLike, teacher: Teacher | str | dict | None = None, **overrides: Any) -> PreferenceCallback:
+        """A callback that continues the run saved in ``run_dir`` (its settings, schedule, data and models).
+
+        A scripted teacher is rebuilt from the checkpoint; any other teacher (e.g. a :class:`HumanTeacher`) must be
+        given again. Combine with :func:`sb3_sequel.checkpoint.load_agent` and ``learn(..., reset_num_timesteps=False)``.
+        """
+        run_dir = os.fspath(run_dir)
+        state = read_state(os.path.join(run_dir, "checkpoint"))
+        kwargs = dict(state["config"])
+        if kwargs.get("save_path") == "auto" or kwargs.get("save_path") is None:
+            kwargs["save_path"] = run_dir
+        kwargs.update(overrides)
+        if teacher is None:
+            teacher = state["teacher"]
+            if teacher is None:
+                raise ValueError(f"the run in {run_dir} used a non-scripted teacher: pass teacher=... to load it")
+        return cls(teacher=teacher, resume_from=run_dir, **kwargs)

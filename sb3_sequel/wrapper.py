@@ -19,6 +19,10 @@ from sb3_sequel.spaces import SpaceFlattener
 from sb3_sequel.utils import atomic_write_bytes
 
 
+class EnvWorkerDiedError(RuntimeError):
+    """A subprocess of a SubprocVecEnv died while stepping."""
+
+
 class PreferenceRewardWrapper(VecEnvWrapper):
     """Replaces the environment's reward with the learned reward r̂(s_t, a_t), for all envs in one batched forward.
 
@@ -93,7 +97,13 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         self.venv.step_async(actions)
 
     def step_wait(self) -> VecEnvStepReturn:
-        obs, true_rewards, dones, infos = self.venv.step_wait()
+        try:
+            obs, true_rewards, dones, infos = self.venv.step_wait()
+        except (EOFError, BrokenPipeError, ConnectionResetError) as exc:
+            raise EnvWorkerDiedError(
+                f"an environment worker process died at step {self.total_steps // self.num_envs} "
+                f"({type(exc).__name__}); the preference data on disk is complete up to the last feedback session"
+            ) from exc
         n = self.num_envs
         if self.reward_model is None:
             rewards = self._zeros.copy()
