@@ -94,7 +94,7 @@ class RewardTrainer:
         epochs: float = 10.0,
         max_steps: int = 60,
         min_steps: int = 5,
-        target_accuracy: float = 0.98,
+        target_accuracy: float = 0.97,
         mu: int = 4,
         lambda_u: float = 1.0,
     ) -> None:
