@@ -1,0 +1,156 @@
+"""The benchmark suites behind every published number: the exact `sb3-sequel train` commands, run in parallel.
+
+Tiers (the same script, sized for the machine):
+
+- ``quick``: Hopper-v5, Walker2d-v5, HalfCheetah-v5; methods true / pref / surf / sequel; 3 seeds; 1e5 steps;
+  a feedback session every 10k steps with 40 queries (400 labels); reward ensemble 3 × 3×64 (see ``CPU_PROFILE``).
+  Sized to finish on a 2-core machine within a working session.
+- ``full``: every paper environment that runs here (MuJoCo, Meta-World), 5 seeds, 1e6 steps, the YAML's settings
+  (paper schedule: a session every 20k steps).
+- ``ablation``: Hopper-v5, 3 seeds, quick-tier budget: SEQUEL with temporal cropping, SEQUEL with τ = 0.8 and
+  0.95, δ = 0.05, and SURF with τ = 0.9 (against the quick tier's τ = 0.99 runs).
+- ``socialnav``: SocialNav-v0 with a human-like teacher (B-Pref ``mistake`` preset), 30% uniform queries.
+
+Every preference method of one environment gets the same PPO settings (the YAML entry), query selection
+(disagreement), feedback schedule and label budget. A run that finished is skipped when the suite is started
+again, so a suite can be resumed; each run records its command, seed, package versions and wall time in
+``<out>/status/<run>.json``.
+
+    python benchmarks/suite.py --tier quick --jobs 2
+    python benchmarks/analyze.py benchmarks/runs/quick --out benchmarks/results/quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import importlib.metadata
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from typing import Any
+
+METHODS = ("true", "pref", "surf", "sequel")
+MUJOCO = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
+ALL_ENVS = (*MUJOCO, "Swimmer-v5", "Reacher-v5", "MetaWorld-door-close-v3", "MetaWorld-drawer-close-v3",
+            "MetaWorld-window-close-v3", "MetaWorld-reach-v3")
+
+#: Reward-model settings for a 2-core CPU, the same for every preference method: SURF's 3-layer ensemble at width 64
+#: (3×256 costs ~0.5 s per step on one core, ~5× that with μ = 4), batch 64, at most 50 steps per session.
+CPU_PROFILE = ["hidden_sizes:[64,64,64]", "reward_batch_size:64", "max_reward_steps:50", "vae_max_steps:100"]
+QUICK_SCHEDULE = ["feedback_freq:10000", "queries_per_session:40"]
+
+
+def tier_runs(tier: str) -> list[dict[str, Any]]:
+    """The runs of a tier: env, method, seed, timesteps and extra CLI arguments."""
+    runs = []
+    if tier == "quick":
+        for env in MUJOCO:
+            for method in METHODS:
+                for seed in range(3):
+                    pref = [] if method == "true" else [*CPU_PROFILE, *QUICK_SCHEDULE]
+                    extra = [] if method == "true" else ["--max-feedback", "400"]
+                    runs.append(dict(env=env, method=method, seed=seed, n=100_000, pref=pref, extra=extra, tag=method))
+    elif tier == "full":
+        for env in ALL_ENVS:
+            for method in METHODS:
+                for seed in range(5):
+                    runs.append(dict(env=env, method=method, seed=seed, n=1_000_000, pref=[], extra=[], tag=method))
+    elif tier == "ablation":
+        variants = {
+            "sequel_crop": ("sequel", ["temporal_crop:True"]),
+            "sequel_tau0.8": ("sequel", ["tau:0.8"]),
+            "sequel_tau0.95": ("sequel", ["tau:0.95"]),
+            "sequel_delta0.05": ("sequel", ["delta:0.05"]),
+            "surf_tau0.9": ("surf", ["tau:0.9"]),
+        }
+        for tag, (method, pref) in variants.items():
+            for seed in range(3):
+                runs.append(dict(env="Hopper-v5", method=method, seed=seed, n=100_000,
+                                 pref=[*CPU_PROFILE, *QUICK_SCHEDULE, *pref], extra=["--max-feedback", "400"], tag=tag))
+    elif tier == "socialnav":
+        for method in METHODS:
+            for seed in range(3):
+                pref = [] if method == "true" else [*CPU_PROFILE, "uniform_fraction:0.3"]
+                extra = [] if method == "true" else ["--teacher", "mistake"]
+                runs.append(dict(env="SocialNav-v0", method=method, seed=seed, n=200_000, pref=pref, extra=extra, tag=method))
+    else:
+        raise ValueError(f"tier must be one of quick, full, ablation, socialnav, got {tier!r}")
+    return runs
+
+
+def run_name(run: dict[str, Any]) -> str:
+    return f"{run['env']}__{run['tag']}__seed{run['seed']}"
+
+
+def command(run: dict[str, Any], out: str) -> list[str]:
+    folder = os.path.join(out, "logs", run["env"], run["tag"], f"seed{run['seed']}")
+    cmd = ["sb3-sequel", "train", "--env", run["env"], "--method", run["method"], "--seed", str(run["seed"]),
+           "-n", str(run["n"]), "-f", folder, "--no-progress", "--eval-freq", "-1", "--num-threads", "1", *run["extra"]]
+    if run["pref"]:
+        cmd += ["--pref", *run["pref"]]
+    return cmd
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("sb3-sequel", "stable-baselines3", "rl-zoo3", "torch", "gymnasium", "mujoco", "numpy"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = "missing"
+    return out
+
+
+def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
+    status_path = os.path.join(out, "status", run_name(run) + ".json")
+    cmd = command(run, out)
+    log_path = os.path.join(out, "stdout", run_name(run) + ".log")
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
+    start = time.time()
+    with open(log_path, "w") as log:
+        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": "osmesa"})
+    record = {**run, "command": " ".join(cmd), "returncode": proc.returncode, "wall_seconds": round(time.time() - start, 1),
+              "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)), "versions": versions(),
+              "machine": {"processor": platform.processor() or platform.machine(), "cores": os.cpu_count()}}
+    if proc.returncode == 0:
+        os.makedirs(os.path.dirname(status_path), exist_ok=True)
+        with open(status_path, "w") as f:
+            json.dump(record, f, indent=2)
+    return record
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tier", default="quick", choices=["quick", "full", "ablation", "socialnav"])
+    parser.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2)), help="runs in parallel")
+    parser.add_argument("--out", default=None, help="default: benchmarks/runs/<tier>")
+    parser.add_argument("--only", nargs="*", default=None, help="only runs whose name contains one of these strings")
+    parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
+    args = parser.parse_args(argv)
+    out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "runs", args.tier)
+    runs = tier_runs(args.tier)
+    if args.only:
+        runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
+    todo = [r for r in runs if not os.path.exists(os.path.join(out, "status", run_name(r) + ".json"))]
+    # the slowest runs first, so that the last ones to finish are short
+    todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
+    print(f"{len(runs)} runs in tier {args.tier}, {len(runs) - len(todo)} already done, {len(todo)} to run with {args.jobs} jobs")
+    if args.dry_run:
+        for r in todo:
+            print(" ".join(command(r, out)))
+        return 0
+    failed = 0
+    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+        for record in pool.map(lambda r: execute(r, out), todo):
+            ok = record["returncode"] == 0
+            failed += not ok
+            print(f"{'done' if ok else 'FAILED'} {run_name(record)} in {record['wall_seconds']} s", flush=True)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
