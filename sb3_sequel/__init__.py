@@ -2,23 +2,23 @@
 
 from sb3_sequel.callback import PreferenceCallback
 from sb3_sequel.dataset import PreferenceDataset
+from sb3_sequel.envs import register_envs
 from sb3_sequel.reward_model import RewardModel
 from sb3_sequel.segments import Segments
-from sb3_sequel.teachers import ScriptedTeacher, Teacher
+from sb3_sequel.teachers import RecordedTeacher, ScriptedTeacher, Teacher
 from sb3_sequel.version import __version__
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
-try:  # the SocialNav environment registers itself with gymnasium on import
-    from sb3_sequel.envs import register_envs
+register_envs()  # SocialNav-v0 is available after `import sb3_sequel` (and with RL Zoo's --gym-packages sb3_sequel)
 
-    register_envs()
-except ImportError:  # pragma: no cover - only while the envs package is being built
-    pass
+# Meta-World aliases, and RL Zoo's hooks (enjoy, YAML checks, -optimize) when imported inside an rl_zoo3 process
+from sb3_sequel import zoo  # noqa: E402,F401
 
 __all__ = [
     "PreferenceCallback",
     "PreferenceDataset",
     "PreferenceRewardWrapper",
+    "RecordedTeacher",
     "RewardModel",
     "ScriptedTeacher",
     "Segments",

@@ -113,7 +113,9 @@ def test_ppo_learns_from_preferences_on_cartpole():
     model.learn(30_000, callback=cb)
     mean, _ = evaluate_policy(model, Monitor(gym.make("CartPole-v1")), n_eval_episodes=10)
     assert mean > 100, mean
-    assert cb.history[-1]["eval_accuracy"] > 0.9
+    # once the policy balances, fresh pairs are all ties (equal returns) and accuracy is undefined: take the last defined
+    accuracies = [h["eval_accuracy"] for h in cb.history if "eval_accuracy" in h and h["eval_accuracy"] == h["eval_accuracy"]]
+    assert accuracies and accuracies[-1] > 0.9
 
 
 @pytest.mark.slow

@@ -1,0 +1,68 @@
+# TQC (sb3-contrib) settings (RL Zoo format) for the MuJoCo tasks and SocialNav; see ppo.yml for the conventions
+# and the preference settings' sources. TQC: RL Zoo's v4 MuJoCo settings (rl_zoo3 2.9.2 hyperparams/tqc.yml).
+#
+#   sb3-sequel train --algo tqc --env Walker2d-v5 --method sequel
+
+x-preference: &preference
+  augmentation: sequel         # THE method switch: sequel | surf | none
+  teacher: oracle
+  selection: disagreement
+  segment_length: 50
+  feedback_freq: 20000
+  queries_per_session: 50
+  mu: 4
+  lambda_u: 1.0
+  delta: 0.025
+  eval_queries: 1000
+  # reward ensemble sized for CPUs (see hyperparams/ppo.yml); on a GPU, delete these three for SURF's 3x256 / 128
+  hidden_sizes: [64, 64, 64]
+  reward_batch_size: 64
+  max_reward_steps: 50
+  relabel_buffer: true
+  max_feedback: 1000
+
+x-mujoco: &mujoco              # RL Zoo HalfCheetah-v4 & co. for TQC
+  n_timesteps: !!float 1e6
+  policy: 'MlpPolicy'
+  learning_starts: 10000
+  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+
+Hopper-v5:                     # RL Zoo Hopper-v4
+  <<: *mujoco
+  top_quantiles_to_drop_per_net: 5
+
+Walker2d-v5:
+  <<: *mujoco
+
+HalfCheetah-v5:
+  <<: *mujoco
+
+Swimmer-v5:                    # RL Zoo Swimmer-v4: gamma 0.999
+  <<: *mujoco
+  gamma: 0.999
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        max_feedback: 500
+
+Reacher-v5:                    # 50-step episodes
+  <<: *mujoco
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        segment_length: 25
+        max_feedback: 500
+
+SocialNav-v0:
+  <<: *mujoco
+  n_timesteps: !!float 5e5
+  learning_starts: 1000
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        uniform_fraction: 0.3
+        queries_per_session: 25
+        max_feedback: 500

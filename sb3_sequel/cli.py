@@ -1,0 +1,354 @@
+"""The ``sb3-sequel`` command line: ``train`` (RL Zoo underneath) and ``plot``; more subcommands plug in here.
+
+A subcommand is a function registered with :func:`command`::
+
+    def _label_arguments(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("run_dir")
+
+    @command("label", help="label queries of a run in the browser", arguments=_label_arguments)
+    def label(args: argparse.Namespace) -> int:
+        ...
+        return 0
+
+Put it in this module, or in a module of its own listed in :data:`COMMAND_MODULES`. Keep heavy imports inside
+the function so that ``sb3-sequel --help`` stays fast. Raise :class:`CLIError` for a user's mistake: it is
+printed as one line, without a traceback. Arguments after a lone ``--`` reach the command as
+``args.passthrough`` (``train`` hands them to ``rl_zoo3.train``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import difflib
+import importlib
+import importlib.util
+import inspect
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from sb3_sequel.version import __version__
+
+#: ``--method`` → the callback's ``augmentation`` (``true``: no wrapper and no callback, the true-reward reference).
+METHODS = {"sequel": "sequel", "surf": "surf", "pref": "none", "true": None}
+#: The B-Pref teachers (:data:`sb3_sequel.teachers.scripted.PRESETS`), listed here to keep ``--help`` light.
+TEACHERS = ("oracle", "mistake", "noisy", "skip", "myopic", "equal")
+#: Modules that register more subcommands when imported.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
+#: What a subcommand runs: parsed arguments in, exit status out (None: 0).
+Runner = Callable[[argparse.Namespace], "int | None"]
+
+
+class CLIError(Exception):
+    """A user's mistake on the command line, printed as ``sb3-sequel: error: <message>``."""
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: its name, one line of help, a function adding its arguments and the function running it."""
+
+    name: str
+    help: str
+    arguments: Callable[[argparse.ArgumentParser], None]
+    run: Runner
+
+
+COMMANDS: dict[str, Command] = {}
+
+
+def command(name: str, help: str, arguments: Callable[[argparse.ArgumentParser], None]) -> Callable[[Runner], Runner]:
+    """Register the decorated function as the subcommand ``name``; ``arguments`` adds its options to its parser."""
+
+    def decorator(run: Runner) -> Runner:
+        if name in COMMANDS:
+            raise ValueError(f"the subcommand {name!r} is registered twice")
+        COMMANDS[name] = Command(name, help, arguments, run)
+        return run
+
+    return decorator
+
+
+# -------------------------------------------------------------------------------------------------- helpers
+def parse_pairs(items: Sequence[str] | None, option: str) -> dict[str, Any]:
+    """``["tau:0.95", "hidden_sizes:[32, 32]", "teacher:noisy"]`` → a dict; values are Python literals or strings."""
+    out: dict[str, Any] = {}
+    for item in items or ():
+        key, sep, text = item.partition(":")
+        if not sep or not key:
+            raise CLIError(f"{option} expects KEY:VALUE items, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key] = text
+    return out
+
+
+def default_conf_file(algo: str) -> str:
+    """The packaged ``hyperparams/<algo>.yml`` (inside the package, or at the root of a source checkout)."""
+    package = Path(__file__).resolve().parent
+    for folder in (package / "hyperparams", package.parent / "hyperparams"):
+        path = folder / f"{algo}.yml"
+        if path.is_file():
+            return str(path)
+    raise CLIError(f"sb3-sequel ships no hyperparameters for --algo {algo}; give a YAML file with --conf-file")
+
+
+def _load_entry(conf_file: str, env_id: str) -> dict[str, Any]:
+    import yaml
+
+    try:
+        with open(conf_file) as f:
+            entries = yaml.safe_load(f)
+    except OSError as exc:
+        raise CLIError(f"cannot read --conf-file {conf_file}: {exc}") from None
+    except yaml.YAMLError as exc:
+        raise CLIError(f"{conf_file} is not valid YAML: {exc}") from None
+    if not isinstance(entries, dict):
+        raise CLIError(f"{conf_file} must map env ids to settings")
+    if env_id in entries:
+        return dict(entries[env_id])
+    if "default" in entries:
+        return dict(entries["default"])
+    envs = sorted(k for k in entries if not str(k).startswith("x-"))
+    close = difflib.get_close_matches(env_id, envs, n=1)
+    hint = f" (did you mean {close[0]}?)" if close else ""
+    raise CLIError(f"{conf_file} has no entry for {env_id}{hint}; it has: {', '.join(envs)}")
+
+
+def _gym_packages(env_id: str) -> list[str]:
+    """Modules ``rl_zoo3.train`` must import for ``env_id`` to exist (checked here, so a typo fails fast)."""
+    import gymnasium as gym
+
+    from sb3_sequel import zoo
+
+    zoo.register_envs()
+    packages = ["sb3_sequel.zoo"]
+    if env_id not in gym.registry and importlib.util.find_spec("gymnasium_robotics") is not None:
+        importlib.import_module("gymnasium_robotics")
+        if env_id in gym.registry:
+            packages.append("gymnasium_robotics")
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=1)
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise CLIError(f"--env {env_id} is not a registered gymnasium environment{hint}")
+    return packages
+
+
+def run_rl_zoo_train(argv: list[str]) -> str | None:
+    """Run ``python -m rl_zoo3.train *argv`` in this process, with the sb3-sequel hooks; returns the run directory."""
+    from rl_zoo3 import train as rl_zoo_train
+
+    from sb3_sequel import zoo
+
+    zoo.install()
+    saved = sys.argv
+    sys.argv = ["rl_zoo3.train", *argv]
+    try:
+        rl_zoo_train.train()
+    finally:
+        sys.argv = saved
+    return zoo.last_run_dir()
+
+
+# ---------------------------------------------------------------------------------------------------- train
+def _train_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--env", required=True, help="gymnasium env id, e.g. Hopper-v5, MetaWorld-door-close-v3")
+    parser.add_argument(
+        "--method",
+        default="sequel",
+        choices=list(METHODS),
+        help="sequel, surf, pref (no augmentation) or true (the true reward, no preferences)",
+    )
+    parser.add_argument("--algo", default="ppo", help="RL Zoo algorithm: ppo (default), sac, td3, tqc, ...")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the run and of the preference loop")
+    parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="timesteps (default: the YAML's)")
+    parser.add_argument("--max-feedback", type=int, default=None, help="the label budget (default: the YAML's)")
+    parser.add_argument("--teacher", choices=TEACHERS, default=None, help="B-Pref scripted teacher (default: the YAML's)")
+    parser.add_argument("-f", "--log-folder", default="logs", help="RL Zoo log folder (runs go to <folder>/<algo>/<env>_<n>)")
+    parser.add_argument("--num-threads", type=int, default=1, help="torch threads (1 is fastest for small networks on CPU)")
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
+    parser.add_argument("--conf-file", default=None, help="YAML file (default: sb3-sequel's hyperparams/<algo>.yml)")
+    parser.add_argument(
+        "--pref",
+        nargs="+",
+        metavar="KEY:VALUE",
+        default=None,
+        help="PreferenceCallback settings, e.g. --pref tau:0.95 hidden_sizes:[64,64]",
+    )
+    parser.add_argument(
+        "-params",
+        "--hyperparams",
+        nargs="+",
+        metavar="KEY:VALUE",
+        default=None,
+        help="RL Zoo hyperparameter overrides, as rl_zoo3.train's --hyperparams",
+    )
+    parser.add_argument("--eval-freq", type=int, default=None, help="RL Zoo's evaluation period (-1: none)")
+    parser.add_argument("--verbose", type=int, default=1, help="0 quiet, 1 RL Zoo's and the sessions' output")
+
+
+@command("train", help="train an agent from preferences (or the true reward) with RL Zoo", arguments=_train_arguments)
+def train(args: argparse.Namespace) -> int:
+    """Resolve method, teacher and budget into RL Zoo ``--hyperparams`` and run ``rl_zoo3.train``."""
+    from sb3_sequel import zoo
+    from sb3_sequel.callback import PreferenceCallback
+
+    gym_packages = _gym_packages(args.env)
+    conf_file = args.conf_file or default_conf_file(args.algo)
+    entry = _load_entry(conf_file, args.env)
+    for item in args.hyperparams or ():
+        if item.partition(":")[0] in ("callback", "vec_env_wrapper", zoo.PREFERENCE_KEY):
+            raise CLIError(
+                f"--hyperparams {item.partition(':')[0]} is set by --method; change preference settings with --pref"
+            )
+    pref = parse_pairs(args.pref, "--pref")
+    where = f"{conf_file} [{args.env}]: "
+    items = list(args.hyperparams or ())
+    if METHODS[args.method] is None:
+        if pref or args.teacher or args.max_feedback is not None:
+            raise CLIError("--pref, --teacher and --max-feedback need a preference method, not --method true")
+        stripped = zoo.strip_preference(entry)
+        for key in ("vec_env_wrapper", "callback"):
+            if key in entry and stripped[key] != entry[key]:
+                items.append(f"{key}:{stripped[key]!r}")
+        entry = stripped
+    else:
+        settings = zoo.preference_settings(entry)
+        if settings is None:
+            raise CLIError(
+                f"{where}no sb3_sequel.PreferenceCallback under callback: --method {args.method} needs one "
+                "(or use --method true)"
+            )
+        overrides: dict[str, Any] = {"augmentation": METHODS[args.method], "seed": args.seed}
+        if args.teacher:
+            overrides["teacher"] = args.teacher
+        if args.max_feedback is not None:
+            overrides["max_feedback"] = args.max_feedback
+        overrides.update(pref)
+        defaults = {k: p.default for k, p in inspect.signature(PreferenceCallback).parameters.items()}
+        budget = {**defaults, **settings, **overrides}
+        if (
+            isinstance(budget["max_feedback"], int)
+            and isinstance(budget["queries_per_session"], int)
+            and budget["queries_per_session"] > budget["max_feedback"] > 0
+        ):
+            overrides["queries_per_session"] = budget["max_feedback"]
+            print(f"sb3-sequel: queries_per_session lowered to the budget, {budget['max_feedback']}")
+        items.append(f"{zoo.PREFERENCE_KEY}:{overrides!r}")
+        entry[zoo.PREFERENCE_KEY] = overrides
+    try:  # the same checks rl_zoo3.train will make, before its slow start
+        zoo.resolve_hyperparams(entry, seed=args.seed, where=where, env_id=args.env)
+    except zoo.PreferenceConfigError as exc:
+        raise CLIError(str(exc)) from None
+
+    argv = ["--algo", args.algo, "--env", args.env, "--conf-file", conf_file, "--gym-packages", *gym_packages]
+    argv += ["--seed", str(args.seed), "--log-folder", args.log_folder, "--num-threads", str(args.num_threads)]
+    argv += ["--verbose", str(args.verbose)]
+    if args.n_timesteps is not None:
+        argv += ["--n-timesteps", str(args.n_timesteps)]
+    if args.eval_freq is not None:
+        argv += ["--eval-freq", str(args.eval_freq)]
+    if args.progress:
+        argv.append("--progress")
+    if items:
+        argv += ["--hyperparams", *items]
+    argv += args.passthrough
+    run_dir = run_rl_zoo_train(argv)
+    if run_dir is None:  # -optimize passed through: RL Zoo wrote its report instead
+        return 0
+    print(f"Run directory: {run_dir}")
+    print(
+        f"  replay it: python -m rl_zoo3.enjoy --algo {args.algo} --env {args.env} -f {args.log_folder} "
+        f"--exp-id {run_dir.rsplit('_', 1)[-1]} --gym-packages {' '.join(gym_packages)}"
+    )
+    print(f"  plot it:   sb3-sequel plot {args.log_folder}")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------- plot
+def _plot_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log_folders", nargs="+", metavar="LOG_FOLDER", help="folders holding runs (searched recursively)")
+    parser.add_argument("-o", "--out", default=None, help="folder for the PNG files (default: the first LOG_FOLDER)")
+    parser.add_argument("--smooth", type=int, default=10, help="average the return over this many episodes")
+    parser.add_argument("--points", type=int, default=200, help="timesteps at which seeds are averaged")
+    parser.add_argument(
+        "--panel-size", type=float, nargs=2, default=(4.0, 3.0), metavar=("W", "H"), help="size of one panel in inches"
+    )
+    parser.add_argument("--max-cols", type=int, default=5, help="panels per row")
+    parser.add_argument("--dpi", type=int, default=100, help="pixels per inch")
+    parser.add_argument("--envs", nargs="+", default=None, help="only these envs")
+    parser.add_argument("--methods", nargs="+", default=None, help="only these methods (sequel, surf, pref, true, ...)")
+
+
+@command("plot", help="plot learning curves and reward accuracy (mean ± s.e. over seeds)", arguments=_plot_arguments)
+def plot(args: argparse.Namespace) -> int:
+    from sb3_sequel import plotting
+
+    for folder in args.log_folders:
+        if not os.path.isdir(folder):
+            raise CLIError(f"LOG_FOLDER {folder} is not a folder")
+    for name in ("smooth", "points", "max_cols", "dpi"):
+        if getattr(args, name) < 1:
+            raise CLIError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    try:
+        written = plotting.plot(
+            args.log_folders,
+            args.out,
+            smooth=args.smooth,
+            points=args.points,
+            panel_size=tuple(args.panel_size),
+            max_cols=args.max_cols,
+            dpi=args.dpi,
+            envs=args.envs,
+            methods=args.methods,
+        )
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    for path in written.values():
+        print(path)
+    if "reward_accuracy" not in written:
+        print("sb3-sequel: no run measured reward accuracy (eval_queries > 0 and two sessions are needed)")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    for module in COMMAND_MODULES:
+        importlib.import_module(module)
+    parser = argparse.ArgumentParser(prog="sb3-sequel", description="Preference-based RL for Stable-Baselines3.")
+    parser.add_argument("--version", action="version", version=f"sb3-sequel {__version__}")
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for cmd in COMMANDS.values():
+        sub = subparsers.add_parser(cmd.name, help=cmd.help, description=cmd.help)
+        cmd.arguments(sub)
+        sub.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sb3-sequel`` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    passthrough: list[str] = []
+    if "--" in argv:
+        cut = argv.index("--")
+        argv, passthrough = argv[:cut], argv[cut + 1 :]
+    args = build_parser().parse_args(argv)
+    args.passthrough = passthrough
+    if passthrough and args.command != "train":
+        print(f"sb3-sequel: error: {args.command} takes no arguments after --", file=sys.stderr)
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except CLIError as exc:
+        print(f"sb3-sequel: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,276 @@
+"""Learning curves and reward-accuracy curves from run directories (the paper's Fig. 2 and Fig. 3 layout).
+
+Everything is read from what runs write: the true return from the Monitor CSVs (Monitor sits below the wrapper, so
+it reports the environment's reward), the reward accuracy from the callback's ``preference/progress.json``, and
+env / method / seed from ``run_info.json`` or, for runs made without it, RL Zoo's ``config.yml`` and ``args.yml``
+(see :func:`sb3_sequel.zoo.run_info`). Each figure has one panel per env and one line per method: the mean over
+seeds and a band of one standard error.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import math
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sb3_sequel.zoo import run_info
+
+#: Line order, names and colours of the methods; other methods follow in matplotlib's colour cycle.
+METHOD_STYLE: dict[str, tuple[str, str]] = {
+    "sequel": ("SEQUEL", "tab:blue"),
+    "surf": ("SURF", "tab:orange"),
+    "pref": ("Pref (no augmentation)", "tab:green"),
+    "reuse": ("Saved reward model", "tab:purple"),
+    "true": ("True reward", "dimgray"),
+}
+
+
+@dataclass
+class Run:
+    """One training run: where it is, what it was, and its curves."""
+
+    path: str
+    env: str
+    algo: str
+    method: str
+    seed: int | None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def returns(self, smooth: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(timesteps at each episode end, true episode return averaged over the last ``smooth`` episodes)."""
+        rows = []
+        for path in sorted(glob.glob(os.path.join(self.path, "*.monitor.csv"))):
+            with open(path) as f:
+                first = f.readline()
+                if not first.startswith("#"):  # Monitor's JSON header line; without it, the CSV header is first
+                    f.seek(0)
+                rows += [(float(r["t"]), float(r["l"]), float(r["r"])) for r in csv.DictReader(f)]
+        if not rows:
+            return np.zeros(0), np.zeros(0)
+        rows.sort()  # by wall time, so that several envs' files interleave as they ran
+        table = np.asarray(rows)
+        steps, rewards = np.cumsum(table[:, 1]), table[:, 2]
+        return steps, moving_average(rewards, smooth)
+
+    def progress(self) -> dict[str, Any] | None:
+        path = os.path.join(self.path, "preference", "progress.json")
+        if not os.path.isfile(path):
+            return None
+        with open(path) as f:
+            return json.load(f)
+
+    def accuracy(self) -> tuple[np.ndarray, np.ndarray]:
+        """(timesteps of each feedback session, reward accuracy measured at its start on fresh oracle queries)."""
+        progress = self.progress() or {}
+        points = [(h["timesteps"], h["eval_accuracy"]) for h in progress.get("history", []) if "eval_accuracy" in h]
+        if not points:
+            return np.zeros(0), np.zeros(0)
+        table = np.asarray(points, dtype=np.float64)
+        return table[:, 0], table[:, 1]
+
+    def labels_used(self) -> int | None:
+        progress = self.progress()
+        return None if progress is None else int(progress.get("labels_used", 0))
+
+
+def moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last ``window`` values at each index (fewer at the start)."""
+    if window <= 1 or len(values) == 0:
+        return np.asarray(values, dtype=np.float64)
+    sums = np.cumsum(np.concatenate([[0.0], values]))
+    idx = np.arange(1, len(values) + 1)
+    start = np.maximum(idx - window, 0)
+    return (sums[idx] - sums[start]) / (idx - start)
+
+
+def find_runs(folders: Iterable[str | os.PathLike]) -> list[Run]:
+    """All run directories below ``folders`` (a run: ``run_info.json``, or RL Zoo's ``<env>/config.yml`` + ``args.yml``)."""
+    runs = []
+    for folder in folders:
+        for root, dirs, _ in os.walk(os.fspath(folder)):
+            info = run_info(root)
+            if info is None:
+                continue
+            dirs[:] = []  # nothing below a run is another run
+            runs.append(Run(root, str(info["env"]), str(info["algo"]), str(info["method"]), info.get("seed"), info))
+    return sorted(runs, key=lambda r: (r.env, r.method, r.algo, str(r.seed), r.path))
+
+
+def aggregate(curves: Sequence[tuple[np.ndarray, np.ndarray]], grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, standard error and count over curves at each grid point, each curve interpolated inside its own range."""
+    if not curves:
+        nan = np.full(len(grid), np.nan)
+        return nan, nan, np.zeros(len(grid), dtype=int)
+    values = np.full((len(curves), len(grid)), np.nan)
+    for i, (x, y) in enumerate(curves):
+        if len(x):
+            values[i] = np.interp(grid, x, y, left=np.nan, right=np.nan)
+    count = np.sum(~np.isnan(values), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        safe = np.where(np.isnan(values), 0.0, values)
+        mean = np.where(count > 0, safe.sum(axis=0) / np.maximum(count, 1), np.nan)
+        dev = np.where(np.isnan(values), 0.0, values - mean) ** 2
+        std = np.sqrt(dev.sum(axis=0) / np.maximum(count - 1, 1))
+    se = np.where(count > 1, std / np.sqrt(np.maximum(count, 1)), 0.0)
+    return mean, np.where(count > 0, se, np.nan), count
+
+
+def _line_key(run: Run, several_algos: bool) -> str:
+    return f"{run.method}:{run.algo}" if several_algos else run.method
+
+
+def _line_label(key: str) -> str:
+    method, _, algo = key.partition(":")
+    label = METHOD_STYLE.get(method, (method, ""))[0]
+    return f"{label} ({algo.upper()})" if algo else label
+
+
+def _order(keys: Iterable[str]) -> list[str]:
+    known = list(METHOD_STYLE)
+    return sorted(set(keys), key=lambda k: (known.index(k.split(":")[0]) if k.split(":")[0] in known else len(known), k))
+
+
+def _figure(n_panels: int, panel_size: tuple[float, float], max_cols: int, dpi: int) -> tuple[Any, list[Any]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = max(1, min(n_panels, max_cols))
+    rows = max(1, math.ceil(n_panels / cols))
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(cols * panel_size[0], rows * panel_size[1]), dpi=dpi, layout="constrained", squeeze=False
+    )
+    flat = list(axes.ravel())
+    for ax in flat[n_panels:]:
+        ax.set_visible(False)
+    return fig, flat[:n_panels]
+
+
+def _plot_panels(
+    runs: list[Run],
+    out_path: str,
+    curve: str,
+    ylabel: str,
+    smooth: int,
+    points: int,
+    panel_size: tuple[float, float],
+    max_cols: int,
+    dpi: int,
+) -> str | None:
+    several_algos = len({r.algo for r in runs}) > 1
+    data: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = {}
+    queries: dict[str, int] = {}
+    for run in runs:
+        xy = run.returns(smooth) if curve == "returns" else run.accuracy()
+        if len(xy[0]) == 0:
+            continue
+        data.setdefault(run.env, {}).setdefault(_line_key(run, several_algos), []).append(xy)
+        used = run.labels_used()
+        if used is not None:
+            queries[run.env] = max(queries.get(run.env, 0), used)
+    if not data:
+        return None
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    envs = sorted(data)
+    fig, axes = _figure(len(envs), panel_size, max_cols, dpi)
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    all_keys = _order(k for lines in data.values() for k in lines)
+    # one colour per method; with several algorithms one per (method, algorithm), the same in every panel
+    colors = {
+        k: palette[i % len(palette)] if several_algos else METHOD_STYLE.get(k, ("", palette[i % len(palette)]))[1]
+        for i, k in enumerate(all_keys)
+    }
+    handles: dict[str, Any] = {}
+    for ax, env in zip(axes, envs, strict=True):
+        end = max(float(x[-1]) for lines in data[env].values() for x, _ in lines)
+        grid = np.linspace(0.0, end, points)
+        for key in _order(data[env]):
+            color = colors[key]
+            mean, se, count = aggregate(data[env][key], grid)
+            ok = count > 0
+            marker = "o" if curve == "accuracy" and ok.sum() < 2 else None
+            (line,) = ax.plot(
+                grid[ok],
+                mean[ok],
+                color=color,
+                marker=marker,
+                label=_line_label(key),
+                linestyle="--" if key.startswith("true") else "-",
+            )
+            ax.fill_between(grid[ok], (mean - se)[ok], (mean + se)[ok], color=color, alpha=0.2, linewidth=0)
+            handles.setdefault(key, line)
+        title = f"{env} ({queries[env]} queries)" if env in queries else env
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("timesteps")
+        ax.set_ylabel(ylabel)
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 500, 20k, 1M
+        ax.grid(alpha=0.3)
+    keys = _order(handles)
+    fig.legend(
+        [handles[k] for k in keys],
+        [_line_label(k) for k in keys],
+        loc="outside lower center",
+        ncol=min(len(keys), 4),
+        frameon=False,
+        fontsize=9,
+    )
+    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
+    fig.savefig(out_path, dpi=dpi)
+    plt.close(fig)
+    return out_path
+
+
+def plot(
+    folders: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike | None = None,
+    smooth: int = 10,
+    points: int = 200,
+    panel_size: tuple[float, float] = (4.0, 3.0),
+    max_cols: int = 5,
+    dpi: int = 100,
+    envs: Sequence[str] | None = None,
+    methods: Sequence[str] | None = None,
+) -> dict[str, str]:
+    """Write ``learning_curves.png`` (true return) and ``reward_accuracy.png`` for the runs below ``folders``.
+
+    Each image is ``min(n_envs, max_cols) * panel_size[0]`` by ``rows * panel_size[1]`` inches at ``dpi``.
+
+    :param folders: log folders to search for runs
+    :param out_dir: where the images go (default: the first folder)
+    :param smooth: the return curve is averaged over this many episodes
+    :param points: timesteps at which curves of different seeds are interpolated and averaged
+    :param panel_size: (width, height) of one panel in inches
+    :param max_cols: panels per row
+    :param dpi: pixels per inch
+    :param envs: only these envs (default: all)
+    :param methods: only these methods (default: all)
+    :return: ``{"learning_curves": path, "reward_accuracy": path}`` for the images written (no accuracy image
+        when no run measured any)
+    :raises ValueError: when no run is found
+    """
+    runs = find_runs(folders)
+    runs = [r for r in runs if (envs is None or r.env in envs) and (methods is None or r.method in methods)]
+    if not runs:
+        raise ValueError(
+            f"no runs found below {', '.join(str(f) for f in folders)} (a run holds run_info.json or RL Zoo's config.yml)"
+        )
+    out = os.fspath(out_dir if out_dir is not None else folders[0])
+    written = {}
+    common = dict(smooth=smooth, points=points, panel_size=panel_size, max_cols=max_cols, dpi=dpi)
+    path = _plot_panels(runs, os.path.join(out, "learning_curves.png"), "returns", "true return", **common)  # type: ignore[arg-type]
+    if path:
+        written["learning_curves"] = path
+    path = _plot_panels(runs, os.path.join(out, "reward_accuracy.png"), "accuracy", "reward accuracy", **common)  # type: ignore[arg-type]
+    if path:
+        written["reward_accuracy"] = path
+    return written

@@ -1,0 +1,477 @@
+"""RL Zoo integration: env aliases, checks of the YAML settings, run directories and the optuna search space.
+
+RL Zoo (``rl_zoo3``) runs sb3-sequel unchanged: the YAML puts :class:`~sb3_sequel.PreferenceRewardWrapper` under
+``vec_env_wrapper`` and :class:`~sb3_sequel.PreferenceCallback` under ``callback``. What RL Zoo cannot know is
+plugged in by :func:`install`, which runs when this module is imported inside an RL Zoo process (pass
+``--gym-packages sb3_sequel.zoo``):
+
+- the sb3-sequel entries of a YAML entry are checked before anything is built: a wrong key or value stops the run
+  with one line naming it, instead of a traceback from deep inside;
+- a top-level ``preference`` hyperparameter (a dict) overrides the callback's settings, so that
+  ``--hyperparams preference:"dict(augmentation='surf')"`` changes one setting without rewriting the ``callback``
+  list; the callback's ``seed`` defaults to the run's ``--seed``;
+- the callback writes reward model, VAE and preference data to ``<run directory>/preference/`` (RL Zoo saves only
+  the agent, VecNormalize and the replay buffer), and the saved ``config.yml`` points the wrapper at that reward
+  model, so ``python -m rl_zoo3.enjoy`` rebuilds the wrapper with it; ``run_info.json`` records env, algorithm,
+  seed and method for :mod:`sb3_sequel.plotting`;
+- ``-optimize`` tunes the preference settings (:data:`SEARCH_SPACE`: τ, δ, λ, queries per session) through
+  optuna; the algorithm keeps its YAML settings unless ``SB3_SEQUEL_TUNE_ALGO=1`` adds RL Zoo's own sampler.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import importlib
+import inspect
+import json
+import os
+import sys
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import yaml
+
+from sb3_sequel.callback import AUGMENTATION_SWITCHES, PreferenceCallback
+from sb3_sequel.utils import atomic_write_json
+from sb3_sequel.version import __version__
+from sb3_sequel.wrapper import PreferenceRewardWrapper
+
+#: Top-level hyperparameter whose dict overrides the PreferenceCallback's settings.
+PREFERENCE_KEY = "preference"
+#: The Meta-World tasks of the paper, registered as ``MetaWorld-<task>`` (see :func:`register_envs`).
+METAWORLD_TASKS = ("door-close-v3", "drawer-close-v3", "window-close-v3", "reach-v3")
+#: Method names used by the CLI, ``run_info.json`` and the plots, by the callback's ``augmentation``.
+METHOD_OF_AUGMENTATION = {"sequel": "sequel", "surf": "surf", "none": "pref"}
+#: What optuna may change, by PreferenceCallback setting: ("float", low, high), ("log", low, high) or
+#: ("categorical", choices). τ and λ are drawn only when pseudo-labels or interpolation are on, δ only for SEQUEL.
+SEARCH_SPACE: dict[str, tuple[Any, ...]] = {
+    "queries_per_session": ("categorical", (10, 25, 50, 100)),
+    "tau": ("float", 0.7, 0.995),  # SEQUEL 0.9 and SURF 0.99 (paper) lie inside
+    "lambda_u": ("log", 0.1, 10.0),  # paper: 1
+    "delta": ("log", 0.005, 0.1),  # paper: 0.025
+}
+RUN_INFO_FILE = "run_info.json"
+
+_last_run_dir: str | None = None
+_trial_context = threading.local()  # the optuna trial that the current thread's RL Zoo objective evaluates
+
+
+class PreferenceConfigError(ValueError):
+    """A wrong sb3-sequel setting in an RL Zoo hyperparameter entry."""
+
+
+# ------------------------------------------------------------------------------------------------ environments
+def metaworld_id(task: str) -> str:
+    """The gymnasium id under which a Meta-World task is registered, e.g. ``MetaWorld-door-close-v3``."""
+    return f"MetaWorld-{task}"
+
+
+def make_metaworld(env_name: str, **kwargs: Any) -> gym.Env:
+    """One Meta-World MT1 task, through gymnasium's ``Meta-World/MT1`` (500 steps per episode)."""
+    import metaworld  # noqa: F401  (registers Meta-World/MT1)
+
+    return gym.make("Meta-World/MT1", env_name=env_name, **kwargs)
+
+
+def register_envs() -> None:
+    """Register the Meta-World aliases; RL Zoo names runs and YAML entries by env id, and ``Meta-World/MT1`` with
+    ``env_kwargs`` would give all four tasks the same name. Calling it again does nothing."""
+    for task in METAWORLD_TASKS:
+        env_id = metaworld_id(task)
+        if env_id not in gym.registry:
+            gym.register(
+                id=env_id,
+                entry_point="sb3_sequel.zoo:make_metaworld",
+                kwargs={"env_name": task},
+                max_episode_steps=500,
+                disable_env_checker=True,  # the inner gym.make already checks
+            )
+
+
+# ------------------------------------------------------------------------------------------- YAML entries
+def _resolve_class(name: Any) -> type | None:
+    """The class a wrapper/callback spec names, if it is one of ours (other names are left to RL Zoo)."""
+    if isinstance(name, type):
+        return name
+    if not isinstance(name, str) or not name.startswith("sb3_sequel."):
+        return None
+    module, _, attr = name.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise PreferenceConfigError(f"cannot import {name!r}: {exc}") from None
+
+
+def _items(spec: Any, key: str, where: str) -> list[tuple[Any, dict[str, Any] | None]]:
+    """RL Zoo's wrapper/callback spec (a name, ``{name: kwargs}`` or a list of those) as (name, kwargs) pairs."""
+    if spec is None:
+        return []
+    items = []
+    for item in spec if isinstance(spec, list) else [spec]:
+        if isinstance(item, dict):
+            if len(item) != 1:
+                raise PreferenceConfigError(f"{where}{key}: each item must be one class name with its settings, got {item}")
+            name, kwargs = next(iter(item.items()))
+            if kwargs is not None and not isinstance(kwargs, dict):
+                raise PreferenceConfigError(f"{where}{key}: the settings of {name} must be a mapping, got {kwargs!r}")
+            items.append((name, kwargs))
+        else:
+            items.append((item, None))
+    return items
+
+
+def _spec(items: list[tuple[Any, dict[str, Any] | None]]) -> list[Any]:
+    return [name if kwargs is None else {name: kwargs} for name, kwargs in items]
+
+
+def _check_keys(cls: type, kwargs: dict[str, Any], label: str, skip: tuple[str, ...]) -> None:
+    allowed = [p for p in inspect.signature(cls).parameters if p not in skip]
+    for key in kwargs:
+        if key not in allowed:
+            close = difflib.get_close_matches(str(key), allowed, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise PreferenceConfigError(f"{label} has no setting {key!r}{hint}; its settings are: {', '.join(allowed)}")
+
+
+def resolve_hyperparams(
+    hyperparams: dict[str, Any],
+    seed: int | None = None,
+    run_dir: str | None = None,
+    where: str = "",
+    check_pairing: bool = True,
+    env_id: str | None = None,
+) -> dict[str, Any]:
+    """Check and complete the sb3-sequel part of one RL Zoo hyperparameter entry; returns a new entry.
+
+    The ``preference`` overrides are merged into the PreferenceCallback's settings (and removed), its ``seed``
+    defaults to ``seed``, every setting is checked by building the callback once, and with ``run_dir`` the
+    wrapper is pointed at the reward model the callback will save there (what ``rl_zoo3.enjoy`` needs).
+    ``vec_env_wrapper``/``callback`` keys set to None are dropped (``enjoy`` expects them absent).
+
+    :param hyperparams: the entry, as RL Zoo read it from the YAML file
+    :param seed: the run's seed
+    :param run_dir: RL Zoo's run directory, when the entry is saved into it
+    :param where: prefix of error messages (file and entry)
+    :param check_pairing: require a PreferenceRewardWrapper wherever a PreferenceCallback is
+    :param env_id: the env, to check that a stored segment fits in its episode limit
+    :raises PreferenceConfigError: naming the wrong key or value
+    """
+    out = OrderedDict(hyperparams) if isinstance(hyperparams, OrderedDict) else dict(hyperparams)
+    overrides = out.pop(PREFERENCE_KEY, None)
+    if overrides is not None and not isinstance(overrides, dict):
+        raise PreferenceConfigError(
+            f"{where}{PREFERENCE_KEY} must be a dict of PreferenceCallback settings, got {overrides!r}"
+        )
+    for key in ("env_wrapper", "vec_env_wrapper", "callback"):
+        if key in out and out[key] is None:
+            del out[key]
+
+    callbacks = _items(out.get("callback"), "callback", where)
+    save_paths = []  # one per PreferenceCallback
+    for i, (name, kwargs) in enumerate(callbacks):
+        cls = _resolve_class(name)
+        if cls is None or not issubclass(cls, PreferenceCallback):
+            continue
+        kwargs = copy.deepcopy(kwargs or {})
+        kwargs.update(copy.deepcopy(overrides or {}))
+        overrides = None
+        if seed is not None:
+            kwargs.setdefault("seed", int(seed))
+        label = f"{where}callback {name}"
+        _check_keys(cls, kwargs, label, skip=())
+        try:
+            callback = cls(**kwargs)
+        except (ValueError, TypeError) as exc:
+            raise PreferenceConfigError(f"{label}: {exc}") from None
+        limit = gym.spec(env_id).max_episode_steps if env_id is not None and env_id in gym.registry else None
+        if limit is not None and callback.stored_length > limit:
+            raise PreferenceConfigError(
+                f"{label}: segment_length + 2 * crop_window = {callback.stored_length} is longer than an episode of "
+                f"{env_id} ({limit} steps); choose segment_length <= {limit - 2 * callback.crop_window}"
+            )
+        save_paths.append(kwargs.get("save_path", "auto"))
+        callbacks[i] = (name, kwargs)
+    if overrides:
+        raise PreferenceConfigError(
+            f"{where}{PREFERENCE_KEY} overrides {sorted(overrides)} but the entry has no PreferenceCallback"
+        )
+    if callbacks:
+        out["callback"] = _spec(callbacks)
+
+    wrappers = _items(out.get("vec_env_wrapper"), "vec_env_wrapper", where)
+    n_wrappers = 0
+    for i, (name, kwargs) in enumerate(wrappers):
+        cls = _resolve_class(name)
+        if cls is None or not issubclass(cls, PreferenceRewardWrapper):
+            continue
+        n_wrappers += 1
+        kwargs = copy.deepcopy(kwargs or {})
+        _check_keys(cls, kwargs, f"{where}vec_env_wrapper {name}", skip=("venv",))
+        if run_dir is not None and kwargs.get("reward_model") is None and save_paths and save_paths[0] is not None:
+            folder = os.path.join(run_dir, "preference") if save_paths[0] == "auto" else os.fspath(save_paths[0])
+            kwargs["reward_model"] = os.path.join(folder, "reward_model.pt")
+        elif run_dir is None and isinstance(kwargs.get("reward_model"), str) and not os.path.isfile(kwargs["reward_model"]):
+            raise PreferenceConfigError(
+                f"{where}vec_env_wrapper {name}: reward_model file {kwargs['reward_model']!r} not found"
+            )
+        wrappers[i] = (name, kwargs or None)
+    if wrappers:
+        out["vec_env_wrapper"] = _spec(wrappers)
+
+    if check_pairing and save_paths and n_wrappers == 0:
+        raise PreferenceConfigError(
+            f"{where}callback PreferenceCallback needs vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper in the same entry"
+        )
+    if n_wrappers > 1:
+        raise PreferenceConfigError(f"{where}vec_env_wrapper lists PreferenceRewardWrapper {n_wrappers} times")
+    return out
+
+
+def method_of(hyperparams: dict[str, Any]) -> str:
+    """``sequel``, ``surf``, ``pref``, ``reuse`` (a fixed saved reward model) or ``true`` for a resolved entry.
+
+    Switches set against the ``augmentation`` (e.g. temporal cropping on for SEQUEL) are appended: ``sequel+crop``.
+    """
+    for name, kwargs in _items(hyperparams.get("callback"), "callback", ""):
+        cls = _resolve_class(name)
+        if cls is not None and issubclass(cls, PreferenceCallback):
+            kwargs = kwargs or {}
+            augmentation = kwargs.get("augmentation", "none")
+            method = METHOD_OF_AUGMENTATION.get(augmentation, str(augmentation))
+            defaults = AUGMENTATION_SWITCHES.get(augmentation, (False, False, False))
+            for key, short, default in zip(
+                ("pseudo_labels", "temporal_crop", "latent_interpolation"), ("pl", "crop", "interp"), defaults, strict=True
+            ):
+                value = kwargs.get(key)
+                if value is not None and bool(value) != default:
+                    method += ("+" if value else "-") + short
+            return method
+    for name, _ in _items(hyperparams.get("vec_env_wrapper"), "vec_env_wrapper", ""):
+        cls = _resolve_class(name)
+        if cls is not None and issubclass(cls, PreferenceRewardWrapper):
+            return "reuse"
+    return "true"
+
+
+def strip_preference(hyperparams: dict[str, Any]) -> dict[str, Any]:
+    """The entry without sb3-sequel's wrapper and callback (the true-reward reference run); emptied keys are None."""
+    out = dict(hyperparams)
+    for key, base in (("vec_env_wrapper", PreferenceRewardWrapper), ("callback", PreferenceCallback)):
+        if key in out:
+            kept = []
+            for name, kwargs in _items(out[key], key, ""):
+                cls = _resolve_class(name)
+                if cls is None or not issubclass(cls, base):
+                    kept.append((name, kwargs))
+            out[key] = _spec(kept) or None
+    return out
+
+
+def preference_settings(hyperparams: dict[str, Any]) -> dict[str, Any] | None:
+    """The PreferenceCallback settings of an entry (None when it has none)."""
+    for name, kwargs in _items(hyperparams.get("callback"), "callback", ""):
+        cls = _resolve_class(name)
+        if cls is not None and issubclass(cls, PreferenceCallback):
+            return dict(kwargs or {})
+    return None
+
+
+# --------------------------------------------------------------------------------------------- run directories
+class _RunFileLoader(yaml.SafeLoader):
+    """Reads RL Zoo's ``config.yml``/``args.yml`` (dumped OrderedDicts and tuples) without running arbitrary tags."""
+
+
+def _construct_ordered_dict(loader: yaml.SafeLoader, node: yaml.Node) -> OrderedDict:
+    args = loader.construct_sequence(node, deep=True)  # type: ignore[arg-type]
+    return OrderedDict(args[0] if args else [])
+
+
+_RunFileLoader.add_constructor("tag:yaml.org,2002:python/object/apply:collections.OrderedDict", _construct_ordered_dict)
+_RunFileLoader.add_constructor(
+    "tag:yaml.org,2002:python/tuple",
+    lambda loader, node: tuple(loader.construct_sequence(node, deep=True)),  # type: ignore[arg-type]
+)
+
+
+def load_run_file(path: str | os.PathLike) -> Any:
+    """Load an RL Zoo ``config.yml`` or ``args.yml``."""
+    with open(path) as f:
+        return yaml.load(f, Loader=_RunFileLoader)  # noqa: S506 - a SafeLoader with two data-only constructors
+
+
+def run_info(run_dir: str | os.PathLike) -> dict[str, Any] | None:
+    """What a run was: env, algo, seed, method, ... from ``run_info.json``, else from RL Zoo's saved files."""
+    run_dir = os.fspath(run_dir)
+    path = os.path.join(run_dir, RUN_INFO_FILE)
+    if os.path.isfile(path):
+        with open(path) as f:
+            return json.load(f)
+    for sub in sorted(os.listdir(run_dir)) if os.path.isdir(run_dir) else []:
+        config, args = os.path.join(run_dir, sub, "config.yml"), os.path.join(run_dir, sub, "args.yml")
+        if os.path.isfile(config) and os.path.isfile(args):
+            loaded_args = load_run_file(args)
+            return _describe(load_run_file(config), loaded_args["env"], loaded_args["algo"], loaded_args["seed"])
+    return None
+
+
+def _describe(hyperparams: dict[str, Any], env: str, algo: str, seed: int | None) -> dict[str, Any]:
+    settings = preference_settings(hyperparams) or {}
+    teacher = settings.get("teacher", "oracle" if settings else None)
+    return {
+        "env": env,
+        "algo": algo,
+        "seed": seed,
+        "method": method_of(hyperparams),
+        "teacher": teacher if isinstance(teacher, (str, dict)) or teacher is None else type(teacher).__name__,
+        "max_feedback": settings.get("max_feedback") if settings else None,
+        "sb3_sequel": __version__,
+    }
+
+
+def last_run_dir() -> str | None:
+    """RL Zoo's run directory of the last run started in this process (None before any)."""
+    return _last_run_dir
+
+
+# ------------------------------------------------------------------------------------------------- optuna
+def suggest_preference_params(trial: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Draw the :data:`SEARCH_SPACE` settings that matter for this callback's method from an optuna trial."""
+    callback = PreferenceCallback(**kwargs)
+    wanted = ["queries_per_session"]
+    if callback.use_pseudo_labels or callback.use_latent_interpolation:
+        wanted += ["tau", "lambda_u"]
+    if callback.use_latent_interpolation:
+        wanted.append("delta")
+    params: dict[str, Any] = {}
+    for name in wanted:
+        kind, *bounds = SEARCH_SPACE[name]
+        if kind == "categorical":
+            choices = tuple(bounds[0])
+            if name == "queries_per_session":
+                choices = tuple(c for c in choices if c <= callback.max_feedback) or (callback.max_feedback,)
+            params[name] = trial.suggest_categorical(name, choices)
+        else:
+            params[name] = trial.suggest_float(name, bounds[0], bounds[1], log=kind == "log")
+    return params
+
+
+def _tune_algo() -> bool:
+    return os.environ.get("SB3_SEQUEL_TUNE_ALGO", "0").lower() not in ("", "0", "false", "no")
+
+
+# --------------------------------------------------------------------------------------------------- hooks
+def install() -> None:
+    """Plug the sb3-sequel hooks into RL Zoo's ExperimentManager (see the module docstring); idempotent."""
+    from rl_zoo3 import exp_manager, hyperparams_opt
+
+    manager = exp_manager.ExperimentManager
+    if getattr(manager, "_sb3_sequel_hooks", False):
+        return
+    manager._sb3_sequel_hooks = True  # type: ignore[attr-defined]
+    register_envs()
+
+    def where(self: Any) -> str:
+        return f"{self.config} [{self.env_name.gym_id}]: "
+
+    original_preprocess = manager._preprocess_hyperparams
+
+    def _preprocess_hyperparams(self: Any, hyperparams: dict[str, Any]) -> Any:
+        try:
+            hyperparams = resolve_hyperparams(hyperparams, seed=self.seed, where=where(self), env_id=self.env_name.gym_id)
+        except PreferenceConfigError as exc:
+            raise SystemExit(f"sb3-sequel: error: {exc}") from None
+        return original_preprocess(self, hyperparams)
+
+    original_save_config = manager._save_config
+
+    def _save_config(self: Any, saved_hyperparams: dict[str, Any]) -> None:
+        global _last_run_dir
+        resolved = resolve_hyperparams(saved_hyperparams, seed=self.seed, run_dir=self.save_path, where=where(self))
+        original_save_config(self, resolved)
+        info = _describe(resolved, self.env_name.gym_id, self.algo, self.seed)
+        info["n_timesteps"] = int(self.n_timesteps)
+        atomic_write_json(os.path.join(self.save_path, RUN_INFO_FILE), info)
+        _last_run_dir = self.save_path
+
+    original_learn = manager.learn
+
+    def learn(self: Any, model: Any) -> None:
+        # The callback finds the run directory from the Monitor files only when the envs run in this process.
+        for callback in self.callbacks:
+            if isinstance(callback, PreferenceCallback) and callback.save_path_arg == "auto":
+                callback.save_path_arg = os.path.join(self.save_path, "preference")
+        return original_learn(self, model)
+
+    original_objective = manager.objective
+
+    def objective(self: Any, trial: Any) -> float:
+        _trial_context.trial = trial
+        _trial_context.save_path = (
+            os.path.join(self.optimization_log_path, f"trial_{trial.number}", "preference")
+            if self.optimization_log_path
+            else None
+        )
+        _trial_context.preference_only = (
+            not _tune_algo() and preference_settings({"callback": self.specified_callbacks}) is not None
+        )
+        try:
+            return original_objective(self, trial)
+        finally:
+            _trial_context.trial = None
+
+    original_get_callback_list = exp_manager.get_callback_list
+
+    def get_callback_list(hyperparams: dict[str, Any]) -> list[Any]:
+        trial = getattr(_trial_context, "trial", None)
+        if trial is not None and hyperparams.get("callback") is not None:
+            items = _items(hyperparams["callback"], "callback", "")
+            for i, (name, kwargs) in enumerate(items):
+                cls = _resolve_class(name)
+                if cls is not None and issubclass(cls, PreferenceCallback):
+                    kwargs = {**(kwargs or {}), **suggest_preference_params(trial, kwargs or {})}
+                    if kwargs.get("save_path", "auto") == "auto":
+                        kwargs["save_path"] = _trial_context.save_path
+                    items[i] = (name, kwargs)
+            hyperparams = {**hyperparams, "callback": _spec(items)}
+        return original_get_callback_list(hyperparams)
+
+    def wrap_sampler(sampler: Callable[..., dict[str, Any]]) -> Callable[..., dict[str, Any]]:
+        def sample(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+            if getattr(_trial_context, "preference_only", False):
+                return {}
+            return sampler(trial, n_actions, n_envs, additional_args)
+
+        return sample
+
+    original_load_trial = manager.load_trial
+
+    def load_trial(self: Any, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict:
+        params = original_load_trial(self, storage, study_name, trial_id, convert=False)
+        preference = {k: v for k, v in params.items() if k in SEARCH_SPACE}
+        algo_params = {k: v for k, v in params.items() if k not in SEARCH_SPACE}
+        if convert and algo_params:
+            algo_params = hyperparams_opt.HYPERPARAMS_CONVERTER[self.algo](algo_params)
+        return {**algo_params, PREFERENCE_KEY: preference} if preference else algo_params
+
+    manager._preprocess_hyperparams = _preprocess_hyperparams  # type: ignore[method-assign]
+    manager._save_config = _save_config  # type: ignore[method-assign]
+    manager.learn = learn  # type: ignore[method-assign]
+    manager.objective = objective  # type: ignore[method-assign]
+    manager.load_trial = load_trial  # type: ignore[method-assign]
+    exp_manager.get_callback_list = get_callback_list  # type: ignore[assignment]
+    for algo, sampler in list(hyperparams_opt.HYPERPARAMS_SAMPLER.items()):
+        hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = wrap_sampler(sampler)  # the dict exp_manager imported
+
+
+def install_if_in_rl_zoo() -> None:
+    """:func:`install` when RL Zoo's ExperimentManager is loaded (i.e. inside ``rl_zoo3.train``/``enjoy``)."""
+    if "rl_zoo3.exp_manager" in sys.modules:
+        install()
+
+
+register_envs()
+install_if_in_rl_zoo()

@@ -1,0 +1,157 @@
+"""The sb3-sequel command line: the subcommand registry, ``train`` on the shipped YAML, ``plot`` on what it wrote."""
+
+import contextlib
+import io
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_sequel import cli, plotting, zoo
+
+# Small enough for seconds per run: tiny networks, a session at every 256-step rollout.
+TINY = ["--pref", "hidden_sizes:[32,32]", "max_reward_steps:5", "vae_max_steps:5", "vae_epochs:1", "eval_queries:20",
+        "feedback_freq:256", "min_segments:4", "queries_per_session:10",
+        "--hyperparams", "n_steps:256", "policy_kwargs:dict(net_arch=[32,32])"]  # fmt: skip
+
+
+def train(*args):
+    """Run ``sb3-sequel train`` in this process; returns the run directory it printed last."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cli.main(["train", "--no-progress", "--verbose", "0", *args])
+    assert code == 0
+    return re.findall(r"^Run directory: (.+)$", out.getvalue(), re.M)[-1]
+
+
+@pytest.fixture(scope="module")
+def log_folder(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("cli") / "logs")
+
+
+@pytest.fixture(scope="module")
+def runs(log_folder):
+    algo = TINY[TINY.index("--hyperparams") :]  # the true-reward runs take no preference settings
+    common = ["-n", "1024", "-f", log_folder]
+    return {
+        ("sequel", 0): train(
+            "--env", "Hopper-v5", "--method", "sequel", "--seed", "0", "--max-feedback", "40", *common, *TINY
+        ),
+        ("sequel", 1): train(
+            "--env", "Hopper-v5", "--method", "sequel", "--seed", "1", "--max-feedback", "40", *common, *TINY
+        ),
+        ("true", 0): train("--env", "Hopper-v5", "--method", "true", "--seed", "0", *common, *algo),
+        ("true", "reacher"): train("--env", "Reacher-v5", "--method", "true", "-n", "512", "-f", log_folder, *algo),
+    }
+
+
+# ------------------------------------------------------------------------------------------------ registry
+def test_console_script_lists_the_subcommands():
+    exe = shutil.which("sb3-sequel")
+    args = [exe, "--help"] if exe else [sys.executable, "-m", "sb3_sequel.cli", "--help"]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0
+    assert "train" in result.stdout and "plot" in result.stdout
+
+
+def test_a_new_subcommand_is_a_few_lines():
+    def arguments(parser):
+        parser.add_argument("run_dir")
+
+    @cli.command("echo-test", help="print the run directory", arguments=arguments)
+    def echo(args):
+        return 7 if args.run_dir == "x" else 0
+
+    try:
+        assert cli.main(["echo-test", "x"]) == 7
+        with pytest.raises(ValueError, match="registered twice"):
+            cli.command("echo-test", help="", arguments=arguments)(echo)
+    finally:
+        del cli.COMMANDS["echo-test"]
+
+
+# ----------------------------------------------------------------------------------------------- mistakes
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env", "Hoper-v5"], "--env Hoper-v5 is not a registered gymnasium environment (did you mean Hopper-v5?)"),
+        (["--env", "Hopper-v5", "--pref", "augmentation:foo"], "augmentation must be one of ['none', 'surf', 'sequel']"),
+        (["--env", "Hopper-v5", "--pref", "feedback_frq:10"], "has no setting 'feedback_frq' (did you mean 'feedback_freq'?)"),
+        (["--env", "Hopper-v5", "--method", "true", "--teacher", "noisy"], "need a preference method"),
+        (["--env", "Hopper-v5", "--hyperparams", "callback:None"], "--hyperparams callback is set by --method"),
+        (["--env", "CartPole-v1"], "has no entry for CartPole-v1"),
+        (["--env", "Hopper-v5", "--algo", "a2c"], "ships no hyperparameters for --algo a2c"),
+    ],
+)  # fmt: skip
+def test_train_mistakes_are_one_line(args, message, capfd):
+    assert cli.main(["train", *args]) == 2
+    err = capfd.readouterr().err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("sb3-sequel: error: ") and message in last and "Traceback" not in err
+
+
+def test_parse_pairs_reads_literals_and_words():
+    assert cli.parse_pairs(["tau:0.9", "hidden_sizes:[32, 32]", "teacher:noisy", "x:None"], "--pref") == {
+        "tau": 0.9, "hidden_sizes": [32, 32], "teacher": "noisy", "x": None}  # fmt: skip
+    with pytest.raises(cli.CLIError, match="KEY:VALUE"):
+        cli.parse_pairs(["tau=0.9"], "--pref")
+
+
+# ------------------------------------------------------------------------------------------- train + plot
+def test_train_runs_rl_zoo_with_the_method_set_by_one_value(runs):
+    for (method, seed), run_dir in runs.items():
+        info = json.loads(Path(run_dir, "run_info.json").read_text())
+        assert info["method"] == method and info["env"] == ("Reacher-v5" if seed == "reacher" else "Hopper-v5")
+        config = zoo.load_run_file(os.path.join(run_dir, info["env"], "config.yml"))
+        if method == "true":
+            assert "vec_env_wrapper" not in config and "callback" not in config
+            assert not os.path.exists(os.path.join(run_dir, "preference"))
+        else:
+            assert info["seed"] == seed and zoo.preference_settings(config)["seed"] == seed
+            assert zoo.preference_settings(config)["augmentation"] == "sequel"
+            progress = json.loads(Path(run_dir, "preference", "progress.json").read_text())
+            assert progress["labels_used"] == 40 and progress["sessions"] == 4  # 10 a session at 256, 512, 768, 1024
+        assert os.path.isfile(os.path.join(run_dir, f"{info['env']}.zip"))
+
+
+def test_plot_writes_png_of_the_expected_size(runs, log_folder, tmp_path, capsys):
+    from PIL import Image
+
+    out = tmp_path / "figs"
+    assert cli.main(["plot", log_folder, "--out", str(out), "--dpi", "50", "--panel-size", "4", "3"]) == 0
+    # one panel per env: Hopper and Reacher for the return, only Hopper measured reward accuracy
+    assert Image.open(out / "learning_curves.png").size == (2 * 4 * 50, 3 * 50)
+    assert Image.open(out / "reward_accuracy.png").size == (4 * 50, 3 * 50)
+    assert cli.main(["plot", log_folder, "--out", str(out), "--envs", "Hopper-v5", "--max-cols", "1", "--dpi", "20"]) == 0
+    assert Image.open(out / "learning_curves.png").size == (80, 60)
+
+
+def test_plot_reads_method_and_seed_back_from_rl_zoo_files(runs, tmp_path):
+    run_dir = runs[("sequel", 1)]
+    copy = tmp_path / "copy" / "ppo" / os.path.basename(run_dir)
+    shutil.copytree(run_dir, copy)
+    expected = json.loads((copy / "run_info.json").read_text())
+    (copy / "run_info.json").unlink()  # a run made without the sb3-sequel hooks has only RL Zoo's files
+    (found,) = plotting.find_runs([tmp_path / "copy"])
+    assert (found.env, found.algo, found.method, found.seed) == ("Hopper-v5", "ppo", "sequel", 1)
+    assert found.info == {k: v for k, v in expected.items() if k != "n_timesteps"}
+    steps, returns = found.returns()
+    assert steps[-1] <= 1024 and len(steps) == len(returns) > 0
+    times, accuracy = found.accuracy()
+    assert list(times) == [512, 768, 1024] and np.all((accuracy >= 0) & (accuracy <= 1))
+
+
+def test_aggregate_is_mean_and_standard_error_over_seeds():
+    grid = np.array([0.0, 1.0, 2.0, 3.0])
+    curves = [(np.array([0.0, 2.0]), np.array([0.0, 2.0])), (np.array([0.0, 3.0]), np.array([2.0, 5.0]))]
+    mean, se, count = plotting.aggregate(curves, grid)
+    assert list(count) == [2, 2, 2, 1]
+    np.testing.assert_allclose(mean, [1.0, 2.0, 3.0, 5.0])
+    np.testing.assert_allclose(se, [1.0, 1.0, 1.0, 0.0])  # std (ddof 1) of two values a, b is |a - b| / sqrt(2)
+    np.testing.assert_allclose(plotting.moving_average(np.array([1.0, 3.0, 5.0]), 2), [1.0, 2.0, 4.0])
