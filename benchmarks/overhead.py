@@ -8,10 +8,12 @@ Configurations, all PPO (SB3 defaults, MlpPolicy, seed 0, one torch thread) on H
 - ``loop_surf``: the whole loop with SURF (pseudo-labels + temporal cropping);
 - ``loop_sequel``: the whole loop with SEQUEL (VAE + latent interpolation).
 
-The callback uses its defaults (3 × 3×256 ensemble, 50 queries every 20,000 steps, 1,000 evaluation queries).
+The callback keeps the paper's schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with the reward
+ensemble of ``--profile``: ``cpu`` (3 × 3×64, batch 64, ≤ 50 steps per session: hyperparams/*.yml and the
+benchmark suites) or ``surf`` (the library defaults, SURF's 3 × 3×256, batch 128, ≤ 100 steps per session).
 Writes ``benchmarks/results/overhead/overhead.csv`` and ``overhead.md``.
 
-    python benchmarks/overhead.py --timesteps 100000
+    python benchmarks/overhead.py --timesteps 100000 --profile cpu
 """
 
 from __future__ import annotations
@@ -31,9 +33,13 @@ from stable_baselines3 import PPO
 from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, ScriptedTeacher
 
 CONFIGS = ("plain", "wrapper", "loop_none", "loop_surf", "loop_sequel")
+PROFILES = {
+    "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
+    "surf": {},
+}
 
 
-def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_dir: str) -> tuple[float, dict]:
+def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_dir: str, profile: dict) -> tuple[float, dict]:
     env: gym.Env | PreferenceRewardWrapper = gym.make(env_id)
     callback = None
     if config == "wrapper":
@@ -41,7 +47,7 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     elif config.startswith("loop_"):
         env = PreferenceRewardWrapper(env)
         callback = PreferenceCallback(ScriptedTeacher(), max_feedback=1000, augmentation=config[5:], save_path=run_dir,
-                                      seed=0, verbose=0)
+                                      seed=0, verbose=0, **profile)
     model = PPO("MlpPolicy", env, seed=0, verbose=0)
     start = time.perf_counter()
     model.learn(timesteps, callback=callback)
@@ -60,6 +66,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--timesteps", type=int, default=100_000)
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=CONFIGS)
+    parser.add_argument("--profile", default="cpu", choices=list(PROFILES))
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "overhead"))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -69,7 +76,7 @@ def main(argv: list[str] | None = None) -> None:
     order = sorted(args.configs, key=lambda c: (c != "loop_none", CONFIGS.index(c)))  # loop_none trains the fixed model
     rows = []
     for config in order:
-        seconds, extra = run(config, args.timesteps, args.env, rm_path, os.path.join(tmp, config))
+        seconds, extra = run(config, args.timesteps, args.env, rm_path, os.path.join(tmp, config), PROFILES[args.profile])
         rows.append({"config": config, "seconds": round(seconds, 2), "steps_per_second": round(args.timesteps / seconds, 1), **extra})
         print(rows[-1], flush=True)
     base = next((r["seconds"] for r in rows if r["config"] == "plain"), None)
@@ -84,7 +91,8 @@ def main(argv: list[str] | None = None) -> None:
     cmd = "python benchmarks/overhead.py " + " ".join(argv if argv is not None else sys.argv[1:])
     with open(os.path.join(args.out, "overhead.md"), "w") as f:
         f.write(f"Command: `{cmd.strip()}`  \nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps\n\n")
+                f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps, "
+                f"reward profile {args.profile}\n\n")
         f.write("| config | seconds | steps/s | × plain PPO | sessions | session seconds |\n|---|---|---|---|---|---|\n")
         for r in rows:
             f.write(f"| {r['config']} | {r['seconds']} | {r['steps_per_second']} | {r['ratio_vs_plain']} | "

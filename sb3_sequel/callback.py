@@ -231,7 +231,12 @@ class PreferenceCallback(BaseCallback):
         self.unlabeled_ratio = int(unlabeled_ratio)
         self.synthesized_capacity = int(synthesized_capacity)
         self.n_members = int(n_members)
-        self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        try:
+            self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        except (TypeError, ValueError, OverflowError) as exc:  # not iterable, not numbers, inf
+            raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes!r}") from exc
+        if len(self.hidden_sizes) == 0 or min(self.hidden_sizes) < 1:
+            raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes!r}")
         self.reward_lr = float(reward_lr)
         self.reward_batch_size = int(reward_batch_size)
         self.reward_epochs = float(reward_epochs)
@@ -382,6 +387,7 @@ class PreferenceCallback(BaseCallback):
         if self._pending is not None:
             self._join_background()
         self.save()
+        self.teacher.close()
 
     # -------------------------------------------------------------------------------------------------- session
     def run_session(self) -> dict[str, float]:
@@ -397,6 +403,7 @@ class PreferenceCallback(BaseCallback):
         if self.eval_queries and self.reward_model.n_updates > 0:
             stats["eval_accuracy"] = self.evaluate(self.buffer.get(self._fresh_slots()))
         self.teacher.set_margin(float(np.mean(judged.returns())))
+        self.teacher.set_progress(self.labels_used, self.max_feedback)
 
         if self.vae is not None:
             all_segments = self.buffer.all()

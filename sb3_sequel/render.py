@@ -11,8 +11,8 @@ Two halves, so that rendering costs nothing unless a person looks:
    - envs with ``get_render_state()`` / ``set_render_state(state)`` (SocialNav): whatever that method returns;
    - any other env created with ``render_mode="rgb_array"``: the frame itself is captured into an in-memory
      :class:`FrameStore` ring, and the step stores only ``[store id, frame number]``. Such clips can only be drawn
-     by the process that trained (and only while the frame is still in the ring), so the human teacher renders
-     them eagerly.
+     by the process that trained (and only while the frame is still in the ring); the human teacher's clip worker
+     draws every clip of a session as soon as the session starts, so they are on disk before the frames expire.
 
    ``render_state`` at step t is the state *after* action a_t, so a clip shows what each action led to (including
    the fall that ended an episode).
@@ -24,7 +24,7 @@ Two halves, so that rendering costs nothing unless a person looks:
    thin bar along the bottom of every frame shows how far into the segment the clip is.
 
 Clips are **animated WebP** files written with Pillow (:func:`write_clip`): an ``<img>`` tag in every current
-browser plays and loops them, no video codec or ffmpeg is needed, and a 50-frame 160×160 clip is a few tens of kB.
+browser plays and loops them, no video codec or ffmpeg is needed, and a 50-frame 160×160 Hopper clip is about 120 kB.
 (Pillow builds without WebP support fall back to GIF.)
 
 Headless OpenGL: MuJoCo's offscreen backend comes from ``MUJOCO_GL``. :func:`configure_headless_gl` keeps a value the
@@ -384,6 +384,13 @@ class SegmentRenderer:
         if self._env is not None:
             self._env.close()
             self._env = None
+            self._restore = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The render env (and its OpenGL context) is rebuilt on first use after unpickling.
+        state = self.__dict__.copy()
+        state.update(_env=None, _restore=None)
+        return state
 
 
 class FrameStoreRenderer:
@@ -394,8 +401,6 @@ class FrameStoreRenderer:
 
     def __init__(self, fps: float = 10.0) -> None:
         self.fps = float(fps)
-        #: frames only exist in memory: the human teacher renders such clips as soon as a session starts
-        self.eager = True
 
     def __call__(self, segment: Segments) -> np.ndarray:
         if segment.states is None or segment.states.shape[-1] != 2:
@@ -421,8 +426,9 @@ def encode_clip(frames: np.ndarray, fps: float) -> tuple[bytes, str]:
     duration = max(int(round(1000.0 / fps)), 10)
     buf = io.BytesIO()
     if features.check("webp"):
-        images[0].save(buf, format="WEBP", save_all=True, append_images=images[1:], duration=duration, loop=0,
-                       quality=80, method=2)
+        images[0].save(
+            buf, format="WEBP", save_all=True, append_images=images[1:], duration=duration, loop=0, quality=80, method=2
+        )
         return buf.getvalue(), ".webp"
     images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=duration, loop=0)
     return buf.getvalue(), ".gif"

@@ -46,6 +46,9 @@ class PreferenceRewardWrapper(VecEnvWrapper):
     :param reward_model: a :class:`~sb3_sequel.reward_model.RewardModel`, the path of a saved one, or None
     :param training: when False (evaluation), no transitions are recorded
     :param check_finite: raise a ValueError naming the env index and step when an observation or reward is NaN/inf
+    :param record_render_states: record each step's physics/render state (``info["render_state"]``) so that the
+        segments shown to a person can be re-rendered as clips; only for a gymnasium env or id (for a VecEnv, build
+        its envs with ``wrapper_class=sb3_sequel.render.with_render_state``, or RL Zoo's ``env_wrapper``)
     """
 
     def __init__(
@@ -54,13 +57,26 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         reward_model: RewardModel | str | os.PathLike | None = None,
         training: bool = True,
         check_finite: bool = True,
+        record_render_states: bool = False,
     ) -> None:
         if isinstance(venv, str):
             env_id = venv
-            venv = DummyVecEnv([lambda: gym.make(env_id)])
-        elif isinstance(venv, gym.Env):
+            try:
+                venv = gym.make(env_id)
+            except (gym.error.Error, ImportError) as exc:
+                raise ValueError(f"venv {env_id!r} could not be made with gym.make: {exc}") from exc
+        if isinstance(venv, gym.Env):
             env = venv
+            if record_render_states:
+                from sb3_sequel.render import with_render_state
+
+                env = with_render_state(env)
             venv = DummyVecEnv([lambda: env])
+        elif record_render_states:
+            raise ValueError(
+                "record_render_states=True needs a gymnasium env or id; for a VecEnv, build its envs with "
+                "wrapper_class=sb3_sequel.render.with_render_state (RL Zoo: env_wrapper: sb3_sequel.render.with_render_state)"
+            )
         elif not isinstance(venv, VecEnv):
             raise ValueError(f"venv must be a gymnasium Env, an SB3 VecEnv or an env id, got {type(venv).__name__}")
         super().__init__(venv)

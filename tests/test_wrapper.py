@@ -159,3 +159,20 @@ def test_unsupported_spaces_are_refused_clearly():
         SpaceFlattener(gym.spaces.Box(0, 255, (32, 32, 3), np.uint8), gym.spaces.Discrete(2))
     with pytest.raises(ValueError, match="venv must be"):
         PreferenceRewardWrapper(42)  # type: ignore[arg-type]
+
+
+def test_render_states_are_recorded_into_segments_only_when_asked():
+    wrapper = PreferenceRewardWrapper("Hopper-v5", record_render_states=True)
+    buf = SegmentBuffer(100, 10, wrapper.flattener.obs_dim, wrapper.flattener.act_dim)
+    wrapper.recorder = SegmentRecorder(1, buf)
+    _rollout(wrapper, 30)
+    segs = buf.all()
+    assert segs.states is not None and segs.states.shape[-1] == 12  # Hopper: qpos (6) + qvel (6)
+    real = segs.states[segs.mask]
+    assert np.abs(np.diff(real, axis=0)).sum() > 0
+    plain = PreferenceRewardWrapper("Hopper-v5")
+    plain.recorder = SegmentRecorder(1, SegmentBuffer(100, 10, plain.flattener.obs_dim, plain.flattener.act_dim))
+    _rollout(plain, 30)
+    assert plain.recorder.buffer.states is None
+    with pytest.raises(ValueError, match="record_render_states"):
+        PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Hopper-v5")]), record_render_states=True)

@@ -12,8 +12,9 @@ For every new labeled query (σ0, σ1, y) with y ∈ {0, 1}:
 Queries labeled "equal" (y = 0.5) are not interpolated: the stopping rule has no direction for them, and two
 segments pulled towards each other carry no new information about which is better.
 
-Everything is batched: one encoder call for all queries, one decoder call (chunked) for every (query, ζ) pair and
-one reward-model call for all of them; the per-query stopping point is then a vectorized first-index search.
+Everything is batched: one encoder call for all queries; then the ζ steps in blocks of ``block`` (4), each block
+one (chunked) decoder call and one reward-model call for every query still running, so the cost follows the number
+of pairs actually stored rather than 19 × the queries; the stopping point is a vectorized first-index search.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ def synthesize(
     delta: float,
     generator: torch.Generator | None = None,
     chunk: int = 4096,
+    block: int = 4,
 ) -> tuple[PairTensors, dict[str, float]]:
     """Synthesize the interpolated queries of a session's new labeled queries.
 
@@ -79,33 +81,50 @@ def synthesize(
         both_f = np.concatenate([f0[decided], f1[decided]])
         both_m = np.concatenate([m0[decided], m1[decided]])
         z = vae.sample_latent(both_f, both_m, generator=generator)
-        q = len(decided)
-        z0, z1 = z[:q], z[q:]
-        zeta = torch.as_tensor(zetas, dtype=z.dtype).view(1, k, 1)
-        zi0 = ((1 - zeta) * z0[:, None] + zeta * z1[:, None]).reshape(q * k, -1)
-        zi1 = ((1 - zeta) * z1[:, None] + zeta * z0[:, None]).reshape(q * k, -1)
-        dec_f0, dec_m0, dec_f1, dec_m1 = [], [], [], []
-        for s in range(0, q * k, chunk):
-            a_f, a_m = vae.decode(zi0[s : s + chunk])
-            b_f, b_m = vae.decode(zi1[s : s + chunk])
-            dec_f0.append(a_f.float())
-            dec_m0.append(a_m.float())
-            dec_f1.append(b_f.float())
-            dec_m1.append(b_m.float())
-        g0, h0, g1, h1 = (torch.cat(x) for x in (dec_f0, dec_m0, dec_f1, dec_m1))
-    p1 = model.preference_probs(g0, h0, g1, h1).mean(0).reshape(q, k)
-    confidence = np.where(y[:, None] == 1.0, p1, 1.0 - p1)
+    q = len(decided)
+    z0, z1 = z[:q], z[q:]
+    confidence = np.full((q, k), np.nan)
+    parts: list[tuple[np.ndarray, np.ndarray, tuple[torch.Tensor, ...]]] = []
+    active = np.arange(q)
+    # ζ steps are evaluated in blocks, each block batched over every query still running: most queries stop within
+    # the first steps (their confidence drops below τ), so the later blocks only decode the few that go on.
+    for first in range(0, k, block):
+        if len(active) == 0:
+            break
+        steps = np.arange(first, min(first + block, k))
+        zeta = torch.as_tensor(zetas[steps], dtype=z.dtype).view(1, len(steps), 1)
+        a, b = z0[active][:, None], z1[active][:, None]
+        zi0 = ((1 - zeta) * a + zeta * b).reshape(len(active) * len(steps), -1)  # Eq. 6
+        zi1 = ((1 - zeta) * b + zeta * a).reshape(len(active) * len(steps), -1)  # Eq. 7
+        decoded = _decode(vae, zi0, zi1, chunk)
+        p1 = model.preference_probs(*decoded).mean(0).reshape(len(active), len(steps))
+        confidence[active[:, None], steps[None, :]] = np.where(y[active, None] == 1.0, p1, 1.0 - p1)
+        parts.append((np.repeat(active, len(steps)), np.tile(steps, len(active)), decoded))
+        active = active[~(confidence[active][:, steps] < tau).any(axis=1)]
     keep_n = steps_to_keep(confidence, tau)
-    keep = (np.arange(k)[None, :] < keep_n[:, None]).reshape(-1)
-    sel = torch.as_tensor(np.flatnonzero(keep))
-    pair_labels = torch.as_tensor(np.repeat(y, k)[keep])
-    pairs = PairTensors(g0[sel], h0[sel], g1[sel], h1[sel], pair_labels)
+    query_ids = np.concatenate([p[0] for p in parts])
+    step_ids = np.concatenate([p[1] for p in parts])
+    sel = torch.as_tensor(np.flatnonzero(step_ids < keep_n[query_ids]))
+    g0, h0, g1, h1 = (torch.cat([p[2][i] for p in parts])[sel] for i in range(4))
+    pairs = PairTensors(g0, h0, g1, h1, torch.as_tensor(y[query_ids[sel.numpy()]]))
     stats = {
-        "synthesized_pairs": float(keep.sum()),
+        "synthesized_pairs": float(len(pairs)),
         "synthesized_per_query": float(keep_n.mean()),
         "zeta_reached": float(zetas[keep_n - 1].mean()),
     }
     return pairs, stats
+
+
+def _decode(vae: Any, zi0: torch.Tensor, zi1: torch.Tensor, chunk: int) -> tuple[torch.Tensor, ...]:
+    """Decode both interpolated latents in chunks: (features σ̂0, mask σ̂0, features σ̂1, mask σ̂1)."""
+    out: list[list[torch.Tensor]] = [[], [], [], []]
+    with torch.no_grad():
+        for s in range(0, zi0.shape[0], chunk):
+            a_f, a_m = vae.decode(zi0[s : s + chunk])
+            b_f, b_m = vae.decode(zi1[s : s + chunk])
+            for lst, t in zip(out, (a_f, a_m, b_f, b_m)):
+                lst.append(t.float())
+    return tuple(torch.cat(x) for x in out)
 
 
 class SynthesizedPool:

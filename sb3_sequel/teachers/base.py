@@ -36,5 +36,8 @@ class Teacher(ABC):
     def set_margin(self, margin: float) -> None:  # noqa: B027 - optional hook
         """Receive the mean true return of recent segments (used by scripted teachers' thresholds)."""
 
+    def set_progress(self, labels_used: int, max_feedback: int) -> None:  # noqa: B027 - optional hook
+        """Receive the budget position before each session (a person sees it on the labeling page)."""
+
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources (servers, files)."""

@@ -134,7 +134,9 @@ def create_app(store: LabelStore, clips: ClipWorker, token: str, task: str | Non
             found = clips.get(session, query, side)
         except TimeoutError as exc:
             return JSONResponse({"detail": str(exc)}, status_code=503, headers=_NO_STORE)
-        return FileResponse(found, media_type=MEDIA_TYPES[clip_match.group(3)], headers={"Cache-Control": "private, max-age=3600"})
+        return FileResponse(
+            found, media_type=MEDIA_TYPES[clip_match.group(3)], headers={"Cache-Control": "private, max-age=3600"}
+        )
 
     return app
 
@@ -167,6 +169,7 @@ class LabelServer:
         self.sock = socket.socket(family, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
+        self.sock.listen(128)  # connections made before uvicorn runs wait in the backlog instead of being refused
         self.host = host
         self.port = int(self.sock.getsockname()[1])
         config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", timeout_graceful_shutdown=2)
@@ -179,8 +182,9 @@ class LabelServer:
         return f"http://{shown}:{self.port}/?token={self.token}"
 
     def start(self, timeout: float = 30.0) -> None:
-        self._thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, name="sb3-sequel-web",
-                                        daemon=True)
+        self._thread = threading.Thread(
+            target=self.server.run, kwargs={"sockets": [self.sock]}, name="sb3-sequel-web", daemon=True
+        )
         self._thread.start()
         deadline = time.monotonic() + timeout
         while not self.server.started:

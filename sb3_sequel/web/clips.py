@@ -28,11 +28,18 @@ class ClipWorker:
 
     :param store: the sessions to draw
     :param renderer_for: the render function for a session's segments (called on the worker thread)
+    :param on_stop: called on the worker thread when it stops (to free the renderers' OpenGL contexts there)
     """
 
-    def __init__(self, store: LabelStore, renderer_for: Callable[[Session], RenderFn]) -> None:
+    def __init__(
+        self,
+        store: LabelStore,
+        renderer_for: Callable[[Session], RenderFn],
+        on_stop: Callable[[], None] | None = None,
+    ) -> None:
         self.store = store
         self.renderer_for = renderer_for
+        self.on_stop = on_stop
         self.suffix = clip_suffix()
         self._cond = threading.Condition()
         self._urgent: list[tuple[int, int, int]] = []
@@ -92,6 +99,13 @@ class ClipWorker:
         return None
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        finally:
+            if self.on_stop is not None:
+                self.on_stop()
+
+    def _loop(self) -> None:
         while True:
             with self._cond:
                 if self._stop:

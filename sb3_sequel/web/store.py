@@ -13,8 +13,8 @@ Layout under ``RUN_DIR/human/`` (one folder per feedback session)::
 
 An answer line is ``{"query": 3, "choice": "left", "label": 0.0, "time": <unix>, "response_seconds": 4.2}`` with
 choice/label left/0, right/1, equal/0.5 and skip/null. The first answer of a query counts; a torn last line (the
-process was killed while writing it) is cut off when the file is opened again, so at most the answer being written
-is lost. A query is *pending* while its session is not closed and it has no answer.
+process was killed while writing it) is skipped by readers and ended with a newline before the next append, so at most
+the answer being written is lost. A query is *pending* while its session is not closed and it has no answer.
 
 Only one process serves a run directory at a time (an exclusive ``flock`` on ``human/.lock``, released by the
 kernel even when the process is killed).
@@ -86,8 +86,13 @@ class Session:
             with np.load(self.path / "queries.npz") as data:
                 arrays = {k: data[k] for k in data.files}
             left, right = (
-                Segments(arrays[p + "obs"], arrays[p + "actions"], arrays[p + "rewards"], arrays[p + "mask"],
-                         arrays.get(p + "states"))
+                Segments(
+                    arrays[p + "obs"],
+                    arrays[p + "actions"],
+                    arrays[p + "rewards"],
+                    arrays[p + "mask"],
+                    arrays.get(p + "states"),
+                )
                 for p in ("seg0_", "seg1_")
             )
             self._segments = (left, right)
@@ -120,18 +125,21 @@ def _read_answers(path: Path) -> dict[int, dict[str, Any]]:
 
 
 def _open_for_append(path: Path) -> io.BufferedWriter:
-    """Open ``answers.jsonl`` for appending, first cutting off a torn last line left by a killed process."""
-    with open(path, "a+b") as f:
-        f.seek(0, os.SEEK_END)
-        size = f.tell()
-        if size:
-            f.seek(0)
-            data = f.read()
-            if not data.endswith(b"\n"):
-                f.truncate(data.rfind(b"\n") + 1)
-                f.flush()
-                os.fsync(f.fileno())
-    return open(path, "ab")  # noqa: SIM115 - kept open for the session's lifetime
+    """Open ``answers.jsonl`` for appending, first ending a torn last line left by a killed process.
+
+    The torn line is ended, not cut off: a record that is complete but lacks only its newline stays valid, and a
+    fragment becomes a line of its own that readers skip.
+    """
+    writer = open(path, "ab")  # noqa: SIM115 - kept open for the session's lifetime
+    if writer.tell() > 0:
+        with open(path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
+        if torn:
+            writer.write(b"\n")
+            writer.flush()
+            os.fsync(writer.fileno())
+    return writer
 
 
 class LabelStore:
@@ -208,7 +216,8 @@ class LabelStore:
             path = self.root / f"session_{index:04d}"
             path.mkdir()
             buf = io.BytesIO()
-            np.savez(buf, **seg0.as_dict("seg0_"), **seg1.as_dict("seg1_"))
+            arrays: dict[str, Any] = {**seg0.as_dict("seg0_"), **seg1.as_dict("seg1_")}
+            np.savez(buf, **arrays)
             atomic_write_bytes(path / "queries.npz", buf.getvalue())
             atomic_write_bytes(path / "answers.jsonl", b"")
             full_meta = {
@@ -235,8 +244,14 @@ class LabelStore:
                 a, b = session.segments()
                 if all(
                     np.array_equal(x, y)
-                    for x, y in ((a.obs, seg0.obs), (b.obs, seg1.obs), (a.actions, seg0.actions),
-                                 (b.actions, seg1.actions), (a.mask, seg0.mask), (b.mask, seg1.mask))
+                    for x, y in (
+                        (a.obs, seg0.obs),
+                        (b.obs, seg1.obs),
+                        (a.actions, seg0.actions),
+                        (b.actions, seg1.actions),
+                        (a.mask, seg0.mask),
+                        (b.mask, seg1.mask),
+                    )
                 ):
                     return session
         return None
@@ -255,7 +270,7 @@ class LabelStore:
     def pending(self) -> list[tuple[Session, int]]:
         """(session, query) pairs still to be answered, oldest session first, among the sessions being served."""
         with self.cond:
-            out = []
+            out: list[tuple[Session, int]] = []
             for index in sorted(self.sessions):
                 if self.serving is None or index in self.serving:
                     session = self.sessions[index]
@@ -333,6 +348,7 @@ class LabelStore:
                 "pending": len(self.pending()),
             }
             if session is not None:
-                out.update({"session": session.index, "session_answered": len(session.answers),
-                            "session_total": session.n_queries})
+                out.update(
+                    {"session": session.index, "session_answered": len(session.answers), "session_total": session.n_queries}
+                )
             return out

@@ -1,0 +1,456 @@
+"""The human teacher: a real browser answers, answers survive SIGKILL, and the server rejects what it must."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import os
+import queue
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.parse
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import sb3_sequel  # noqa: F401 - registers SocialNav-v0
+from sb3_sequel.render import SegmentRenderer, with_render_state
+from sb3_sequel.segments import Segments
+from sb3_sequel.teachers import HumanTeacher
+from sb3_sequel.teachers.human import answered_dataset, label_main
+from sb3_sequel.web import ClipWorker, LabelServer, LabelStore, create_app
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+TOKEN = "test-token-0123456789abcdef"
+LENGTH = 8
+
+
+def social_nav_segments(n: int, seed: int) -> Segments:
+    """n real SocialNav segments of LENGTH steps with their render states (a wobbly forward policy)."""
+    env = with_render_state(gym.make("SocialNav-v0"))
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    rows: dict[str, list] = {"obs": [], "actions": [], "rewards": [], "states": []}
+    for _ in range(n * LENGTH):
+        action = np.array([1.0, rng.uniform(-1, 1)], dtype=np.float32)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        for key, value in (("obs", obs), ("actions", action), ("rewards", reward), ("states", info["render_state"])):
+            rows[key].append(value)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    shaped = {k: np.asarray(v).reshape(n, LENGTH, *np.asarray(v).shape[1:]) for k, v in rows.items()}
+    return Segments(
+        shaped["obs"].astype(np.float32),
+        shaped["actions"].astype(np.float32),
+        shaped["rewards"].astype(np.float32),
+        np.ones((n, LENGTH), bool),
+        shaped["states"].astype(np.float64),
+    )
+
+
+@pytest.fixture(scope="module")
+def queries() -> tuple[Segments, Segments]:
+    return social_nav_segments(6, seed=0), social_nav_segments(6, seed=1)
+
+
+class Client:
+    """Raw HTTP to the labeling server (http.client sends paths exactly as given: no '..' normalization)."""
+
+    def __init__(self, port: int, token: str | None = TOKEN) -> None:
+        self.port, self.token = port, token
+
+    def request(
+        self, method: str, path: str, body: bytes | str | dict | None = None, headers: dict[str, str] | None = None
+    ) -> tuple[int, bytes]:
+        conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=60)
+        all_headers = dict(headers or {})
+        if self.token is not None:
+            all_headers.setdefault("X-Token", self.token)
+        if isinstance(body, dict):
+            body = json.dumps(body)
+        if body is not None:
+            all_headers.setdefault("Content-Type", "application/json")
+        try:
+            conn.request(method, path, body=body, headers=all_headers)
+            response = conn.getresponse()
+            return response.status, response.read()
+        finally:
+            conn.close()
+
+    def json(self, method: str, path: str, body: dict | str | None = None) -> tuple[int, dict]:
+        status, data = self.request(method, path, body)
+        return status, json.loads(data)
+
+    def answer(self, session: int, query: int, choice: str) -> int:
+        return self.request("POST", "/api/answer", {"session": session, "query": query, "choice": choice})[0]
+
+
+def answer_lines(session_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (session_dir / "answers.jsonl").read_text().splitlines()]
+
+
+def start_teacher(run_dir: Path, seg0: Segments, seg1: Segments, **kwargs) -> tuple[HumanTeacher, threading.Thread, dict]:
+    """A HumanTeacher whose label() runs on a thread (as the callback would block on it), once it serves."""
+    teacher = HumanTeacher(run_dir, env_id="SocialNav-v0", token=TOKEN, verbose=False, **kwargs)
+    out: dict = {}
+    thread = threading.Thread(target=lambda: out.setdefault("labels", teacher.label(seg0, seg1)), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while teacher.store is None or not teacher.store.serving:
+        assert time.monotonic() < deadline, "the teacher did not start serving"
+        time.sleep(0.02)
+    return teacher, thread, out
+
+
+# ------------------------------------------------------------------------------------------------ browser
+@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install chromium)")
+def test_browser_answers_by_click_and_keyboard(tmp_path: Path, queries) -> None:
+    from playwright.sync_api import sync_playwright
+
+    seg0, seg1 = queries
+    task = "Prefer the robot that collects stars safely as it crosses the corridor."
+    teacher, thread, out = start_teacher(tmp_path, seg0, seg1, task=task, max_feedback=40)
+    session_dir = tmp_path / "human" / "session_0000"
+    # (how, input, expected label) for queries 0..5
+    script = [
+        ("click", "#btn-left", 0.0),
+        ("key", "ArrowRight", 1.0),
+        ("click", "#btn-equal", 0.5),
+        ("key", "s", np.nan),
+        ("key", "ArrowDown", 0.5),
+        ("click", "#btn-right", 1.0),
+    ]
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            page = browser.new_page()
+            page.goto(teacher.url)
+            page.wait_for_selector('#stage[data-query="0"]', timeout=30_000)
+            assert page.inner_text("#task") == task
+            assert page.inner_text("#progress-session") == "this session: 0 / 6"
+            assert page.inner_text("#progress-overall") == "overall: 0 / 40 queries answered"
+            assert page.evaluate("document.getElementById('clip-left').naturalWidth") == 320  # SocialNav's frame width
+            for q, (how, what, _) in enumerate(script):
+                if how == "click":
+                    page.click(what)
+                else:
+                    page.keyboard.press(what)
+                if q + 1 < len(script):
+                    page.wait_for_selector(f'#stage[data-query="{q + 1}"]', timeout=30_000)
+                    # The page moved on only after the answer was on disk.
+                    assert len(answer_lines(session_dir)) == q + 1
+                    assert page.inner_text("#progress-session") == f"this session: {q + 1} / 6"
+            page.wait_for_selector("body.is-done", timeout=30_000)
+            browser.close()
+        thread.join(timeout=30)
+    finally:
+        teacher.close()
+    expected = np.array([label for _, _, label in script])
+    np.testing.assert_array_equal(out["labels"], expected)
+    lines = answer_lines(session_dir)
+    assert [line["choice"] for line in lines] == ["left", "right", "equal", "skip", "equal", "right"]
+    assert [line["label"] for line in lines] == [0.0, 1.0, 0.5, None, 0.5, 1.0]
+    assert json.loads((session_dir / "closed.json").read_text())["reason"] == "complete"
+    # The skipped query is dropped: 5 labeled pairs, and query 3 is not among them.
+    dataset = answered_dataset(tmp_path)
+    np.testing.assert_array_equal(dataset.labels, [0.0, 1.0, 0.5, 0.5, 1.0])
+    np.testing.assert_array_equal(dataset.segments(0).obs, seg0.obs[[0, 1, 2, 4, 5]])
+    assert dataset.teachers == ["human"]
+
+
+# ------------------------------------------------------------------------------------------------ SIGKILL
+def start_label_process(run_dir: Path) -> tuple[subprocess.Popen, int]:
+    code = "import sys; from sb3_sequel.teachers.human import label_main; sys.exit(label_main(sys.argv[1:]))"
+    proc = subprocess.Popen(
+        [sys.executable, "-u", "-c", code, str(run_dir), "--token", TOKEN],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True).start()  # type: ignore[union-attr]
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            line = lines.get(timeout=1)
+        except queue.Empty:
+            assert proc.poll() is None, "the label process died"
+            continue
+        if "label them at" in line:
+            return proc, urllib.parse.urlsplit(line.split("label them at ")[1].strip()).port  # type: ignore[return-value]
+    proc.kill()
+    raise AssertionError("the label process did not print its URL")
+
+
+def test_answers_survive_sigkill_and_restart_shows_only_the_rest(tmp_path: Path, queries) -> None:
+    seg0, seg1 = queries
+    store = LabelStore(tmp_path / "human")
+    store.create_session(seg0, seg1, env_id="SocialNav-v0", task="compare")
+    store.close()
+    session_dir = tmp_path / "human" / "session_0000"
+
+    proc, port = start_label_process(tmp_path)
+    try:
+        client = Client(port)
+        given = ["left", "right", "skip"]
+        for q, choice in enumerate(given):
+            status, body = client.json("GET", "/api/query")
+            assert (status, body["query"]) == (200, q)
+            assert client.request("GET", body["clips"]["left"])[0] == 200
+            assert client.answer(0, q, choice) == 200
+    finally:
+        proc.send_signal(signal.SIGKILL)  # in the middle of the session, no cleanup of any kind
+        proc.wait(timeout=10)
+    # Simulate being killed while writing the next answer: a torn last line.
+    with open(session_dir / "answers.jsonl", "a") as f:
+        f.write('{"query": 3, "cho')
+
+    proc, port = start_label_process(tmp_path)
+    try:
+        client = Client(port)
+        status, body = client.json("GET", "/api/status")
+        assert body["sessions"][0]["answered"] == 3 and body["progress"]["pending"] == 3
+        assert client.answer(0, 0, "right") == 409  # answered before the kill: kept, not asked again
+        shown = []
+        for choice in ["equal", "left", "right"]:
+            status, body = client.json("GET", "/api/query")
+            shown.append(body["query"])
+            assert client.answer(0, body["query"], choice) == 200
+        assert shown == [3, 4, 5]
+        assert proc.wait(timeout=30) == 0  # everything answered: `sb3-sequel label` ends by itself
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # The torn fragment stayed on a line of its own, skipped; the answers after it are whole lines.
+    text = (session_dir / "answers.jsonl").read_text().splitlines()
+    assert text[3] == '{"query": 3, "cho'
+    lines = [json.loads(line) for line in text[:3] + text[4:]]
+    assert [(line["query"], line["choice"]) for line in lines] == list(enumerate(given + ["equal", "left", "right"]))
+
+
+def test_a_complete_record_missing_only_its_newline_is_kept(tmp_path: Path, queries) -> None:
+    seg0, seg1 = queries
+    store = LabelStore(tmp_path / "human")
+    session = store.create_session(seg0[:3], seg1[:3], env_id="SocialNav-v0")
+    store.close()
+    (session.path / "answers.jsonl").write_text('{"query": 0, "choice": "equal", "label": 0.5, "time": 1.0}')
+    store = LabelStore(tmp_path / "human")
+    assert store.answer(0, 1, "left")["label"] == 0.0
+    store.close()
+    np.testing.assert_array_equal(LabelStore(tmp_path / "human", lock=False).sessions[0].labels(), [0.5, 0.0, np.nan])
+
+
+# ------------------------------------------------------------------------------------------------ safety
+@pytest.fixture()
+def server(tmp_path: Path, queries):
+    seg0, seg1 = queries
+    store = LabelStore(tmp_path / "human")
+    session = store.create_session(seg0[:3], seg1[:3], env_id="SocialNav-v0")
+    (tmp_path / "secret.txt").write_text("TOP SECRET")
+    (tmp_path / "human" / "secret.txt").write_text("TOP SECRET")
+    os.symlink(tmp_path / "secret.txt", session.path / "q0002_0.webp")  # a clip name that points outside
+    renderer = SegmentRenderer("SocialNav-v0")
+    clips = ClipWorker(store, lambda s: renderer)
+    clips.start()
+    srv = LabelServer(create_app(store, clips, TOKEN), TOKEN)
+    srv.start()
+    yield srv.port, store, session
+    srv.stop()
+    clips.stop()
+    store.close()
+
+
+def test_wrong_or_missing_token_is_rejected(server) -> None:
+    port, store, session = server
+    for client, path in (
+        (Client(port, None), "/api/query"),
+        (Client(port, "wrong-token-0123456789"), "/api/query"),
+        (Client(port, None), f"/api/query?token={TOKEN}x"),
+        (Client(port, None), "/"),
+        (Client(port, None), "/clips/session_0000/q0000_0.webp"),
+        (Client(port, "nope"), "/clips/session_0000/q0000_0.webp"),
+    ):
+        assert client.request("GET", path)[0] == 401, path
+    assert Client(port, None).request("POST", "/api/answer", {"session": 0, "query": 0, "choice": "left"})[0] == 401
+    assert session.answers == {} and answer_lines(session.path) == []
+    # The right token works in each of its three forms.
+    assert Client(port, None).request("GET", f"/api/query?token={TOKEN}")[0] == 200
+    assert Client(port, None).request("GET", "/api/query", headers={"Authorization": f"Bearer {TOKEN}"})[0] == 200
+    status, data = Client(port, None).request("GET", f"/clips/session_0000/q0000_0.webp?token={TOKEN}")
+    assert status == 200 and data[:4] == b"RIFF" and data[8:12] == b"WEBP"
+
+
+def test_forged_duplicate_and_malformed_answers_change_nothing(server) -> None:
+    port, store, session = server
+    client = Client(port)
+    assert client.answer(0, 1, "right") == 200
+    before = (session.path / "answers.jsonl").read_bytes()
+    rejected = {
+        409: [{"session": 0, "query": 1, "choice": "left"}],  # duplicate
+        404: [
+            {"session": 7, "query": 0, "choice": "left"},
+            {"session": 0, "query": 3, "choice": "left"},
+            {"session": 0, "query": -1, "choice": "left"},
+        ],  # forged
+        422: [
+            {"session": 0, "query": "0", "choice": "left"},
+            {"session": 0, "query": 0.0, "choice": "left"},
+            {"session": True, "query": 0, "choice": "left"},
+            {"session": 0, "query": 0, "choice": "LEFT"},
+            {"session": 0, "query": 0, "choice": "left", "label": 1},
+            {"session": 0, "query": 0},
+            '{"session": 0, "query": 0, "choice": "left"',
+            "[0, 0, 1]",
+        ],  # malformed
+    }
+    for status, bodies in rejected.items():
+        for body in bodies:
+            assert client.request("POST", "/api/answer", body)[0] == status, body
+    assert (session.path / "answers.jsonl").read_bytes() == before
+    assert list(session.answers) == [1]
+    store.close_session(session, "timeout")
+    assert client.answer(0, 0, "left") == 409  # closed session
+    assert (session.path / "answers.jsonl").read_bytes() == before
+
+
+def test_clips_are_served_only_from_the_run_directory(server) -> None:
+    port, store, session = server
+    client = Client(port)
+    for path in (
+        "/clips/../secret.txt",
+        "/clips/session_0000/../secret.txt",
+        "/clips/session_0000/../../secret.txt",
+        "/clips/%2e%2e/%2e%2e/secret.txt",
+        "/clips/session_0000/..%2f..%2fsecret.txt",
+        "/clips//etc/passwd",
+        "/clips/session_0000/queries.npz",
+        "/clips/session_0000/meta.json",
+        "/clips/session_0000/q0002_0.webp",
+        "/clips/session_0000/q0009_0.webp",
+        "/clips/session_0001/q0000_0.webp",
+        "/clips/session_0000/q0000_0.webp/../../secret.txt",
+    ):
+        status, data = client.request("GET", path)
+        assert status == 404 and b"SECRET" not in data and b"root:" not in data, path
+    assert client.request("GET", "/clips/session_0000/q0001_1.webp")[0] == 200
+
+
+# ------------------------------------------------------------------------------------------------ teacher
+def test_timeout_drops_unanswered_queries(tmp_path: Path, queries) -> None:
+    seg0, seg1 = queries
+    teacher, thread, out = start_teacher(tmp_path, seg0[:3], seg1[:3], timeout=2.0)
+    try:
+        client = Client(teacher.server.port)
+        assert client.answer(0, 1, "right") == 200
+        thread.join(timeout=30)
+        np.testing.assert_array_equal(out["labels"], [np.nan, 1.0, np.nan])
+        closed = json.loads((tmp_path / "human" / "session_0000" / "closed.json").read_text())
+        assert closed["reason"] == "timeout"
+        assert client.answer(0, 0, "left") == 404  # the session is over: nothing is served any more
+        assert client.json("GET", "/api/query")[1]["done"] is True
+    finally:
+        teacher.close()
+
+
+def test_restarted_run_resumes_the_open_session(tmp_path: Path, queries) -> None:
+    seg0, seg1 = queries
+    store = LabelStore(tmp_path / "human")
+    session = store.create_session(seg0[:3], seg1[:3], env_id="SocialNav-v0")
+    store.answer(session.index, 0, "right")
+    store.close()  # the training process "died" here
+    teacher, thread, out = start_teacher(tmp_path, seg0[:3], seg1[:3])
+    try:
+        client = Client(teacher.server.port)
+        for expected, choice in ((1, "left"), (2, "equal")):
+            assert client.json("GET", "/api/query")[1]["query"] == expected
+            assert client.answer(0, expected, choice) == 200
+        thread.join(timeout=30)
+    finally:
+        teacher.close()
+    np.testing.assert_array_equal(out["labels"], [1.0, 0.0, 0.5])
+    assert sorted(p.name for p in (tmp_path / "human").glob("session_*")) == ["session_0000"]
+
+
+def test_preference_callback_trains_on_human_answers(tmp_path: Path) -> None:
+    """The teacher inside the real loop: PPO on SocialNav, two sessions answered over HTTP by a script."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper
+
+    torch.set_num_threads(1)
+    # The timeout only bounds a failing test: the answering script below answers within milliseconds.
+    teacher = HumanTeacher(tmp_path, env_id="SocialNav-v0", token=TOKEN, timeout=60, verbose=False)
+    venv = PreferenceRewardWrapper(DummyVecEnv([lambda: with_render_state(gym.make("SocialNav-v0"))]))
+    callback = PreferenceCallback(
+        teacher,
+        max_feedback=4,
+        queries_per_session=2,
+        feedback_freq=64,
+        segment_length=8,
+        crop_window=0,
+        min_segments=4,
+        selection="uniform",
+        hidden_sizes=(16,),
+        reward_batch_size=4,
+        max_reward_steps=3,
+        eval_queries=0,
+        save_path=tmp_path,
+        seed=0,
+        verbose=0,
+    )
+    choices = iter(["left", "right", "skip", "left"])
+    done = threading.Event()
+
+    def answer_everything() -> None:
+        while not done.is_set():
+            if teacher.server is None:
+                time.sleep(0.05)
+                continue
+            client = Client(teacher.server.port)
+            status, q = client.json("GET", "/api/query")
+            if q["done"]:
+                time.sleep(0.05)
+                continue
+            assert client.answer(q["session"], q["query"], next(choices)) == 200
+
+    threading.Thread(target=answer_everything, daemon=True).start()
+    try:
+        PPO("MlpPolicy", venv, n_steps=64, batch_size=32, n_epochs=1, seed=0).learn(200, callback=callback)
+    finally:
+        done.set()
+        teacher.close()
+    assert callback.labels_used == 4 and callback.n_sessions == 2
+    np.testing.assert_array_equal(callback.dataset.labels, [0.0, 1.0, 0.0])  # the skipped query never entered D_l
+    assert callback.dataset.segments(0).states is not None  # render states travel into the preference data
+    assert sorted(p.name for p in (tmp_path / "human").glob("session_*")) == ["session_0000", "session_0001"]
+
+
+def test_arguments_are_checked(tmp_path: Path, queries) -> None:
+    seg0, seg1 = queries
+    with pytest.raises(ValueError, match="env_id"):
+        HumanTeacher(tmp_path)
+    with pytest.raises(ValueError, match="timeout"):
+        HumanTeacher(tmp_path, env_id="SocialNav-v0", timeout=0)
+    bare = Segments(seg0.obs, seg0.actions, seg0.rewards, seg0.mask, None)
+    with pytest.raises(ValueError, match="with_render_state"):
+        HumanTeacher(tmp_path, env_id="SocialNav-v0", verbose=False).label(bare, bare)
+    assert label_main([str(tmp_path / "missing")]) == 2
+    (tmp_path / "human").mkdir(exist_ok=True)
+    assert label_main([str(tmp_path)]) == 0  # nothing pending
+    shutil.rmtree(tmp_path / "human")
