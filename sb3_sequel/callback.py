@@ -92,7 +92,10 @@ class PreferenceCallback(BaseCallback):
     :param vae_latent_dim: latent size of the segment VAE
     :param vae_beta: β of the VAE loss (Eq. 5)
     :param vae_epochs: VAE fine-tuning epochs over D_σ per session
-    :param vae_max_steps: cap on VAE gradient steps per session
+    :param vae_max_steps: cap on VAE gradient steps per session (5× epochs and steps for the first fit)
+    :param vae_max_error: synthesize only while the VAE's reconstruction error on D_σ (MSE in normalized units,
+        decoding the encoder mean; 1 is what predicting the mean segment gets) is at most this: a decoder that
+        cannot reproduce segments yet would turn labeled queries into noise carrying confident labels
     :param eval_queries: fresh pairs judged by the oracle to measure accuracy each session (0: off)
     :param relabel_buffer: relabel an off-policy replay buffer with the new reward after each session
     :param background_training: after the first session, train the reward model in a background thread (on the
@@ -143,6 +146,7 @@ class PreferenceCallback(BaseCallback):
         vae_beta: float = 0.1,
         vae_epochs: int = 10,
         vae_max_steps: int = 100,
+        vae_max_error: float = 0.5,
         eval_queries: int = 1000,
         relabel_buffer: bool = True,
         background_training: bool = True,
@@ -245,6 +249,8 @@ class PreferenceCallback(BaseCallback):
         self.vae_beta = float(vae_beta)
         self.vae_epochs = int(vae_epochs)
         self.vae_max_steps = int(vae_max_steps)
+        check_range("vae_max_error", vae_max_error, 0.0, None, low_inclusive=False)
+        self.vae_max_error = float(vae_max_error)
         self.eval_queries = int(eval_queries)
         self.relabel_buffer = bool(relabel_buffer)
         self.background_training = bool(background_training)
@@ -405,10 +411,16 @@ class PreferenceCallback(BaseCallback):
         self.teacher.set_margin(float(np.mean(judged.returns())))
         self.teacher.set_progress(self.labels_used, self.max_feedback)
 
+        vae_ready = False
         if self.vae is not None:
             all_segments = self.buffer.all()
-            fit = self.vae.fit(all_segments.features(), all_segments.mask, epochs=self.vae_epochs, max_steps=self.vae_max_steps)
+            # the first fit starts from scratch and gets a larger budget; later sessions fine-tune
+            first = int(self.vae.n_updates) == 0
+            fit = self.vae.fit(all_segments.features(), all_segments.mask, epochs=self.vae_epochs * (5 if first else 1),
+                               max_steps=self.vae_max_steps * (5 if first else 1))
             stats.update({f"vae_{k}": float(v) for k, v in fit.items()})
+            stats["vae_reconstruction_error"] = self.vae.reconstruction_error(all_segments.features(), all_segments.mask)
+            vae_ready = stats["vae_reconstruction_error"] <= self.vae_max_error
 
         n_queries = min(self.queries_per_session, self.labels_left)
         i0, i1 = select_queries(judged, n_queries, self.selection, self.reward_model, self.rng, self.oversample,
@@ -428,7 +440,9 @@ class PreferenceCallback(BaseCallback):
         stats["D_l_size"] = float(len(self.dataset))
 
         sources: list[UnlabeledSource] = []
-        if self.use_latent_interpolation and len(answered):
+        if self.use_latent_interpolation and len(answered) and not vae_ready:
+            stats["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
+        if self.use_latent_interpolation and len(answered) and vae_ready:
             pairs, syn = synthesize(self.vae, self.reward_model, new0.features(), new0.mask, new1.features(), new1.mask,
                                     new_labels, self.tau, self.delta, generator=self.torch_generator)
             self.synthesized.add(pairs)
