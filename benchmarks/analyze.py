@@ -69,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     os.makedirs(args.out, exist_ok=True)
     runs = find_runs([os.path.join(args.suite, "logs")])
     wall = walls(args.suite)
+
     # the run's tag (method or ablation variant) is the folder name below the env: logs/<env>/<tag>/seed<k>/...
     def tag_of(run) -> str:
         rel = os.path.relpath(run.path, os.path.join(args.suite, "logs")).split(os.sep)
@@ -81,13 +82,22 @@ def main(argv: list[str] | None = None) -> int:
         if len(ret) == 0:
             continue
         tag = tag_of(run)
-        final = float(np.mean(ret[-args.last:]))
+        final = float(np.mean(ret[-args.last :]))
         hist = (run.progress() or {}).get("history", [])
         accs = [h["eval_accuracy"] for h in hist if "eval_accuracy" in h and h["eval_accuracy"] == h["eval_accuracy"]]
-        rows.append({"env": run.env, "method": tag, "seed": run.seed, "final_return": round(final, 2),
-                     "episodes": len(ret), "timesteps": int(steps[-1]), "labels": run.labels_used() or 0,
-                     "final_accuracy": round(accs[-1], 4) if accs else "",
-                     "wall_seconds": wall.get((run.env, tag, run.seed), "")})
+        rows.append(
+            {
+                "env": run.env,
+                "method": tag,
+                "seed": run.seed,
+                "final_return": round(final, 2),
+                "episodes": len(ret),
+                "timesteps": int(steps[-1]),
+                "labels": run.labels_used() or 0,
+                "final_accuracy": round(accs[-1], 4) if accs else "",
+                "wall_seconds": wall.get((run.env, tag, run.seed), ""),
+            }
+        )
         groups[(run.env, tag)].append(run)
     with open(os.path.join(args.out, "runs.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, list(rows[0]))
@@ -101,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         env_rows = [r for r in rows if r["env"] == env]
         ref_rows = [r for r in env_rows if r["method"] == "true"]
         ref = float(np.mean([r["final_return"] for r in ref_rows])) if ref_rows else float("nan")
-        ref_wall = float(np.mean([r["wall_seconds"] for r in ref_rows if r["wall_seconds"] != ""])) if ref_rows else float("nan")
+        ref_wall = (
+            float(np.mean([r["wall_seconds"] for r in ref_rows if r["wall_seconds"] != ""])) if ref_rows else float("nan")
+        )
         tags = sorted({r["method"] for r in env_rows}, key=lambda t: (ORDER.index(t) if t in ORDER else 99, t))
         for tag in tags:
             sel = [r for r in env_rows if r["method"] == tag]
@@ -122,28 +134,37 @@ def main(argv: list[str] | None = None) -> int:
                     to80 = int(np.mean([labels_at(run, t) or 0 for run in groups[(env, tag)]]))
                 else:
                     to80 = "not reached"
-            table.append({
-                "env": env, "method": tag, "seeds": len(sel),
-                "final_return": f"{finals.mean():.1f} ± {se:.1f}",
-                "normalized": f"{(finals.mean() - rnd) / (ref - rnd):.2f}" if ref == ref and ref != rnd else "",
-                "labels_to_80%": to80 if tag != "true" else "",
-                "final_accuracy": f"{100 * np.mean(accs):.1f}%" if accs else "",
-                "wall_vs_true": f"{np.mean(wall_s) / ref_wall:.2f}×" if wall_s and ref_wall == ref_wall else "",
-                "random_return": f"{rnd:.1f}",
-            })
+            table.append(
+                {
+                    "env": env,
+                    "method": tag,
+                    "seeds": len(sel),
+                    "final_return": f"{finals.mean():.1f} ± {se:.1f}",
+                    "normalized": f"{(finals.mean() - rnd) / (ref - rnd):.2f}" if ref == ref and ref != rnd else "",
+                    "labels_to_80%": to80 if tag != "true" else "",
+                    "final_accuracy": f"{100 * np.mean(accs):.1f}%" if accs else "",
+                    "wall_vs_true": f"{np.mean(wall_s) / ref_wall:.2f}×" if wall_s and ref_wall == ref_wall else "",
+                    "random_return": f"{rnd:.1f}",
+                }
+            )
     with open(os.path.join(args.out, "summary.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, list(table[0]))
         w.writeheader()
         w.writerows(table)
     with open(os.path.join(args.out, "summary.md"), "w") as f:
-        f.write("| env | method | seeds | final true return (mean ± s.e.) | normalized | labels to 80% of reference | "
-                "final reward accuracy | wall-clock vs true |\n|---|---|---|---|---|---|---|---|\n")
+        f.write(
+            "| env | method | seeds | final true return (mean ± s.e.) | normalized | labels to 80% of reference | "
+            "final reward accuracy | wall-clock vs true |\n|---|---|---|---|---|---|---|---|\n"
+        )
         for t in table:
-            f.write(f"| {t['env']} | {t['method']} | {t['seeds']} | {t['final_return']} | {t['normalized']} | "
-                    f"{t['labels_to_80%']} | {t['final_accuracy']} | {t['wall_vs_true']} |\n")
+            f.write(
+                f"| {t['env']} | {t['method']} | {t['seeds']} | {t['final_return']} | {t['normalized']} | "
+                f"{t['labels_to_80%']} | {t['final_accuracy']} | {t['wall_vs_true']} |\n"
+            )
         f.write("\nRandom-policy returns: " + ", ".join(sorted({f"{t['env']} {t['random_return']}" for t in table})) + "\n")
     plot([os.path.join(args.suite, "logs")], out_dir=args.out)
-    print(open(os.path.join(args.out, "summary.md")).read())
+    with open(os.path.join(args.out, "summary.md")) as f:
+        print(f.read())
     return 0
 
 

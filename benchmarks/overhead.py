@@ -46,16 +46,20 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
         env = PreferenceRewardWrapper(env, reward_model=reward_model_path)
     elif config.startswith("loop_"):
         env = PreferenceRewardWrapper(env)
-        callback = PreferenceCallback(ScriptedTeacher(), max_feedback=1000, augmentation=config[5:], save_path=run_dir,
-                                      seed=0, verbose=0, **profile)
+        callback = PreferenceCallback(
+            ScriptedTeacher(), max_feedback=1000, augmentation=config[5:], save_path=run_dir, seed=0, verbose=0, **profile
+        )
     model = PPO("MlpPolicy", env, seed=0, verbose=0)
     start = time.perf_counter()
     model.learn(timesteps, callback=callback)
     seconds = time.perf_counter() - start
     extra = {}
     if callback is not None:
-        extra = {"sessions": callback.n_sessions, "labels": callback.labels_used,
-                 "session_seconds": sum(h["session_seconds"] for h in callback.history)}
+        extra = {
+            "sessions": callback.n_sessions,
+            "labels": callback.labels_used,
+            "session_seconds": sum(h["session_seconds"] for h in callback.history),
+        }
         if config == "loop_none":
             callback.reward_model.save(reward_model_path)
     return seconds, extra
@@ -77,7 +81,9 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for config in order:
         seconds, extra = run(config, args.timesteps, args.env, rm_path, os.path.join(tmp, config), PROFILES[args.profile])
-        rows.append({"config": config, "seconds": round(seconds, 2), "steps_per_second": round(args.timesteps / seconds, 1), **extra})
+        rows.append(
+            {"config": config, "seconds": round(seconds, 2), "steps_per_second": round(args.timesteps / seconds, 1), **extra}
+        )
         print(rows[-1], flush=True)
     base = next((r["seconds"] for r in rows if r["config"] == "plain"), None)
     for r in rows:
@@ -90,13 +96,17 @@ def main(argv: list[str] | None = None) -> None:
         w.writerows(rows)
     cmd = "python benchmarks/overhead.py " + " ".join(argv if argv is not None else sys.argv[1:])
     with open(os.path.join(args.out, "overhead.md"), "w") as f:
-        f.write(f"Command: `{cmd.strip()}`  \nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps, "
-                f"reward profile {args.profile}\n\n")
+        f.write(
+            f"Command: `{cmd.strip()}`  \nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+            f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps, "
+            f"reward profile {args.profile}\n\n"
+        )
         f.write("| config | seconds | steps/s | × plain PPO | sessions | session seconds |\n|---|---|---|---|---|---|\n")
         for r in rows:
-            f.write(f"| {r['config']} | {r['seconds']} | {r['steps_per_second']} | {r['ratio_vs_plain']} | "
-                    f"{r.get('sessions', '')} | {round(r['session_seconds'], 1) if 'session_seconds' in r else ''} |\n")
+            f.write(
+                f"| {r['config']} | {r['seconds']} | {r['steps_per_second']} | {r['ratio_vs_plain']} | "
+                f"{r.get('sessions', '')} | {round(r['session_seconds'], 1) if 'session_seconds' in r else ''} |\n"
+            )
 
 
 if __name__ == "__main__":

@@ -35,8 +35,15 @@ from typing import Any
 
 METHODS = ("true", "pref", "surf", "sequel")
 MUJOCO = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
-ALL_ENVS = (*MUJOCO, "Swimmer-v5", "Reacher-v5", "MetaWorld-door-close-v3", "MetaWorld-drawer-close-v3",
-            "MetaWorld-window-close-v3", "MetaWorld-reach-v3")
+ALL_ENVS = (
+    *MUJOCO,
+    "Swimmer-v5",
+    "Reacher-v5",
+    "MetaWorld-door-close-v3",
+    "MetaWorld-drawer-close-v3",
+    "MetaWorld-window-close-v3",
+    "MetaWorld-reach-v3",
+)
 
 #: Reward-model settings for a 2-core CPU, the same for every preference method: SURF's 3-layer ensemble at width 64
 #: (3×256 costs ~0.5 s per step on one core, ~5× that with μ = 4), batch 64, at most 50 steps per session.
@@ -69,8 +76,17 @@ def tier_runs(tier: str) -> list[dict[str, Any]]:
         }
         for tag, (method, pref) in variants.items():
             for seed in range(3):
-                runs.append(dict(env="Hopper-v5", method=method, seed=seed, n=100_000,
-                                 pref=[*CPU_PROFILE, *QUICK_SCHEDULE, *pref], extra=["--max-feedback", "400"], tag=tag))
+                runs.append(
+                    dict(
+                        env="Hopper-v5",
+                        method=method,
+                        seed=seed,
+                        n=100_000,
+                        pref=[*CPU_PROFILE, *QUICK_SCHEDULE, *pref],
+                        extra=["--max-feedback", "400"],
+                        tag=tag,
+                    )
+                )
     elif tier == "socialnav":
         for method in METHODS:
             for seed in range(3):
@@ -88,8 +104,26 @@ def run_name(run: dict[str, Any]) -> str:
 
 def command(run: dict[str, Any], out: str) -> list[str]:
     folder = os.path.join(out, "logs", run["env"], run["tag"], f"seed{run['seed']}")
-    cmd = ["sb3-sequel", "train", "--env", run["env"], "--method", run["method"], "--seed", str(run["seed"]),
-           "-n", str(run["n"]), "-f", folder, "--no-progress", "--eval-freq", "-1", "--num-threads", "1", *run["extra"]]
+    cmd = [
+        "sb3-sequel",
+        "train",
+        "--env",
+        run["env"],
+        "--method",
+        run["method"],
+        "--seed",
+        str(run["seed"]),
+        "-n",
+        str(run["n"]),
+        "-f",
+        folder,
+        "--no-progress",
+        "--eval-freq",
+        "-1",
+        "--num-threads",
+        "1",
+        *run["extra"],
+    ]
     if run["pref"]:
         cmd += ["--pref", *run["pref"]]
     return cmd
@@ -113,9 +147,15 @@ def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
     start = time.time()
     with open(log_path, "w") as log:
         proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": "osmesa"})
-    record = {**run, "command": " ".join(cmd), "returncode": proc.returncode, "wall_seconds": round(time.time() - start, 1),
-              "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)), "versions": versions(),
-              "machine": {"processor": platform.processor() or platform.machine(), "cores": os.cpu_count()}}
+    record = {
+        **run,
+        "command": " ".join(cmd),
+        "returncode": proc.returncode,
+        "wall_seconds": round(time.time() - start, 1),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)),
+        "versions": versions(),
+        "machine": {"processor": platform.processor() or platform.machine(), "cores": os.cpu_count()},
+    }
     if proc.returncode == 0:
         os.makedirs(os.path.dirname(status_path), exist_ok=True)
         with open(status_path, "w") as f:
@@ -138,7 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     todo = [r for r in runs if not os.path.exists(os.path.join(out, "status", run_name(r) + ".json"))]
     # the slowest runs first, so that the last ones to finish are short
     todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
-    print(f"{len(runs)} runs in tier {args.tier}, {len(runs) - len(todo)} already done, {len(todo)} to run with {args.jobs} jobs")
+    print(
+        f"{len(runs)} runs in tier {args.tier}, {len(runs) - len(todo)} already done, {len(todo)} to run with {args.jobs} jobs"
+    )
     if args.dry_run:
         for r in todo:
             print(" ".join(command(r, out)))

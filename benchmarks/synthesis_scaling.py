@@ -61,11 +61,28 @@ def main(argv: list[str] | None = None) -> None:
         # a tau above every confidence makes each query run through all 19 ζ steps: the worst case
         for name, tau in (("paper tau", args.tau), ("all 19 steps", 1.01)):
             start = time.perf_counter()
-            pairs, stats = synthesize(vae, model, feats[i0], mask[i0], feats[i1], mask[i1], labels, tau=tau, delta=0.025,
-                                      generator=torch.Generator().manual_seed(0))
+            pairs, stats = synthesize(
+                vae,
+                model,
+                feats[i0],
+                mask[i0],
+                feats[i1],
+                mask[i1],
+                labels,
+                tau=tau,
+                delta=0.025,
+                generator=torch.Generator().manual_seed(0),
+            )
             seconds = time.perf_counter() - start
-            rows.append({"queries": q, "case": name, "seconds": round(seconds, 3), "pairs": len(pairs),
-                         "per_query_ms": round(1000 * seconds / q, 2)})
+            rows.append(
+                {
+                    "queries": q,
+                    "case": name,
+                    "seconds": round(seconds, 3),
+                    "pairs": len(pairs),
+                    "per_query_ms": round(1000 * seconds / q, 2),
+                }
+            )
             print(rows[-1], flush=True)
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "synthesis_scaling.csv"), "w", newline="") as f:
@@ -73,8 +90,10 @@ def main(argv: list[str] | None = None) -> None:
         w.writeheader()
         w.writerows(rows)
     with open(os.path.join(args.out, "synthesis_scaling.md"), "w") as f:
-        f.write(f"Command: `python benchmarks/synthesis_scaling.py --queries {' '.join(map(str, args.queries))}`; one torch "
-                f"thread, reward ensemble 3 × {args.hidden}, VAE defaults, Hopper-v5 segments of 50 steps\n\n")
+        f.write(
+            f"Command: `python benchmarks/synthesis_scaling.py --queries {' '.join(map(str, args.queries))}`; one torch "
+            f"thread, reward ensemble 3 × {args.hidden}, VAE defaults, Hopper-v5 segments of 50 steps\n\n"
+        )
         f.write("| queries | case | seconds | synthesized pairs | ms per query |\n|---|---|---|---|---|\n")
         for r in rows:
             f.write(f"| {r['queries']} | {r['case']} | {r['seconds']} | {r['pairs']} | {r['per_query_ms']} |\n")

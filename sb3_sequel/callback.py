@@ -114,7 +114,7 @@ class PreferenceCallback(BaseCallback):
 
     def __init__(
         self,
-        teacher: Teacher | None = None,
+        teacher: Teacher | str | dict[str, Any] | None = None,
         max_feedback: int = 1000,
         queries_per_session: int = 50,
         feedback_freq: int = 20_000,
@@ -187,8 +187,11 @@ class PreferenceCallback(BaseCallback):
         check_range("min_segments", min_segments, 2, None, integer=True)
         check_choice("augmentation", augmentation, AUGMENTATIONS)
         use_pl, use_crop, use_interp = AUGMENTATION_SWITCHES[augmentation]
-        for name, value in (("pseudo_labels", pseudo_labels), ("temporal_crop", temporal_crop),
-                            ("latent_interpolation", latent_interpolation)):
+        for name, value in (
+            ("pseudo_labels", pseudo_labels),
+            ("temporal_crop", temporal_crop),
+            ("latent_interpolation", latent_interpolation),
+        ):
             if value is not None and not isinstance(value, bool):
                 raise ValueError(f"{name} must be True, False or None, got {value!r}")
         self.use_pseudo_labels = use_pl if pseudo_labels is None else pseudo_labels
@@ -310,23 +313,43 @@ class PreferenceCallback(BaseCallback):
                 self.reward_model = wrapper.reward_model  # type: ignore[attr-defined]
             else:
                 self.reward_model = RewardModel(
-                    fl.obs_dim, fl.act_dim, self.n_members, self.hidden_sizes, self.reward_lr, self.reward_batch_size,
-                    seed=self.seed, device=self.device, space_description=fl.describe(),
+                    fl.obs_dim,
+                    fl.act_dim,
+                    self.n_members,
+                    self.hidden_sizes,
+                    self.reward_lr,
+                    self.reward_batch_size,
+                    seed=self.seed,
+                    device=self.device,
+                    space_description=fl.describe(),
                 )
         if self.buffer is None:
             self.buffer = SegmentBuffer(self.buffer_capacity, self.stored_length, fl.obs_dim, fl.act_dim)
             self.dataset = PreferenceDataset(self.stored_length, fl.obs_dim, fl.act_dim, fl.describe())
         wrapper.recorder = SegmentRecorder(wrapper.num_envs, self.buffer)  # type: ignore[attr-defined]
         self.trainer = RewardTrainer(
-            self.reward_model, self.segment_length, self.crop_window, self.reward_epochs, self.max_reward_steps,
-            mu=self.mu, lambda_u=self.lambda_u,
+            self.reward_model,
+            self.segment_length,
+            self.crop_window,
+            self.reward_epochs,
+            self.max_reward_steps,
+            mu=self.mu,
+            lambda_u=self.lambda_u,
         )
-        self.crop = TemporalCrop(self.segment_length, self.crop_window, self.torch_generator) if self.use_temporal_crop else None
+        self.crop = (
+            TemporalCrop(self.segment_length, self.crop_window, self.torch_generator) if self.use_temporal_crop else None
+        )
         if self.use_latent_interpolation and self.vae is None:
             from sb3_sequel.vae import SegmentVAE
 
-            self.vae = SegmentVAE(fl.obs_dim + fl.act_dim, self.stored_length, latent_dim=self.vae_latent_dim,
-                                  beta=self.vae_beta, device=self.device, seed=self.seed)
+            self.vae = SegmentVAE(
+                fl.obs_dim + fl.act_dim,
+                self.stored_length,
+                latent_dim=self.vae_latent_dim,
+                beta=self.vae_beta,
+                device=self.device,
+                seed=self.seed,
+            )
         self.save_path = self._resolve_save_path()
         if self.resume_from is not None and not self._resumed:
             self._restore(self.resume_from)
@@ -416,15 +439,20 @@ class PreferenceCallback(BaseCallback):
             all_segments = self.buffer.all()
             # the first fit starts from scratch and gets a larger budget; later sessions fine-tune
             first = int(self.vae.n_updates) == 0
-            fit = self.vae.fit(all_segments.features(), all_segments.mask, epochs=self.vae_epochs * (5 if first else 1),
-                               max_steps=self.vae_max_steps * (5 if first else 1))
+            fit = self.vae.fit(
+                all_segments.features(),
+                all_segments.mask,
+                epochs=self.vae_epochs * (5 if first else 1),
+                max_steps=self.vae_max_steps * (5 if first else 1),
+            )
             stats.update({f"vae_{k}": float(v) for k, v in fit.items()})
             stats["vae_reconstruction_error"] = self.vae.reconstruction_error(all_segments.features(), all_segments.mask)
             vae_ready = stats["vae_reconstruction_error"] <= self.vae_max_error
 
         n_queries = min(self.queries_per_session, self.labels_left)
-        i0, i1 = select_queries(judged, n_queries, self.selection, self.reward_model, self.rng, self.oversample,
-                                self.uniform_fraction)
+        i0, i1 = select_queries(
+            judged, n_queries, self.selection, self.reward_model, self.rng, self.oversample, self.uniform_fraction
+        )
         seg0, seg1 = pool[i0], pool[i1]
         labels = np.asarray(self.teacher.label(seg0.window(w, l), seg1.window(w, l)), dtype=np.float64)
         if labels.shape != (n_queries,):
@@ -432,8 +460,9 @@ class PreferenceCallback(BaseCallback):
         self.labels_used += n_queries
         answered = np.flatnonzero(~np.isnan(labels))
         new0, new1, new_labels = seg0[answered], seg1[answered], labels[answered].astype(np.float32)
-        self.dataset.add(new0, new1, new_labels, teacher=self.teacher.name, timestep=self.num_timesteps,
-                         session=self.n_sessions)
+        self.dataset.add(
+            new0, new1, new_labels, teacher=self.teacher.name, timestep=self.num_timesteps, session=self.n_sessions
+        )
         stats["labels_used"] = float(self.labels_used)
         stats["labels_left"] = float(self.labels_left)
         stats["labels_answered"] = float(len(answered))
@@ -443,16 +472,27 @@ class PreferenceCallback(BaseCallback):
         if self.use_latent_interpolation and len(answered) and not vae_ready:
             stats["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
         if self.use_latent_interpolation and len(answered) and vae_ready:
-            pairs, syn = synthesize(self.vae, self.reward_model, new0.features(), new0.mask, new1.features(), new1.mask,
-                                    new_labels, self.tau, self.delta, generator=self.torch_generator)
+            pairs, syn = synthesize(
+                self.vae,
+                self.reward_model,
+                new0.features(),
+                new0.mask,
+                new1.features(),
+                new1.mask,
+                new_labels,
+                self.tau,
+                self.delta,
+                generator=self.torch_generator,
+            )
             self.synthesized.add(pairs)
             self.synthesized.last_stats = syn
         if self.use_latent_interpolation:
             sources.append(self.synthesized)
         if self.use_pseudo_labels:
             feats = pool.features()
-            sources.append(PseudoLabeler(uniform_pool(feats, pool.mask, self.unlabeled_ratio * n_queries, self.rng),
-                                         self.tau, l, w))
+            sources.append(
+                PseudoLabeler(uniform_pool(feats, pool.mask, self.unlabeled_ratio * n_queries, self.rng), self.tau, l, w)
+            )
 
         d0, d1 = self.dataset.segments(0), self.dataset.segments(1)
         labeled = PairTensors.from_numpy(d0.features(), d0.mask, d1.features(), d1.mask, self.dataset.labels)
@@ -467,8 +507,9 @@ class PreferenceCallback(BaseCallback):
         stats.update(self.trainer.train(labeled, sources, self.crop))
         return self._finish_session(stats, sources, t0)
 
-    def _start_background(self, labeled: PairTensors, sources: list[UnlabeledSource], stats: dict[str, float],
-                          t0: float) -> None:
+    def _start_background(
+        self, labeled: PairTensors, sources: list[UnlabeledSource], stats: dict[str, float], t0: float
+    ) -> None:
         """Train on the second core while the agent keeps collecting with the published reward."""
         assert self.reward_model is not None
         self.reward_model.auto_publish = False
@@ -498,8 +539,9 @@ class PreferenceCallback(BaseCallback):
         stats["background_wait_seconds"] = time.perf_counter() - wait
         self._finish_session(stats, sources, t0, background=True)
 
-    def _finish_session(self, stats: dict[str, float], sources: list[UnlabeledSource], t0: float,
-                        background: bool = False) -> dict[str, float]:
+    def _finish_session(
+        self, stats: dict[str, float], sources: list[UnlabeledSource], t0: float, background: bool = False
+    ) -> dict[str, float]:
         assert self.reward_model is not None
         self.reward_model.publish()
         if self.wrapper is not None and self.wrapper.reward_model is not self.reward_model:
@@ -511,8 +553,9 @@ class PreferenceCallback(BaseCallback):
         stats["sessions"] = float(self.n_sessions)
         stats["published_at"] = float(self.num_timesteps)
         # in the background the session's cost to the agent is the time spent outside the training thread
-        stats["session_seconds"] = (stats["prepare_seconds"] + stats["background_wait_seconds"]) if background \
-            else time.perf_counter() - t0
+        stats["session_seconds"] = (
+            (stats["prepare_seconds"] + stats["background_wait_seconds"]) if background else time.perf_counter() - t0
+        )
         stats.pop("prepare_seconds", None)
         for key, value in stats.items():
             self.logger.record(f"preference/{key}", value)
@@ -521,9 +564,12 @@ class PreferenceCallback(BaseCallback):
         self.checkpoint()
         if self.verbose:
             acc = stats.get("eval_accuracy", float("nan"))
-            print(f"[sb3-sequel] session {self.n_sessions} at {int(stats['timesteps'])} steps: {self.labels_used}/{self.max_feedback} "
-                  f"labels, loss {stats.get('loss', float('nan')):.3f}, train acc {stats.get('train_accuracy', float('nan')):.3f}, "
-                  f"eval acc {acc:.3f}, {stats['session_seconds']:.1f}s")
+            print(
+                f"[sb3-sequel] session {self.n_sessions} at {int(stats['timesteps'])} steps: "
+                f"{self.labels_used}/{self.max_feedback} labels, loss {stats.get('loss', float('nan')):.3f}, "
+                f"train acc {stats.get('train_accuracy', float('nan')):.3f}, eval acc {acc:.3f}, "
+                f"{stats['session_seconds']:.1f}s"
+            )
         return stats
 
     def _fresh_slots(self) -> np.ndarray:
@@ -552,8 +598,9 @@ class PreferenceCallback(BaseCallback):
         n_envs = rb.n_envs
         obs = rb.observations
         if isinstance(obs, dict):
-            flat_obs = self.wrapper.flattener.flatten_obs({k: v[:n].reshape(n * n_envs, *v.shape[2:]) for k, v in obs.items()},
-                                                          n * n_envs)
+            flat_obs = self.wrapper.flattener.flatten_obs(
+                {k: v[:n].reshape(n * n_envs, *v.shape[2:]) for k, v in obs.items()}, n * n_envs
+            )
         else:
             flat_obs = self.wrapper.flattener.flatten_obs(obs[:n].reshape(n * n_envs, *obs.shape[2:]), n * n_envs)
         actions = rb.actions[:n].reshape(n * n_envs, -1)
@@ -603,8 +650,15 @@ class PreferenceCallback(BaseCallback):
     def _teacher_description(self) -> dict[str, Any] | None:
         t = self.teacher
         if isinstance(t, ScriptedTeacher):
-            return {"preset": t.preset, "beta": t.beta, "gamma": t.gamma, "eps_mistake": t.eps_mistake,
-                    "eps_skip": t.eps_skip, "eps_equal": t.eps_equal, "seed": t.seed}
+            return {
+                "preset": t.preset,
+                "beta": t.beta,
+                "gamma": t.gamma,
+                "eps_mistake": t.eps_mistake,
+                "eps_skip": t.eps_skip,
+                "eps_equal": t.eps_equal,
+                "seed": t.seed,
+            }
         return None
 
     def checkpoint(self) -> int | None:
@@ -612,8 +666,11 @@ class PreferenceCallback(BaseCallback):
         if self.save_path is None or self.reward_model is None or self.buffer is None or self.dataset is None:
             return None
         buf = self.buffer
-        rngs: dict[str, Any] = {"callback": self.rng.bit_generator.state, "oracle": self.oracle.rng.bit_generator.state,
-                                "torch": self.torch_generator.get_state()}
+        rngs: dict[str, Any] = {
+            "callback": self.rng.bit_generator.state,
+            "oracle": self.oracle.rng.bit_generator.state,
+            "torch": self.torch_generator.get_state(),
+        }
         teacher_rng = getattr(self.teacher, "rng", None)
         if isinstance(teacher_rng, np.random.Generator):
             rngs["teacher"] = teacher_rng.bit_generator.state
@@ -623,14 +680,25 @@ class PreferenceCallback(BaseCallback):
             "progress": self._progress(),
             "rng": rngs,
             "reward_model": self.reward_model.state(),
-            "buffer": {"obs": buf.obs, "actions": buf.actions, "rewards": buf.rewards, "mask": buf.mask, "states": buf.states,
-                       "serial": buf.serial, "total_added": buf.total_added},
+            "buffer": {
+                "obs": buf.obs,
+                "actions": buf.actions,
+                "rewards": buf.rewards,
+                "mask": buf.mask,
+                "states": buf.states,
+                "serial": buf.serial,
+                "total_added": buf.total_added,
+            },
             "synthesized": self.synthesized.state(),
             "n_labeled": len(self.dataset),
         }
-        return write_checkpoint(os.path.join(self.save_path, "checkpoint"), state, model=self.model, vae=self.vae,
-                                extra={"labels_used": self.labels_used, "num_timesteps": self.num_timesteps,
-                                       "sessions": self.n_sessions})
+        return write_checkpoint(
+            os.path.join(self.save_path, "checkpoint"),
+            state,
+            model=self.model,
+            vae=self.vae,
+            extra={"labels_used": self.labels_used, "num_timesteps": self.num_timesteps, "sessions": self.n_sessions},
+        )
 
     def _restore(self, run_dir: str) -> None:
         assert self.buffer is not None and self.wrapper is not None
@@ -642,8 +710,10 @@ class PreferenceCallback(BaseCallback):
         self.trainer.model = self.reward_model
         b = state["buffer"]
         if b["obs"].shape[1:] != self.buffer.obs.shape[1:]:
-            raise ValueError(f"the checkpoint in {run_dir} stores segments of shape {b['obs'].shape[1:]}, this run needs "
-                             f"{self.buffer.obs.shape[1:]} (segment_length/crop_window or the env changed)")
+            raise ValueError(
+                f"the checkpoint in {run_dir} stores segments of shape {b['obs'].shape[1:]}, this run needs "
+                f"{self.buffer.obs.shape[1:]} (segment_length/crop_window or the env changed)"
+            )
         self.buffer = SegmentBuffer(b["obs"].shape[0], b["obs"].shape[1], b["obs"].shape[2], b["actions"].shape[2])
         for key in ("obs", "actions", "rewards", "mask", "states", "serial"):
             setattr(self.buffer, key, b[key])
@@ -668,8 +738,14 @@ class PreferenceCallback(BaseCallback):
             with open(progress_path) as f:
                 on_disk = json.load(f)
             if on_disk.get("labels_used", 0) > progress["labels_used"]:
-                latest = {**progress, **{k: on_disk[k] for k in ("labels_used", "sessions", "next_session_at",
-                                                                 "last_session_serial") if k in on_disk}}
+                latest = {
+                    **progress,
+                    **{
+                        k: on_disk[k]
+                        for k in ("labels_used", "sessions", "next_session_at", "last_session_serial")
+                        if k in on_disk
+                    },
+                }
         self.labels_used = int(latest["labels_used"])
         self.n_sessions = int(latest["sessions"])
         self.next_session_at = int(latest["next_session_at"])
@@ -683,7 +759,9 @@ class PreferenceCallback(BaseCallback):
         self._resumed = True
 
     @classmethod
-    def load(cls, run_dir: str | os.PathLike, teacher: Teacher | str | dict | None = None, **overrides: Any) -> PreferenceCallback:
+    def load(
+        cls, run_dir: str | os.PathLike, teacher: Teacher | str | dict | None = None, **overrides: Any
+    ) -> PreferenceCallback:
         """A callback that continues the run saved in ``run_dir`` (its settings, schedule, data and models).
 
         A scripted teacher is rebuilt from the checkpoint; any other teacher (e.g. a :class:`HumanTeacher`) must be

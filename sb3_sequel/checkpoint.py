@@ -47,7 +47,9 @@ def _atomic_via_tmp(path: str, writer: Any) -> None:
             os.unlink(tmp)
 
 
-def write_checkpoint(folder: str, state: dict[str, Any], model: Any = None, vae: Any = None, extra: dict[str, Any] | None = None) -> int:
+def write_checkpoint(
+    folder: str, state: dict[str, Any], model: Any = None, vae: Any = None, extra: dict[str, Any] | None = None
+) -> int:
     """Write a new generation and return its number."""
     os.makedirs(folder, exist_ok=True)
     previous = read_manifest(folder, missing_ok=True)
@@ -132,7 +134,7 @@ def load_agent(run_dir: str | os.PathLike, algo_class: type, venv: Any, device: 
     agent_path = checkpoint_file(folder, "agent")
     if agent_path is None:
         raise ValueError(f"the checkpoint in {run_dir} holds no agent")
-    model = algo_class.load(agent_path, env=venv, device=device)
+    model = algo_class.load(agent_path, env=venv, device=device)  # type: ignore[attr-defined]
     buffer_path = checkpoint_file(folder, "replay_buffer")
     if buffer_path is not None and hasattr(model, "load_replay_buffer"):
         model.load_replay_buffer(buffer_path)

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_sequel.segments import Segments
-from sb3_sequel.utils import atomic_write_bytes
+from sb3_sequel.utils import atomic_write_bytes, check_range
 
 
 class EnsembleLinear(nn.Module):
@@ -183,13 +183,22 @@ class RewardModel:
             raise ValueError(f"obs_dim must be >= 1 and act_dim >= 0, got obs_dim={obs_dim}, act_dim={act_dim}")
         if n_members < 1:
             raise ValueError(f"n_members must be >= 1, got {n_members}")
-        hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        try:
+            hidden_sizes = tuple(int(h) for h in hidden_sizes)
+        except (TypeError, ValueError, OverflowError) as exc:  # not iterable, not numbers, inf
+            raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes!r}") from exc
         if len(hidden_sizes) == 0 or min(hidden_sizes) < 1:
             raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes}")
         if not lr > 0:
             raise ValueError(f"lr must be > 0, got {lr}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        check_range("seed", seed, 0, 2**63 - 2, integer=True)  # torch seeds are unsigned 64-bit; seed + 1 is used too
+        seed = int(seed)
+        try:
+            device = torch.device(device)
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda', got {device!r}") from exc
         self.obs_dim = obs_dim
         self.act_dim = act_dim
         self.n_members = n_members
@@ -219,12 +228,12 @@ class RewardModel:
         """Copy the current weights into the numpy snapshot that :meth:`predict_reward` uses.
 
         The environment's hot path evaluates one row per env, where numpy's matrix-vector products are several
-        times faster than torch's; the snapshot also lets training run on a copy while the env keeps paying the
-        published reward.
+        times faster than torch's; the snapshot also lets the ensemble train in a background thread while the env
+        keeps paying the published reward.
         """
         with torch.no_grad():
             self._np_layers = [
-                (layer.weight.detach().cpu().numpy().copy(), layer.bias.detach().cpu().numpy().copy())
+                (layer.weight.detach().cpu().numpy().copy(), layer.bias.detach().cpu().numpy().copy())  # type: ignore[operator]
                 for layer in self.ensemble.layers
             ]
             self._np_absorbing = self.ensemble.absorbing_reward().cpu().numpy().astype(np.float32)

@@ -12,8 +12,8 @@ def _check_supported(space: spaces.Space, what: str) -> None:
     if isinstance(space, spaces.Box):
         if len(space.shape) == 3 and space.dtype == np.uint8:
             raise ValueError(
-                f"{what} space {space} looks like an image: image inputs need a CNN encoder, which sb3-sequel does not provide; "
-                "use a state-based observation or flatten the image yourself with a gymnasium wrapper"
+                f"{what} space {space} looks like an image: image inputs need a CNN encoder, which sb3-sequel does not "
+                "provide; use a state-based observation or flatten the image yourself with a gymnasium wrapper"
             )
         return
     if isinstance(space, (spaces.Discrete, spaces.MultiDiscrete)):
@@ -110,5 +110,9 @@ class SpaceFlattener:
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able description used to refuse loading a reward model for an env with other spaces."""
-        return {"observation_space": repr(self.observation_space), "action_space": repr(self.action_space),
-                "obs_dim": self.obs_dim, "act_dim": self.act_dim}
+        return {
+            "observation_space": repr(self.observation_space),
+            "action_space": repr(self.action_space),
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+        }

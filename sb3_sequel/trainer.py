@@ -32,8 +32,13 @@ class PairTensors:
     @classmethod
     def from_numpy(cls, f0: np.ndarray, m0: np.ndarray, f1: np.ndarray, m1: np.ndarray, labels: np.ndarray) -> PairTensors:
         t = torch.as_tensor
-        return cls(t(f0, dtype=torch.float32), t(m0, dtype=torch.float32), t(f1, dtype=torch.float32),
-                   t(m1, dtype=torch.float32), t(labels, dtype=torch.float32))
+        return cls(
+            t(f0, dtype=torch.float32),
+            t(m0, dtype=torch.float32),
+            t(f1, dtype=torch.float32),
+            t(m1, dtype=torch.float32),
+            t(labels, dtype=torch.float32),
+        )
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])
@@ -52,8 +57,9 @@ def central_window(batch: PairBatch, crop_window: int, segment_length: int) -> P
     if crop_window == 0 and batch.f0.shape[-2] == segment_length:
         return batch
     sl = slice(crop_window, crop_window + segment_length)
-    return PairBatch(batch.f0[..., sl, :], batch.m0[..., sl], batch.f1[..., sl, :], batch.m1[..., sl], batch.labels,
-                     batch.weights)
+    return PairBatch(
+        batch.f0[..., sl, :], batch.m0[..., sl], batch.f1[..., sl, :], batch.m1[..., sl], batch.labels, batch.weights
+    )
 
 
 class UnlabeledSource(Protocol):
@@ -127,7 +133,10 @@ class RewardTrainer:
             unl = self._unlabeled(sources, self.mu * batch_size, crop)
             history.append(self.model.train_step(lab, unl, self.lambda_u))
             recent = history[-window:]
-            if len(history) >= max(self.min_steps, window) and np.mean([h["train_accuracy"] for h in recent]) >= self.target_accuracy:
+            if (
+                len(history) >= max(self.min_steps, window)
+                and np.mean([h["train_accuracy"] for h in recent]) >= self.target_accuracy
+            ):
                 break
         tail = history[-window:]
         out = {k: float(np.mean([h[k] for h in tail if k in h])) for k in tail[-1]}

@@ -46,8 +46,16 @@ def check_choice(name: str, value: Any, allowed: Iterable[Any]) -> None:
         raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
 
 
-def check_range(name: str, value: Any, low: float | None = None, high: float | None = None, *,
-                low_inclusive: bool = True, high_inclusive: bool = True, integer: bool = False) -> None:
+def check_range(
+    name: str,
+    value: Any,
+    low: float | None = None,
+    high: float | None = None,
+    *,
+    low_inclusive: bool = True,
+    high_inclusive: bool = True,
+    integer: bool = False,
+) -> None:
     """Raise ValueError naming ``name`` unless ``low <= value <= high`` (bounds optional, strictness selectable)."""
     kind = "an integer" if integer else "a number"
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not float(value).is_integer()):

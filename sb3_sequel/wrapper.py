@@ -138,8 +138,7 @@ class PreferenceRewardWrapper(VecEnvWrapper):
             self.recorder.add(self._last_obs, self._actions, true_rewards, dones & ~truncated, dones & truncated, states)
         self._episode_true_return += true_rewards
         if dones.any():
-            for i in np.flatnonzero(dones):
-                self.true_episode_returns.append(float(self._episode_true_return[i]))
+            self.true_episode_returns.extend(self._episode_true_return[dones].tolist())
             self._episode_true_return[dones] = 0.0
         self._last_obs = flat_obs
         self.total_steps += n

@@ -23,18 +23,29 @@ def test_semi_supervised_loss_matches_hand_computation():
         lin_in.bias.zero_()
         lin_out.weight.fill_(1.0)
         lin_out.bias.zero_()
+
     # step reward r(x) = tanh(leaky_relu(x)); segments of length 2, all steps real
     def batch(x0, x1, y, w=None):
         f0 = torch.tensor(x0, dtype=torch.float32).view(1, -1, 2, 1)
         f1 = torch.tensor(x1, dtype=torch.float32).view(1, -1, 2, 1)
         ones = torch.ones(1, f0.shape[1], 2)
-        return PairBatch(f0, ones, f1, ones.clone(), torch.tensor([y], dtype=torch.float32),
-                         None if w is None else torch.tensor([w], dtype=torch.float32))
+        return PairBatch(
+            f0,
+            ones,
+            f1,
+            ones.clone(),
+            torch.tensor([y], dtype=torch.float32),
+            None if w is None else torch.tensor([w], dtype=torch.float32),
+        )
 
     r = lambda x: math.tanh(x if x > 0 else 0.01 * x)  # noqa: E731
     lab = batch([[0.5, 0.2]], [[0.1, -0.3]], [1.0])
-    unl = batch([[0.3, 0.3], [1.0, 0.0], [0.2, 0.1], [-0.5, 0.4]], [[0.0, 0.0], [0.5, 0.5], [0.9, 0.9], [0.1, 0.1]],
-                [0.0, 1.0, 1.0, 0.0], [1.0, 0.0, 1.0, 1.0])
+    unl = batch(
+        [[0.3, 0.3], [1.0, 0.0], [0.2, 0.1], [-0.5, 0.4]],
+        [[0.0, 0.0], [0.5, 0.5], [0.9, 0.9], [0.1, 0.1]],
+        [0.0, 1.0, 1.0, 0.0],
+        [1.0, 0.0, 1.0, 1.0],
+    )
     lambda_u = 0.7
     ret = lambda seg: sum(r(v) for v in seg)  # noqa: E731
     expected_l = _ce(ret([0.1, -0.3]) - ret([0.5, 0.2]), 1.0)

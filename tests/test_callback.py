@@ -16,8 +16,9 @@ SMALL = dict(hidden_sizes=(32, 32), eval_queries=100, segment_length=20, min_seg
 def test_schedule_budget_and_run_directory(tmp_path):
     env = VecNormalize(PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"))])), norm_reward=True)
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-    cb = PreferenceCallback(ScriptedTeacher(), max_feedback=50, queries_per_session=20, feedback_freq=500, save_path=tmp_path,
-                            **SMALL)
+    cb = PreferenceCallback(
+        ScriptedTeacher(), max_feedback=50, queries_per_session=20, feedback_freq=500, save_path=tmp_path, **SMALL
+    )
     model.learn(2048, callback=cb)
     # sessions at 256 (first rollout end), then ≥ 500 steps later: 768, 1280; the last one only gets the 10 labels left
     assert [h["timesteps"] for h in cb.history] == [256, 768, 1280]
@@ -71,8 +72,10 @@ def test_bad_arguments_name_the_argument(kwargs, name):
 
 
 def test_augmentation_switches():
-    assert (PreferenceCallback(augmentation="surf").use_pseudo_labels, PreferenceCallback(augmentation="surf").use_temporal_crop) == (
-        True, True)
+    assert (
+        PreferenceCallback(augmentation="surf").use_pseudo_labels,
+        PreferenceCallback(augmentation="surf").use_temporal_crop,
+    ) == (True, True)
     seq = PreferenceCallback(augmentation="sequel")
     assert seq.use_latent_interpolation and not seq.use_pseudo_labels and seq.tau == 0.9
     assert PreferenceCallback(augmentation="surf").tau == 0.99
@@ -97,7 +100,8 @@ def test_a_random_policy_cannot_beat_a_good_one_by_dying():
     from sb3_sequel.trainer import PairTensors, RewardTrainer
 
     RewardTrainer(model, length, epochs=100, max_steps=400, target_accuracy=2.0).train(
-        PairTensors.from_numpy(s0.features(), s0.mask, s1.features(), s1.mask, labels), [])
+        PairTensors.from_numpy(s0.features(), s0.mask, s1.features(), s1.mask, labels), []
+    )
     # the reward the policy sees is positive on alive states: dying (worth 0 afterwards) only loses reward
     alive = model.predict_reward(obs[mask][:500], np.zeros((500, 1), np.float32))
     assert (alive > 0).mean() > 0.95
@@ -108,8 +112,18 @@ def test_ppo_learns_from_preferences_on_cartpole():
     """PPO trained only on the learned reward with 200 labels beats a random policy (≈ 22) by a wide margin."""
     env = PreferenceRewardWrapper(gym.make("CartPole-v1"))
     model = PPO("MlpPolicy", env, n_steps=512, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[64, 64]))
-    cb = PreferenceCallback(ScriptedTeacher(), max_feedback=200, queries_per_session=25, feedback_freq=2000, segment_length=25,
-                            hidden_sizes=(64, 64), eval_queries=200, min_segments=10, save_path=None, verbose=0)
+    cb = PreferenceCallback(
+        ScriptedTeacher(),
+        max_feedback=200,
+        queries_per_session=25,
+        feedback_freq=2000,
+        segment_length=25,
+        hidden_sizes=(64, 64),
+        eval_queries=200,
+        min_segments=10,
+        save_path=None,
+        verbose=0,
+    )
     model.learn(30_000, callback=cb)
     mean, _ = evaluate_policy(model, Monitor(gym.make("CartPole-v1")), n_eval_episodes=10)
     assert mean > 100, mean
@@ -123,16 +137,31 @@ def test_sac_learns_from_preferences_on_pendulum_with_relabelling():
     """SAC on the learned reward (200 labels, replay buffer relabelled each session) beats a random policy (≈ -1200)."""
     env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
     model = SAC("MlpPolicy", env, seed=0, learning_starts=500, policy_kwargs=dict(net_arch=[64, 64]))
-    cb = PreferenceCallback(ScriptedTeacher(), max_feedback=200, queries_per_session=25, feedback_freq=1000, segment_length=25,
-                            hidden_sizes=(64, 64), eval_queries=200, reward_epochs=50, max_reward_steps=200, min_segments=10,
-                            save_path=None, verbose=0)
+    cb = PreferenceCallback(
+        ScriptedTeacher(),
+        max_feedback=200,
+        queries_per_session=25,
+        feedback_freq=1000,
+        segment_length=25,
+        hidden_sizes=(64, 64),
+        eval_queries=200,
+        reward_epochs=50,
+        max_reward_steps=200,
+        min_segments=10,
+        save_path=None,
+        verbose=0,
+    )
     model.learn(8000, callback=cb)
     assert cb.history[-1]["relabelled_transitions"] == cb.history[-1]["timesteps"]
     # after relabelling, the buffer holds exactly the current model's rewards
     rb = model.replay_buffer
     n = rb.pos
     acts = model.policy.unscale_action(rb.actions[:n, 0])
-    np.testing.assert_allclose(rb.rewards[:n, 0][-100:],
-                               cb.reward_model.predict_reward(rb.observations[:n, 0][-100:], acts[-100:]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        rb.rewards[:n, 0][-100:],
+        cb.reward_model.predict_reward(rb.observations[:n, 0][-100:], acts[-100:]),
+        rtol=1e-5,
+        atol=1e-6,
+    )
     mean, _ = evaluate_policy(model, Monitor(gym.make("Pendulum-v1")), n_eval_episodes=10)
     assert mean > -700, mean

@@ -25,7 +25,9 @@ def _sessions(run_dir):
 
 def test_sigkill_after_the_second_session_then_resume(tmp_path):
     run = str(tmp_path / "run")
-    proc = subprocess.Popen([sys.executable, SCRIPT, run, "4000"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, SCRIPT, run, "4000"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+    )
     for line in proc.stdout:
         if line.startswith("[sb3-sequel] session 2 "):
             break
@@ -56,9 +58,22 @@ def test_sigkill_after_the_second_session_then_resume(tmp_path):
 def _run(seed, tmp_path, name):
     env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=seed, policy_kwargs=dict(net_arch=[16]))
-    cb = PreferenceCallback("noisy", max_feedback=60, queries_per_session=20, feedback_freq=500, segment_length=20,
-                            hidden_sizes=[16], eval_queries=50, min_segments=5, save_path=tmp_path / name, seed=seed,
-                            augmentation="sequel", vae_max_steps=10, max_reward_steps=10, verbose=0)
+    cb = PreferenceCallback(
+        "noisy",
+        max_feedback=60,
+        queries_per_session=20,
+        feedback_freq=500,
+        segment_length=20,
+        hidden_sizes=[16],
+        eval_queries=50,
+        min_segments=5,
+        save_path=tmp_path / name,
+        seed=seed,
+        augmentation="sequel",
+        vae_max_steps=10,
+        max_reward_steps=10,
+        verbose=0,
+    )
     model.learn(1536, callback=cb)
     return cb
 
@@ -91,8 +106,18 @@ class _FailingTeacher(Teacher):
 def test_teacher_exception_stops_training_with_consistent_data(tmp_path):
     env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-    cb = PreferenceCallback(_FailingTeacher(), max_feedback=100, queries_per_session=20, feedback_freq=256, segment_length=20,
-                            hidden_sizes=[16], eval_queries=0, min_segments=5, save_path=tmp_path, verbose=0)
+    cb = PreferenceCallback(
+        _FailingTeacher(),
+        max_feedback=100,
+        queries_per_session=20,
+        feedback_freq=256,
+        segment_length=20,
+        hidden_sizes=[16],
+        eval_queries=0,
+        min_segments=5,
+        save_path=tmp_path,
+        verbose=0,
+    )
     with pytest.raises(RuntimeError, match="labeling service"):
         model.learn(2048, callback=cb)
     ds = PreferenceDataset.load(tmp_path / "preferences")
@@ -111,8 +136,18 @@ class _Crash(gym.Wrapper):
 def test_dead_subprocess_worker_stops_training_with_consistent_data(tmp_path):
     venv = PreferenceRewardWrapper(SubprocVecEnv([lambda: _Crash(gym.make("Pendulum-v1")) for _ in range(2)]))
     model = PPO("MlpPolicy", venv, n_steps=128, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-    cb = PreferenceCallback("oracle", max_feedback=100, queries_per_session=20, feedback_freq=128, segment_length=20,
-                            hidden_sizes=[16], eval_queries=0, min_segments=5, save_path=tmp_path, verbose=0)
+    cb = PreferenceCallback(
+        "oracle",
+        max_feedback=100,
+        queries_per_session=20,
+        feedback_freq=128,
+        segment_length=20,
+        hidden_sizes=[16],
+        eval_queries=0,
+        min_segments=5,
+        save_path=tmp_path,
+        verbose=0,
+    )
     with pytest.raises(EnvWorkerDiedError, match="worker process died"):
         model.learn(2048, callback=cb)
     ds = PreferenceDataset.load(tmp_path / "preferences")

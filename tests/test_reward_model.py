@@ -88,8 +88,15 @@ def test_incompatible_spaces_are_refused():
         model.check_compatible({"obs_dim": 5, "act_dim": 2, "observation_space": "Box(5)", "action_space": "Box(2)"})
 
 
-@pytest.mark.parametrize("kwargs,name", [({"n_members": 0}, "n_members"), ({"lr": 0.0}, "lr"),
-                                          ({"hidden_sizes": ()}, "hidden_sizes"), ({"batch_size": 0}, "batch_size")])
+@pytest.mark.parametrize(
+    "kwargs,name",
+    [
+        ({"n_members": 0}, "n_members"),
+        ({"lr": 0.0}, "lr"),
+        ({"hidden_sizes": ()}, "hidden_sizes"),
+        ({"batch_size": 0}, "batch_size"),
+    ],
+)
 def test_bad_arguments(kwargs, name):
     with pytest.raises(ValueError, match=name):
         RewardModel(4, 2, **kwargs)

@@ -55,8 +55,14 @@ def test_truncated_partial_window_is_dropped_and_never_mixes_episodes():
 def test_buffer_is_a_bounded_fifo():
     buf = SegmentBuffer(3, 2, 1, 1)
     for k in range(5):
-        buf.add(Segments(np.full((1, 2, 1), k, np.float32), np.zeros((1, 2, 1), np.float32), np.zeros((1, 2), np.float32),
-                         np.ones((1, 2), bool)))
+        buf.add(
+            Segments(
+                np.full((1, 2, 1), k, np.float32),
+                np.zeros((1, 2, 1), np.float32),
+                np.zeros((1, 2), np.float32),
+                np.ones((1, 2), bool),
+            )
+        )
     assert len(buf) == 3
     assert sorted(buf.all().obs[:, 0, 0].tolist()) == [2, 3, 4]
     assert sorted(buf.get(buf.indices(most_recent=2)).obs[:, 0, 0].tolist()) == [3, 4]

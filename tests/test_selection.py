@@ -1,6 +1,5 @@
 import numpy as np
 import pytest
-import torch
 
 from sb3_sequel.reward_model import RewardModel
 from sb3_sequel.segments import Segments

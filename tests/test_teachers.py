@@ -10,8 +10,9 @@ from sb3_sequel.teachers import PRESETS, ScriptedTeacher
 def _segs(returns_per_step: np.ndarray, length: int = 10) -> Segments:
     n = len(returns_per_step)
     rewards = np.repeat(returns_per_step[:, None], length, axis=1).astype(np.float32)
-    return Segments(np.zeros((n, length, 1), np.float32), np.zeros((n, length, 1), np.float32), rewards,
-                    np.ones((n, length), bool))
+    return Segments(
+        np.zeros((n, length, 1), np.float32), np.zeros((n, length, 1), np.float32), rewards, np.ones((n, length), bool)
+    )
 
 
 def test_oracle_always_prefers_the_higher_return():

@@ -33,8 +33,10 @@ def test_rewards_equal_the_model_output_and_true_reward_is_in_info():
     wrapper = PreferenceRewardWrapper(base)
     model = _model_for(wrapper)
     wrapper.set_reward_model(model)
-    for prev, actions, rewards, dones, infos in _rollout(wrapper, 20):
-        np.testing.assert_allclose(rewards, model.predict_reward(prev.astype(np.float32), actions.astype(np.float32)), rtol=1e-6)
+    for prev, actions, rewards, _, infos in _rollout(wrapper, 20):
+        np.testing.assert_allclose(
+            rewards, model.predict_reward(prev.astype(np.float32), actions.astype(np.float32)), rtol=1e-6
+        )
         assert all("true_reward" in info for info in infos)
         assert all(info["true_reward"] <= 0 for info in infos)  # Pendulum's reward is a cost
 
@@ -86,7 +88,9 @@ def test_dict_observations_are_flattened():
     wrapper.set_reward_model(model)
     for prev, actions, rewards, _, _ in _rollout(wrapper, 5):
         flat = np.concatenate([prev[k].reshape(1, -1) for k in space.spaces], axis=1)  # sorted key order
-        np.testing.assert_allclose(rewards, model.predict_reward(flat.astype(np.float32), actions.astype(np.float32)), rtol=1e-6)
+        np.testing.assert_allclose(
+            rewards, model.predict_reward(flat.astype(np.float32), actions.astype(np.float32)), rtol=1e-6
+        )
 
 
 def test_subproc_vec_env_and_vec_normalize_above():

@@ -115,7 +115,9 @@ def synthesize(
     return pairs, stats
 
 
-def _decode(vae: Any, zi0: torch.Tensor, zi1: torch.Tensor, chunk: int) -> tuple[torch.Tensor, ...]:
+def _decode(
+    vae: Any, zi0: torch.Tensor, zi1: torch.Tensor, chunk: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Decode both interpolated latents in chunks: (features σ̂0, mask σ̂0, features σ̂1, mask σ̂1)."""
     out: list[list[torch.Tensor]] = [[], [], [], []]
     with torch.no_grad():
@@ -124,7 +126,8 @@ def _decode(vae: Any, zi0: torch.Tensor, zi1: torch.Tensor, chunk: int) -> tuple
             b_f, b_m = vae.decode(zi1[s : s + chunk])
             for lst, t in zip(out, (a_f, a_m, b_f, b_m)):
                 lst.append(t.float())
-    return tuple(torch.cat(x) for x in out)
+    f0, m0, f1, m1 = (torch.cat(x) for x in out)
+    return f0, m0, f1, m1
 
 
 class SynthesizedPool:
@@ -151,8 +154,11 @@ class SynthesizedPool:
         else:
             old = self.pairs
             merged = PairTensors(
-                torch.cat([old.f0, pairs.f0]), torch.cat([old.m0, pairs.m0]), torch.cat([old.f1, pairs.f1]),
-                torch.cat([old.m1, pairs.m1]), torch.cat([old.labels, pairs.labels]),
+                torch.cat([old.f0, pairs.f0]),
+                torch.cat([old.m0, pairs.m0]),
+                torch.cat([old.f1, pairs.f1]),
+                torch.cat([old.m1, pairs.m1]),
+                torch.cat([old.labels, pairs.labels]),
             )
         if len(merged) > self.capacity:
             sl = slice(len(merged) - self.capacity, None)
@@ -169,7 +175,10 @@ class SynthesizedPool:
 
     def state(self) -> dict[str, Any]:
         p = self.pairs
-        return {"capacity": self.capacity, "pairs": None if p is None else {k: getattr(p, k) for k in ("f0", "m0", "f1", "m1", "labels")}}
+        return {
+            "capacity": self.capacity,
+            "pairs": None if p is None else {k: getattr(p, k) for k in ("f0", "m0", "f1", "m1", "labels")},
+        }
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.capacity = state["capacity"]

@@ -62,8 +62,13 @@ class ScriptedTeacher(Teacher):
         check_choice("preset", preset, PRESETS)
         params: dict[str, Any] = {"beta": math.inf, "gamma": 1.0, "eps_mistake": 0.0, "eps_skip": 0.0, "eps_equal": 0.0}
         params.update(PRESETS[preset])
-        for key, value in (("beta", beta), ("gamma", gamma), ("eps_mistake", eps_mistake), ("eps_skip", eps_skip),
-                           ("eps_equal", eps_equal)):
+        for key, value in (
+            ("beta", beta),
+            ("gamma", gamma),
+            ("eps_mistake", eps_mistake),
+            ("eps_skip", eps_skip),
+            ("eps_equal", eps_equal),
+        ):
             if value is not None:
                 params[key] = value
         if params["beta"] == -1:
