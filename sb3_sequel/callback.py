@@ -325,7 +325,9 @@ class PreferenceCallback(BaseCallback):
                 )
         if self.buffer is None:
             self.buffer = SegmentBuffer(self.buffer_capacity, self.stored_length, fl.obs_dim, fl.act_dim)
-            self.dataset = PreferenceDataset(self.stored_length, fl.obs_dim, fl.act_dim, fl.describe())
+            self.dataset = PreferenceDataset(
+                self.stored_length, fl.obs_dim, fl.act_dim, fl.describe(), crop_window=self.crop_window
+            )
         wrapper.recorder = SegmentRecorder(wrapper.num_envs, self.buffer)  # type: ignore[attr-defined]
         self.trainer = RewardTrainer(
             self.reward_model,

@@ -8,6 +8,8 @@ import tempfile
 from collections.abc import Iterable
 from typing import Any
 
+import numpy as np
+
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` so that a crash leaves either the old file or the new one, never a torn file.
@@ -58,6 +60,8 @@ def check_range(
 ) -> None:
     """Raise ValueError naming ``name`` unless ``low <= value <= high`` (bounds optional, strictness selectable)."""
     kind = "an integer" if integer else "a number"
+    if isinstance(value, (np.integer, np.floating)):
+        value = value.item()
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not float(value).is_integer()):
         raise ValueError(f"{name} must be {kind}, got {value!r}")
     if value != value:  # NaN

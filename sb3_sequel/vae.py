@@ -29,13 +29,15 @@ STD_FLOOR = 1e-2
 LOGVAR_MIN, LOGVAR_MAX = -12.0, 6.0
 # Segments per forward pass in encode/decode: bounds the activation memory for very large inputs.
 INFERENCE_CHUNK = 8192
+# Largest layer size accepted: beyond it torch's storage size computation overflows.
+MAX_SIZE = 2**31 - 1
 FORMAT_VERSION = 1
 
 
-def _check_int(name: str, value: Any, minimum: int) -> int:
+def _check_int(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
     if isinstance(value, np.integer):
         value = int(value)
-    check_range(name, value, low=minimum, integer=True)
+    check_range(name, value, low=minimum, high=maximum, integer=True)
     return int(value)
 
 
@@ -125,10 +127,10 @@ class SegmentVAE(nn.Module):
         seed: int | None = None,
     ) -> None:
         super().__init__()
-        self.feature_dim = _check_int("feature_dim", feature_dim, 1)
-        self.segment_length = _check_int("segment_length", segment_length, 4)
-        self.latent_dim = _check_int("latent_dim", latent_dim, 1)
-        self.hidden_dim = _check_int("hidden_dim", hidden_dim, 4)
+        self.feature_dim = _check_int("feature_dim", feature_dim, 1, MAX_SIZE)
+        self.segment_length = _check_int("segment_length", segment_length, 4, MAX_SIZE)
+        self.latent_dim = _check_int("latent_dim", latent_dim, 1, MAX_SIZE)
+        self.hidden_dim = _check_int("hidden_dim", hidden_dim, 4, MAX_SIZE)
         self.beta = _check_float("beta", beta, 0.0, strict=False)
         self.lr = _check_float("lr", lr, 0.0, strict=True)
         self.batch_size = _check_int("batch_size", batch_size, 1)

@@ -152,7 +152,8 @@ def test_sac_learns_from_preferences_on_pendulum_with_relabelling():
         verbose=0,
     )
     model.learn(8000, callback=cb)
-    assert cb.history[-1]["relabelled_transitions"] == cb.history[-1]["timesteps"]
+    # relabelled when the session's reward model took over (in the background: background_lag steps later)
+    assert cb.history[-1]["relabelled_transitions"] == cb.history[-1]["published_at"]
     # after relabelling, the buffer holds exactly the current model's rewards
     rb = model.replay_buffer
     n = rb.pos

@@ -18,10 +18,28 @@ if "--resume" in sys.argv:
     model = load_agent(run_dir, PPO, venv)
     model.learn(total - model.num_timesteps, callback=callback, reset_num_timesteps=False)
 else:
-    model = PPO("MlpPolicy", VecNormalize(venv, norm_reward=False), n_steps=256, batch_size=64, seed=0,
-                policy_kwargs=dict(net_arch=[16]))
-    callback = PreferenceCallback("mistake", max_feedback=120, queries_per_session=20, feedback_freq=512, segment_length=20,
-                                  hidden_sizes=[16], eval_queries=50, min_segments=5, save_path=run_dir, seed=0,
-                                  augmentation="sequel", vae_max_steps=5, max_reward_steps=5)
+    model = PPO(
+        "MlpPolicy",
+        VecNormalize(venv, norm_reward=False),
+        n_steps=256,
+        batch_size=64,
+        seed=0,
+        policy_kwargs=dict(net_arch=[16]),
+    )
+    callback = PreferenceCallback(
+        "mistake",
+        max_feedback=120,
+        queries_per_session=20,
+        feedback_freq=512,
+        segment_length=20,
+        hidden_sizes=[16],
+        eval_queries=50,
+        min_segments=5,
+        save_path=run_dir,
+        seed=0,
+        augmentation="sequel",
+        vae_max_steps=5,
+        max_reward_steps=5,
+    )
     model.learn(total, callback=callback)
 print("done", flush=True)

@@ -1,0 +1,386 @@
+"""Reward learning without RL: fit a reward model on a saved preference dataset, and manage datasets.
+
+``sb3-sequel reward-fit DATASET`` (:func:`reward_fit_main`) holds out a seeded fraction of the queries (the paper holds
+out 20%), trains a reward ensemble on the rest with the package's Bradley-Terry trainer, and writes a normal
+:class:`~sb3_sequel.reward_model.RewardModel` file, which ``PreferenceRewardWrapper(env, reward_model=path)`` loads
+(and refuses for an env whose spaces differ), plus a JSON report of train and held-out accuracy.
+
+Augmentations, on the training queries only (held-out queries never enter any loss):
+
+- ``none``: ``epochs`` passes over the labeled queries D_l;
+- ``surf``: the same, plus SURF's pseudo-labels on uniformly drawn pairs of the training segments (Eq. 3, τ = 0.99)
+  and, when the dataset has a crop margin, temporal cropping;
+- ``sequel``: half of the passes on D_l alone, then the segment VAE is fitted on the training segments, every
+  training query is interpolated in latent space (Algorithm 1, lines 13-23, with the confidence of the model trained so
+  far) and the other half of the passes use D_u as well (Eq. 4). Online, synthesis happens after every session;
+  offline there is one "session", and a model trained first gives the stopping rule a meaningful confidence. As in
+  the callback, synthesis is skipped (the report says so) while the VAE's reconstruction error is above
+  ``vae_max_error``.
+
+Accuracies are the fraction of non-equal labels the ensemble mean predicts (ties left out), on the judged steps.
+
+``sb3-sequel dataset`` (:func:`dataset_main`) has ``info``, ``merge``, ``split`` and ``export`` subcommands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from sb3_sequel.dataset import EXPORT_FORMATS, PreferenceDataset
+from sb3_sequel.utils import atomic_write_json, check_choice, check_range
+
+if TYPE_CHECKING:
+    from sb3_sequel.reward_model import RewardModel
+    from sb3_sequel.trainer import PairTensors
+
+AUGMENTATIONS = ("none", "surf", "sequel")
+
+
+def _finite_or_none(value: float) -> float | None:
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def _train_phase(
+    model: RewardModel,
+    labeled: PairTensors,
+    sources: list,
+    crop: Any,
+    epochs: float,
+    segment_length: int,
+    crop_window: int,
+    mu: int,
+    lambda_u: float,
+) -> dict[str, float]:
+    """``epochs`` passes over ``labeled`` as one trainer session with a fixed number of gradient steps."""
+    from sb3_sequel.trainer import RewardTrainer
+
+    batch = model.batch_size if sources else min(model.batch_size, len(labeled))
+    steps = max(1, math.ceil(epochs * len(labeled) / batch))
+    trainer = RewardTrainer(
+        model,
+        segment_length,
+        crop_window,
+        epochs,
+        max_steps=steps,
+        min_steps=steps,
+        target_accuracy=1.0,
+        mu=mu,
+        lambda_u=lambda_u,
+    )
+    return trainer.train(labeled, sources, crop)
+
+
+def fit_reward_model(
+    dataset: PreferenceDataset,
+    epochs: float = 50.0,
+    hidden_sizes: tuple[int, ...] | list[int] = (256, 256, 256),
+    n_members: int = 3,
+    lr: float = 3e-4,
+    batch_size: int = 128,
+    holdout: float = 0.2,
+    seed: int = 0,
+    augmentation: str = "none",
+    tau: float | None = None,
+    mu: int = 4,
+    lambda_u: float = 1.0,
+    crop_window: int | None = None,
+    unlabeled_ratio: int = 10,
+    delta: float = 0.025,
+    vae_latent_dim: int = 16,
+    vae_epochs: int = 50,
+    vae_max_error: float = 0.5,
+    device: str = "cpu",
+) -> tuple[RewardModel, dict[str, Any]]:
+    """Fit a reward model on ``dataset`` and measure it on a held-out split; returns (model, report).
+
+    :param dataset: the labeled queries
+    :param epochs: passes over the training queries (SURF trains ~50 per session)
+    :param hidden_sizes: hidden widths of every ensemble member
+    :param n_members: ensemble size
+    :param lr: Adam learning rate
+    :param batch_size: labeled pairs per gradient step
+    :param holdout: fraction of the queries held out for accuracy, in [0, 1) (paper: 0.2)
+    :param seed: seed of the split, the weights and the augmentations
+    :param augmentation: ``none``, ``surf`` or ``sequel`` (see the module docstring)
+    :param tau: confidence threshold τ (None: 0.99 for SURF, 0.9 for SEQUEL)
+    :param mu: unlabeled batch ratio μ
+    :param lambda_u: unlabeled loss weight λ
+    :param crop_window: margin w of the stored segments (None: the dataset's ``crop_window``)
+    :param unlabeled_ratio: SURF's unlabeled pairs per training query
+    :param delta: SEQUEL's interpolation increment δ
+    :param vae_latent_dim: latent size of SEQUEL's segment VAE
+    :param vae_epochs: VAE passes over the training segments
+    :param vae_max_error: synthesize only when the VAE's reconstruction error (MSE in normalized units; 1 is what the
+        mean segment gets) is at most this, as the callback does
+    :param device: torch device
+    """
+    import torch
+
+    from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
+    from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
+    from sb3_sequel.augment.temporal_crop import TemporalCrop
+    from sb3_sequel.callback import DEFAULT_TAU
+    from sb3_sequel.reward_model import RewardModel
+    from sb3_sequel.segments import Segments
+    from sb3_sequel.trainer import PairTensors
+
+    if not isinstance(dataset, PreferenceDataset):
+        raise ValueError(f"dataset must be a PreferenceDataset, got {type(dataset).__name__}")
+    check_range("epochs", epochs, 0.0, None, low_inclusive=False)
+    check_range("holdout", holdout, 0.0, 1.0, high_inclusive=False)
+    check_choice("augmentation", augmentation, AUGMENTATIONS)
+    check_range("mu", mu, 1, None, integer=True)
+    check_range("lambda_u", lambda_u, 0.0, None)
+    check_range("unlabeled_ratio", unlabeled_ratio, 1, None, integer=True)
+    check_range("vae_latent_dim", vae_latent_dim, 1, None, integer=True)
+    check_range("vae_epochs", vae_epochs, 1, None, integer=True)
+    check_range("vae_max_error", vae_max_error, 0.0, None, low_inclusive=False)
+    tau = DEFAULT_TAU[augmentation] if tau is None else tau
+    check_range("tau", tau, 0.5, 1.0, high_inclusive=False)
+    w = dataset.crop_window if crop_window is None else crop_window
+    check_range("crop_window", w, 0, (dataset.length - 1) // 2, integer=True)
+    w = int(w)
+    seg_len = dataset.length - 2 * w
+    train, held = dataset.split(holdout, seed)
+    if len(train) == 0:
+        raise ValueError(f"no training queries: the dataset holds {len(dataset)} and {len(held)} are held out")
+
+    t0 = time.perf_counter()
+    model = RewardModel(
+        dataset.obs_dim,
+        dataset.act_dim,
+        n_members,
+        hidden_sizes,
+        lr,
+        batch_size,
+        seed=seed,
+        device=device,
+        space_description=dataset.spaces,
+    )
+    s0, s1 = train.segments(0), train.segments(1)
+    labeled = PairTensors.from_numpy(s0.features(), s0.mask, s1.features(), s1.mask, train.labels)
+    generator = torch.Generator().manual_seed(seed + 7)
+    rng = np.random.default_rng(seed)
+    args = (seg_len, w, mu, lambda_u)
+    extra: dict[str, float] = {}
+
+    if augmentation == "sequel":
+        from sb3_sequel.vae import SegmentVAE
+
+        first = _train_phase(model, labeled, [], None, epochs / 2, *args)
+        both = Segments.concatenate([s0, s1])
+        vae = SegmentVAE(
+            dataset.obs_dim + dataset.act_dim, dataset.length, latent_dim=vae_latent_dim, device=device, seed=seed
+        )
+        vae.fit(both.features(), both.mask, epochs=vae_epochs)
+        extra["vae_reconstruction_error"] = vae.reconstruction_error(both.features(), both.mask)
+        pool = SynthesizedPool()
+        if extra["vae_reconstruction_error"] <= vae_max_error:
+            pairs, syn = synthesize(
+                vae, model, s0.features(), s0.mask, s1.features(), s1.mask, train.labels, tau, delta, generator=generator
+            )
+            pool = SynthesizedPool(max(1, len(pairs)))
+            pool.add(pairs)
+            pool.last_stats = syn
+        else:  # a decoder that cannot reproduce segments would turn labeled queries into noise with confident labels
+            extra["synthesis_skipped"] = 1.0
+        stats = _train_phase(model, labeled, [pool] if len(pool) else [], None, epochs / 2, *args)
+        stats["reward_steps"] += first["reward_steps"]
+        extra.update(pool.stats())
+    else:
+        sources = []
+        crop = TemporalCrop(seg_len, w, generator) if augmentation == "surf" and w > 0 else None
+        if augmentation == "surf":
+            both = Segments.concatenate([s0, s1])
+            pool_pairs = uniform_pool(both.features(), both.mask, unlabeled_ratio * len(train), rng)
+            sources.append(PseudoLabeler(pool_pairs, tau, seg_len, w))
+        stats = _train_phase(model, labeled, sources, crop, epochs, *args)
+        for source in sources:
+            extra.update(source.stats())
+        extra["temporal_crop"] = float(crop is not None)
+    model.publish()
+
+    def accuracy(part: PreferenceDataset) -> float | None:
+        if len(part) == 0:
+            return None
+        judged = [part.segments(i).window(w, seg_len) for i in (0, 1)]
+        return _finite_or_none(model.accuracy(judged[0], judged[1], part.labels))
+
+    report: dict[str, Any] = {
+        "n_queries": len(dataset),
+        "n_train": len(train),
+        "n_heldout": len(held),
+        "holdout": float(holdout),
+        "seed": int(seed),
+        "augmentation": augmentation,
+        "epochs": float(epochs),
+        "gradient_steps": int(stats["reward_steps"]),
+        "segment_length": seg_len,
+        "crop_window": w,
+        "n_members": model.n_members,
+        "hidden_sizes": list(model.hidden_sizes),
+        "train_accuracy": accuracy(train),
+        "heldout_accuracy": accuracy(held),
+        "train_loss": _finite_or_none(stats.get("loss_labeled", float("nan"))),
+        "teachers": dataset.teachers,
+        "seconds": time.perf_counter() - t0,
+    }
+    if augmentation != "none":
+        report["augmentation_stats"] = {k: _finite_or_none(v) for k, v in extra.items()}
+    return model, report
+
+
+# ---------------------------------------------------------------------------------------------- reward-fit CLI
+def add_reward_fit_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of ``sb3-sequel reward-fit`` (for the CLI's subcommand registry)."""
+    parser.add_argument(
+        "dataset", metavar="DATASET", help="preference dataset (path of preferences.npz/.json, suffix optional)"
+    )
+    parser.add_argument("--out", default="reward_model.pt", help="where to write the reward model (default: %(default)s)")
+    parser.add_argument("--report", default=None, help="where to write the JSON report (default: --out with suffix .json)")
+    parser.add_argument("--epochs", type=float, default=50.0, help="passes over the training queries (default: %(default)s)")
+    parser.add_argument(
+        "--hidden-sizes",
+        type=int,
+        nargs="+",
+        default=[256, 256, 256],
+        metavar="N",
+        help="hidden widths of each member (default: 256 256 256)",
+    )
+    parser.add_argument("--n-members", type=int, default=3, help="ensemble size (default: %(default)s)")
+    parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default: %(default)s)")
+    parser.add_argument("--batch-size", type=int, default=128, help="labeled pairs per step (default: %(default)s)")
+    parser.add_argument("--holdout", type=float, default=0.2, help="held-out fraction for accuracy (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of split, weights and augmentations (default: %(default)s)")
+    parser.add_argument("--augmentation", choices=AUGMENTATIONS, default="none", help="default: %(default)s")
+    parser.add_argument("--tau", type=float, default=None, help="confidence threshold (default: 0.99 SURF, 0.9 SEQUEL)")
+    parser.add_argument(
+        "--crop-window", type=int, default=None, help="margin w of the stored segments (default: the dataset's)"
+    )
+    parser.add_argument(
+        "--vae-epochs", type=int, default=50, help="SEQUEL: VAE passes over the segments (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--vae-max-error", type=float, default=0.5, help="SEQUEL: synthesize only below this VAE error (default: %(default)s)"
+    )
+    parser.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
+
+
+def _error(command: str, exc: BaseException) -> int:
+    print(f"sb3-sequel {command}: error: {exc}", file=sys.stderr)
+    return 2
+
+
+def run_reward_fit(args: argparse.Namespace) -> int:
+    """Run ``sb3-sequel reward-fit`` with parsed arguments; user errors print one line and return 2."""
+    try:
+        dataset = PreferenceDataset.load(args.dataset)
+        model, report = fit_reward_model(
+            dataset,
+            epochs=args.epochs,
+            hidden_sizes=args.hidden_sizes,
+            n_members=args.n_members,
+            lr=args.lr,
+            batch_size=args.batch_size,
+            holdout=args.holdout,
+            seed=args.seed,
+            augmentation=args.augmentation,
+            tau=args.tau,
+            crop_window=args.crop_window,
+            vae_epochs=args.vae_epochs,
+            vae_max_error=args.vae_max_error,
+            device=args.device,
+        )
+    except (ValueError, FileNotFoundError) as exc:
+        return _error("reward-fit", exc)
+    out = os.fspath(args.out)
+    report_path = args.report or os.path.splitext(out)[0] + ".json"
+    report = {"dataset": os.fspath(args.dataset), "reward_model": out, **report}
+    model.save(out)
+    atomic_write_json(report_path, report)
+    if not args.quiet:
+
+        def pct(x: float | None) -> str:
+            return "n/a" if x is None else f"{100 * x:.1f}%"
+
+        print(
+            f"reward-fit: {report['n_train']} training / {report['n_heldout']} held-out queries, "
+            f"{report['n_members']} x {report['hidden_sizes']} ensemble, {report['gradient_steps']} gradient steps, "
+            f"augmentation {report['augmentation']} ({report['seconds']:.1f}s)"
+        )
+        print(f"train accuracy {pct(report['train_accuracy'])}, held-out accuracy {pct(report['heldout_accuracy'])}")
+        print(f"wrote {out} and {report_path}")
+    return 0
+
+
+def reward_fit_main(argv: list[str] | None = None) -> int:
+    """``sb3-sequel reward-fit DATASET [options]``: fit a reward model on a dataset (see the module docstring)."""
+    parser = argparse.ArgumentParser(prog="sb3-sequel reward-fit", description="fit a reward model on a preference dataset")
+    add_reward_fit_arguments(parser)
+    return run_reward_fit(parser.parse_args(argv))
+
+
+# ------------------------------------------------------------------------------------------------ dataset CLI
+def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of ``sb3-sequel dataset info|merge|split|export`` (for the CLI's subcommand registry)."""
+    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    p = sub.add_parser("info", help="print a summary of a dataset")
+    p.add_argument("dataset", metavar="DATASET")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p = sub.add_parser("merge", help="merge datasets (same segment length and spaces) into one")
+    p.add_argument("out", metavar="OUT", help="the merged dataset to write")
+    p.add_argument("datasets", metavar="DATASET", nargs="+")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT even if it is not a readable dataset")
+    p = sub.add_parser("split", help="write a seeded train / held-out split")
+    p.add_argument("dataset", metavar="DATASET")
+    p.add_argument("--holdout", type=float, default=0.2, help="held-out fraction (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="default: %(default)s")
+    p.add_argument("--train", required=True, metavar="OUT", help="where to write the training part")
+    p.add_argument("--heldout", required=True, metavar="OUT", help="where to write the held-out part")
+    p = sub.add_parser("export", help="export to CSV (labels and metadata) or JSON lines (self-contained queries)")
+    p.add_argument("dataset", metavar="DATASET")
+    p.add_argument("out", metavar="OUT", help="output file, .csv or .jsonl")
+    p.add_argument("--format", choices=EXPORT_FORMATS, default=None, help="default: from OUT's suffix")
+
+
+def run_dataset(args: argparse.Namespace) -> int:
+    """Run ``sb3-sequel dataset ACTION`` with parsed arguments; user errors print one line and return 2."""
+    try:
+        if args.action == "info":
+            info = PreferenceDataset.load(args.dataset).info()
+            if args.json:
+                print(json.dumps(info, indent=2))
+            else:
+                for key, value in info.items():
+                    print(f"{key}: {value}")
+        elif args.action == "merge":
+            merged = PreferenceDataset.merge(*(PreferenceDataset.load(p) for p in args.datasets))
+            merged.save(args.out, overwrite=args.overwrite)
+            print(f"wrote {len(merged)} queries from {len(args.datasets)} datasets to {args.out}")
+        elif args.action == "split":
+            train, held = PreferenceDataset.load(args.dataset).split(args.holdout, args.seed)
+            train.save(args.train)
+            held.save(args.heldout)
+            print(f"wrote {len(train)} training queries to {args.train} and {len(held)} held-out queries to {args.heldout}")
+        else:
+            path = PreferenceDataset.load(args.dataset).export(args.out, args.format)
+            print(f"wrote {path}")
+    except (ValueError, FileNotFoundError) as exc:
+        return _error("dataset", exc)
+    return 0
+
+
+def dataset_main(argv: list[str] | None = None) -> int:
+    """``sb3-sequel dataset info|merge|split|export ...``: inspect and combine preference datasets."""
+    parser = argparse.ArgumentParser(prog="sb3-sequel dataset", description="inspect and combine preference datasets")
+    add_dataset_arguments(parser)
+    return run_dataset(parser.parse_args(argv))
