@@ -58,8 +58,8 @@ def main(argv: list[str] | None = None) -> None:
     for q in args.queries:
         i0, i1 = np.arange(q), np.arange(q, 2 * q)
         labels = (segs.returns()[i1] > segs.returns()[i0]).astype(np.float32)
-        # a tau above every confidence makes each query run through all 19 ζ steps: the worst case
-        for name, tau in (("paper tau", args.tau), ("all 19 steps", 1.01)):
+        # tau = 0: no confidence is ever below it, so every query runs through all 19 ζ steps (the worst case)
+        for name, tau in (("paper tau", args.tau), ("all 19 steps", 0.0)):
             start = time.perf_counter()
             pairs, stats = synthesize(
                 vae,
