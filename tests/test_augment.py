@@ -197,3 +197,28 @@ def test_synthesized_pool_is_a_bounded_fifo():
         pool.add(PairTensors(f, torch.ones(2, 3), f.clone(), torch.ones(2, 3), torch.ones(2)))
     assert len(pool) == 5
     assert pool.pairs.f0[:, 0, 0].tolist() == [0.0, 1.0, 1.0, 2.0, 2.0]
+
+
+@pytest.mark.parametrize("augmentation", ["surf", "sequel"])
+def test_surf_and_sequel_train_on_a_known_reward_and_report_heldout_accuracy(augmentation):
+    """Pendulum's true reward is a known function of (s, a); both methods must learn it from 120 labels."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper
+
+    env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
+    model = PPO("MlpPolicy", env, n_steps=512, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback("oracle", max_feedback=120, queries_per_session=30, feedback_freq=1000, segment_length=25,
+                            hidden_sizes=[32, 32], eval_queries=300, min_segments=10, save_path=None, seed=0, verbose=0,
+                            augmentation=augmentation, mu=2, max_reward_steps=40)
+    model.learn(4096, callback=cb)
+    accuracies = [h["eval_accuracy"] for h in cb.history if "eval_accuracy" in h]
+    assert len(accuracies) == 3  # measured at the start of sessions 2-4 on fresh, never-trained-on segments
+    assert accuracies[-1] > 0.7, accuracies  # chance is 0.5
+    last = cb.history[-1]
+    if augmentation == "surf":
+        assert 0.0 <= last["pseudo_label_acceptance"] <= 1.0 and last["unlabeled_pool_size"] == 300
+        assert cb.use_temporal_crop and cb.dataset.segments(0).length == 25 + 2 * 5
+    else:
+        assert last["D_u_size"] > 0 and 0.025 <= last["zeta_reached"] < 0.5 and last["synthesized_per_query"] >= 1
