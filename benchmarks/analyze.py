@@ -82,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         if len(ret) == 0:
             continue
         tag = tag_of(run)
+        if (run.env, tag, run.seed) not in wall:
+            continue  # still running, or failed: only finished runs count
         final = float(np.mean(ret[-args.last :]))
         hist = (run.progress() or {}).get("history", [])
         accs = [h["eval_accuracy"] for h in hist if "eval_accuracy" in h and h["eval_accuracy"] == h["eval_accuracy"]]
