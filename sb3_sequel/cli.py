@@ -1,4 +1,6 @@
-"""The ``sb3-sequel`` command line: ``train`` (RL Zoo underneath) and ``plot``; more subcommands plug in here.
+"""The ``sb3-sequel`` command line: ``train`` (RL Zoo underneath; ``--resume`` continues a killed run), ``plot``,
+``label`` (the browser labeling page), ``latent`` (the VAE latent-space figure), ``reward-fit`` (a reward model from a
+saved dataset) and ``dataset`` (inspect, merge, split, export); more subcommands plug in here.
 
 A subcommand is a function registered with :func:`command`::
 
@@ -11,7 +13,8 @@ A subcommand is a function registered with :func:`command`::
         return 0
 
 Put it in this module, or in a module of its own listed in :data:`COMMAND_MODULES`. Keep heavy imports inside
-the function so that ``sb3-sequel --help`` stays fast. Raise :class:`CLIError` for a user's mistake: it is
+the functions so that ``sb3-sequel --help`` stays fast: a subcommand's ``arguments`` function runs only when that
+subcommand is on the command line, so it may import its module. Raise :class:`CLIError` for a user's mistake: it is
 printed as one line, without a traceback. Arguments after a lone ``--`` reach the command as
 ``args.passthrough`` (``train`` hands them to ``rl_zoo3.train``).
 """
@@ -26,6 +29,7 @@ import importlib.util
 import inspect
 import os
 import sys
+import types
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +43,11 @@ METHODS = {"sequel": "sequel", "surf": "surf", "pref": "none", "true": None}
 TEACHERS = ("oracle", "mistake", "noisy", "skip", "myopic", "equal")
 #: Modules that register more subcommands when imported.
 COMMAND_MODULES: tuple[str, ...] = ()
+#: ``train`` options that say what a run is, with their defaults; ``--resume`` reads them from the run instead.
+RUN_SETTINGS: dict[str, Any] = {
+    "env": None, "method": "sequel", "algo": "ppo", "seed": 0, "n_timesteps": None, "max_feedback": None, "teacher": None,
+    "log_folder": "logs", "conf_file": None, "pref": None, "hyperparams": None, "eval_freq": None,
+}  # fmt: skip
 
 
 #: What a subcommand runs: parsed arguments in, exit status out (None: 0).
@@ -140,37 +149,76 @@ def _gym_packages(env_id: str) -> list[str]:
     return packages
 
 
-def run_rl_zoo_train(argv: list[str]) -> str | None:
-    """Run ``python -m rl_zoo3.train *argv`` in this process, with the sb3-sequel hooks; returns the run directory."""
+def _replaying_argparse(values: dict[str, Any]) -> types.ModuleType:
+    """``argparse`` as ``rl_zoo3.train`` sees it, whose parser returns ``values`` over RL Zoo's defaults."""
+
+    class ReplayingParser(argparse.ArgumentParser):
+        def parse_args(self, args: Any = None, namespace: Any = None) -> Any:
+            parsed = super().parse_args([], namespace)
+            for key, value in values.items():
+                if hasattr(parsed, key):  # args.yml of another rl_zoo3 version may have more
+                    setattr(parsed, key, value)
+            return parsed
+
+    module = types.ModuleType("argparse")
+    module.__dict__.update(vars(argparse))
+    module.ArgumentParser = ReplayingParser  # type: ignore[attr-defined]
+    return module
+
+
+def run_rl_zoo_train(argv: list[str], stored_args: dict[str, Any] | None = None) -> str | None:
+    """Run ``python -m rl_zoo3.train *argv`` in this process, with the sb3-sequel hooks; returns the run directory.
+
+    :param stored_args: ``rl_zoo3.train``'s parsed arguments (a run's ``args.yml``), used instead of ``argv``, so that
+        a resumed run gets every argument it was started with, passed-through ones included
+    """
     from rl_zoo3 import train as rl_zoo_train
 
     from sb3_sequel import zoo
 
     zoo.install()
-    saved = sys.argv
+    saved, saved_argparse = sys.argv, rl_zoo_train.argparse
     sys.argv = ["rl_zoo3.train", *argv]
+    if stored_args is not None:
+        rl_zoo_train.argparse = _replaying_argparse(stored_args)
     try:
         rl_zoo_train.train()
     finally:
         sys.argv = saved
+        rl_zoo_train.argparse = saved_argparse
     return zoo.last_run_dir()
+
+
+def _print_run(run_dir: str, algo: str, env: str, log_folder: str, gym_packages: Sequence[str]) -> None:
+    print(f"Run directory: {run_dir}")
+    print(
+        f"  replay it: python -m rl_zoo3.enjoy --algo {algo} --env {env} -f {log_folder} "
+        f"--exp-id {run_dir.rsplit('_', 1)[-1]} --gym-packages {' '.join(gym_packages)}"
+    )
+    print(f"  plot it:   sb3-sequel plot {log_folder}")
 
 
 # ---------------------------------------------------------------------------------------------------- train
 def _train_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--env", required=True, help="gymnasium env id, e.g. Hopper-v5, MetaWorld-door-close-v3")
+    parser.add_argument("--env", help="gymnasium env id, e.g. Hopper-v5, MetaWorld-door-close-v3 (required)")
+    parser.add_argument(
+        "--resume",
+        metavar="RUN_DIR",
+        default=None,
+        help="continue a killed run from its last checkpoint, in its own directory, with the settings it was started "
+        "with (give none of --env, --method, ...)",
+    )
     parser.add_argument(
         "--method",
-        default="sequel",
         choices=list(METHODS),
-        help="sequel, surf, pref (no augmentation) or true (the true reward, no preferences)",
+        help="sequel (default), surf, pref (no augmentation) or true (the true reward, no preferences)",
     )
-    parser.add_argument("--algo", default="ppo", help="RL Zoo algorithm: ppo (default), sac, td3, tqc, ...")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the run and of the preference loop")
+    parser.add_argument("--algo", help="RL Zoo algorithm: ppo (default), sac, td3, tqc, ...")
+    parser.add_argument("--seed", type=int, help="seed of the run and of the preference loop (default 0)")
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="timesteps (default: the YAML's)")
     parser.add_argument("--max-feedback", type=int, default=None, help="the label budget (default: the YAML's)")
     parser.add_argument("--teacher", choices=TEACHERS, default=None, help="B-Pref scripted teacher (default: the YAML's)")
-    parser.add_argument("-f", "--log-folder", default="logs", help="RL Zoo log folder (runs go to <folder>/<algo>/<env>_<n>)")
+    parser.add_argument("-f", "--log-folder", help="RL Zoo log folder (default logs; runs go to <folder>/<algo>/<env>_<n>)")
     parser.add_argument("--num-threads", type=int, default=1, help="torch threads (1 is fastest for small networks on CPU)")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="show a progress bar")
     parser.add_argument("--conf-file", default=None, help="YAML file (default: sb3-sequel's hyperparams/<algo>.yml)")
@@ -199,6 +247,13 @@ def train(args: argparse.Namespace) -> int:
     from sb3_sequel import zoo
     from sb3_sequel.callback import PreferenceCallback
 
+    if args.resume is not None:
+        return resume(args)
+    if args.env is None:
+        raise CLIError("train needs --env ENV (or --resume RUN_DIR)")
+    for name, default in RUN_SETTINGS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
     gym_packages = _gym_packages(args.env)
     conf_file = args.conf_file or default_conf_file(args.algo)
     entry = _load_entry(conf_file, args.env)
@@ -262,12 +317,50 @@ def train(args: argparse.Namespace) -> int:
     run_dir = run_rl_zoo_train(argv)
     if run_dir is None:  # -optimize passed through: RL Zoo wrote its report instead
         return 0
-    print(f"Run directory: {run_dir}")
-    print(
-        f"  replay it: python -m rl_zoo3.enjoy --algo {args.algo} --env {args.env} -f {args.log_folder} "
-        f"--exp-id {run_dir.rsplit('_', 1)[-1]} --gym-packages {' '.join(gym_packages)}"
-    )
-    print(f"  plot it:   sb3-sequel plot {args.log_folder}")
+    _print_run(run_dir, args.algo, args.env, args.log_folder, gym_packages)
+    return 0
+
+
+def resume(args: argparse.Namespace) -> int:
+    """``train --resume RUN_DIR``: continue a killed run in its own directory, from its last checkpoint.
+
+    Everything comes from the run directory: ``rl_zoo3.train``'s arguments from ``<env>/args.yml`` (``-n`` from
+    ``run_info.json``), the hyperparameters from ``<env>/config.yml`` (method, teacher, budget and ``--pref`` already
+    merged in), agent, replay buffer and VecNormalize from the checkpoint; the callback continues its schedule, data
+    and budget from there (``resume_from``), and the timestep counter, the progress bar's end and the Monitor files
+    continue the run's. Only ``--num-threads``, ``--progress`` and ``--verbose`` apply to this process.
+    """
+    from sb3_sequel import zoo
+
+    given = [f"--{name.replace('_', '-')}" for name in RUN_SETTINGS if getattr(args, name) is not None]
+    if given:
+        raise CLIError(f"--resume continues {args.resume} with the settings it was started with: drop {' '.join(given)}")
+    if args.passthrough:
+        raise CLIError(f"--resume continues {args.resume} with the rl_zoo3.train arguments it was started with: drop -- ...")
+    try:
+        plan = zoo.plan_resume(args.resume)
+    except (OSError, ValueError) as exc:
+        raise CLIError(str(exc)) from None
+    gym_packages = list(dict.fromkeys([*_gym_packages(plan.env), *(plan.args.get("gym_packages") or ())]))
+    log_folder = os.path.dirname(os.path.dirname(plan.run_dir)) or "."  # <log>/<algo>/<env>_<n>
+    stored = {
+        **plan.args,
+        "conf_file": plan.config_file,  # read by the resume hook, and named in RL Zoo's messages
+        "trained_agent": plan.agent,
+        "n_timesteps": plan.n_timesteps,
+        "log_folder": log_folder,
+        "gym_packages": gym_packages,
+        "hyperparams": None,  # already in config.yml
+        "uuid": False,
+        "num_threads": args.num_threads,
+        "progress": args.progress,
+        "verbose": args.verbose,
+    }
+    print(f"sb3-sequel: resuming {plan.run_dir} at {plan.done} of {plan.n_timesteps} timesteps")
+    with zoo.resuming(plan):
+        run_dir = run_rl_zoo_train([], stored_args=stored)
+    assert run_dir is not None
+    _print_run(run_dir, plan.algo, plan.env, log_folder, gym_packages)
     return 0
 
 
@@ -317,16 +410,82 @@ def plot(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------------- label
+def _label_arguments(parser: argparse.ArgumentParser) -> None:
+    try:
+        from sb3_sequel.teachers.human import label_parser
+    except ImportError as exc:
+        raise CLIError(f"label needs the human extra (pip install 'sb3-sequel[human]'): {exc}") from None
+    label_parser(parser)
+
+
+@command("label", help="label the pending queries of a run in the browser", arguments=_label_arguments)
+def label(args: argparse.Namespace) -> int:
+    from sb3_sequel.teachers.human import run_label
+
+    return run_label(args)
+
+
+# --------------------------------------------------------------------------------------------------- latent
+def _latent_arguments(parser: argparse.ArgumentParser) -> None:
+    from sb3_sequel.latent_plot import latent_parser
+
+    latent_parser(parser)
+
+
+@command("latent", help="draw the VAE latent space of a run's queries and interpolations (paper Fig. 4)",
+         arguments=_latent_arguments)  # fmt: skip
+def latent(args: argparse.Namespace) -> int:
+    from sb3_sequel.latent_plot import run_latent
+
+    pref = os.path.join(args.run_dir, "preference")  # an RL Zoo run directory: the callback saved into preference/
+    if not os.path.exists(os.path.join(args.run_dir, "vae.pt")) and os.path.exists(os.path.join(pref, "vae.pt")):
+        args.run_dir = pref
+    return run_latent(args)
+
+
+# ----------------------------------------------------------------------------------------- reward-fit, dataset
+def _reward_fit_arguments(parser: argparse.ArgumentParser) -> None:
+    from sb3_sequel.offline import add_reward_fit_arguments
+
+    add_reward_fit_arguments(parser)
+
+
+@command("reward-fit", help="fit a reward model on a saved preference dataset, without RL", arguments=_reward_fit_arguments)
+def reward_fit(args: argparse.Namespace) -> int:
+    from sb3_sequel.offline import run_reward_fit
+
+    return run_reward_fit(args)
+
+
+def _dataset_arguments(parser: argparse.ArgumentParser) -> None:
+    from sb3_sequel.offline import add_dataset_arguments
+
+    add_dataset_arguments(parser)
+
+
+@command("dataset", help="inspect, merge, split or export preference datasets", arguments=_dataset_arguments)
+def dataset(args: argparse.Namespace) -> int:
+    from sb3_sequel.offline import run_dataset
+
+    return run_dataset(args)
+
+
 # ----------------------------------------------------------------------------------------------------- main
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The ``sb3-sequel`` parser; with ``argv``, only the subcommand it names gets its arguments (their functions may
+    import heavy modules, which ``sb3-sequel --help`` should not wait for)."""
     for module in COMMAND_MODULES:
         importlib.import_module(module)
+    # the top-level options take no value, so the first word that is not an option names the subcommand
+    selected = None if argv is None else next((a for a in argv if not a.startswith("-")), "")
     parser = argparse.ArgumentParser(prog="sb3-sequel", description="Preference-based RL for Stable-Baselines3.")
     parser.add_argument("--version", action="version", version=f"sb3-sequel {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for cmd in COMMANDS.values():
         sub = subparsers.add_parser(cmd.name, help=cmd.help, description=cmd.help)
-        cmd.arguments(sub)
+        if selected is None or selected == cmd.name:
+            cmd.arguments(sub)
         sub.set_defaults(_run=cmd.run)
     return parser
 
@@ -338,12 +497,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "--" in argv:
         cut = argv.index("--")
         argv, passthrough = argv[:cut], argv[cut + 1 :]
-    args = build_parser().parse_args(argv)
-    args.passthrough = passthrough
-    if passthrough and args.command != "train":
-        print(f"sb3-sequel: error: {args.command} takes no arguments after --", file=sys.stderr)
-        return 2
     try:
+        args = build_parser(argv).parse_args(argv)
+        args.passthrough = passthrough
+        if passthrough and args.command != "train":
+            raise CLIError(f"{args.command} takes no arguments after --")
         return int(args._run(args) or 0)
     except CLIError as exc:
         print(f"sb3-sequel: error: {exc}", file=sys.stderr)

@@ -14,29 +14,40 @@ plugged in by :func:`install`, which runs when this module is imported inside an
   the agent, VecNormalize and the replay buffer), and the saved ``config.yml`` points the wrapper at that reward
   model, so ``python -m rl_zoo3.enjoy`` rebuilds the wrapper with it; ``run_info.json`` records env, algorithm,
   seed and method for :mod:`sb3_sequel.plotting`;
+- ``sb3-sequel train --resume RUN_DIR`` continues a killed run in its own directory (:func:`plan_resume`,
+  :func:`resuming`): RL Zoo loads agent, replay buffer and VecNormalize from the callback's last checkpoint, the
+  callback continues from it, and the Monitor files are appended to (:func:`continue_monitor_files`);
 - ``-optimize`` tunes the preference settings (:data:`SEARCH_SPACE`: τ, δ, λ, queries per session) through
   optuna; the algorithm keeps its YAML settings unless ``SB3_SEQUEL_TUNE_ALGO=1`` adds RL Zoo's own sampler.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import csv
 import difflib
+import glob
 import importlib
 import inspect
+import io
 import json
 import os
 import sys
 import threading
+import time
+import zipfile
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import yaml
 
 from sb3_sequel.callback import AUGMENTATION_SWITCHES, PreferenceCallback
-from sb3_sequel.utils import atomic_write_json
+from sb3_sequel.checkpoint import checkpoint_file, read_manifest
+from sb3_sequel.utils import atomic_write_bytes, atomic_write_json
 from sb3_sequel.version import __version__
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
@@ -58,10 +69,15 @@ RUN_INFO_FILE = "run_info.json"
 
 _last_run_dir: str | None = None
 _trial_context = threading.local()  # the optuna trial that the current thread's RL Zoo objective evaluates
+_resume: ResumePlan | None = None  # the run that the hooks continue instead of starting a new one (see resuming())
 
 
 class PreferenceConfigError(ValueError):
     """A wrong sb3-sequel setting in an RL Zoo hyperparameter entry."""
+
+
+class ResumeError(ValueError):
+    """A run directory that cannot be continued (no checkpoint, not an RL Zoo run, already finished, ...)."""
 
 
 # ------------------------------------------------------------------------------------------------ environments
@@ -303,6 +319,16 @@ def load_run_file(path: str | os.PathLike) -> Any:
         return yaml.load(f, Loader=_RunFileLoader)  # noqa: S506 - a SafeLoader with two data-only constructors
 
 
+def params_dir(run_dir: str | os.PathLike) -> str | None:
+    """The folder of a run directory holding RL Zoo's ``args.yml`` and ``config.yml`` (``<run>/<env>``), or None."""
+    run_dir = os.fspath(run_dir)
+    for sub in sorted(os.listdir(run_dir)) if os.path.isdir(run_dir) else []:
+        folder = os.path.join(run_dir, sub)
+        if os.path.isfile(os.path.join(folder, "config.yml")) and os.path.isfile(os.path.join(folder, "args.yml")):
+            return folder
+    return None
+
+
 def run_info(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     """What a run was: env, algo, seed, method, ... from ``run_info.json``, else from RL Zoo's saved files."""
     run_dir = os.fspath(run_dir)
@@ -310,12 +336,12 @@ def run_info(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     if os.path.isfile(path):
         with open(path) as f:
             return json.load(f)
-    for sub in sorted(os.listdir(run_dir)) if os.path.isdir(run_dir) else []:
-        config, args = os.path.join(run_dir, sub, "config.yml"), os.path.join(run_dir, sub, "args.yml")
-        if os.path.isfile(config) and os.path.isfile(args):
-            loaded_args = load_run_file(args)
-            return _describe(load_run_file(config), loaded_args["env"], loaded_args["algo"], loaded_args["seed"])
-    return None
+    folder = params_dir(run_dir)
+    if folder is None:
+        return None
+    loaded_args = load_run_file(os.path.join(folder, "args.yml"))
+    return _describe(load_run_file(os.path.join(folder, "config.yml")), loaded_args["env"], loaded_args["algo"],
+                     loaded_args["seed"])  # fmt: skip
 
 
 def _describe(hyperparams: dict[str, Any], env: str, algo: str, seed: int | None) -> dict[str, Any]:
@@ -335,6 +361,200 @@ def _describe(hyperparams: dict[str, Any], env: str, algo: str, seed: int | None
 def last_run_dir() -> str | None:
     """RL Zoo's run directory of the last run started in this process (None before any)."""
     return _last_run_dir
+
+
+# ---------------------------------------------------------------------------------------------------- resume
+@dataclass
+class ResumePlan:
+    """Everything :func:`install`'s hooks need to continue a killed run in its own directory (see :func:`plan_resume`).
+
+    :param run_dir: RL Zoo's run directory (``<log>/<algo>/<env>_<n>``)
+    :param env: the env id
+    :param algo: the RL Zoo algorithm
+    :param args: ``rl_zoo3.train``'s arguments of the run, as saved in ``<env>/args.yml``
+    :param config_file: ``<env>/config.yml``, the run's hyperparameters as RL Zoo saved them
+    :param hyperparams: those hyperparameters, with the PreferenceCallback told to ``resume_from`` its checkpoint
+    :param n_timesteps: the timesteps the run was started for
+    :param preference_dir: the callback's ``save_path`` (``<run>/preference``)
+    :param agent: the checkpoint's agent, given to RL Zoo as ``--trained-agent``
+    :param replay_buffer: the checkpoint's replay buffer (off-policy algorithms)
+    :param vecnormalize: the checkpoint's VecNormalize statistics
+    :param done: timesteps at the checkpoint
+    :param checkpoint_time: wall time at which the checkpoint was written: later episodes are played again
+    """
+
+    run_dir: str
+    env: str
+    algo: str
+    args: dict[str, Any]
+    config_file: str
+    hyperparams: dict[str, Any]
+    n_timesteps: int
+    preference_dir: str
+    agent: str
+    replay_buffer: str | None
+    vecnormalize: str | None
+    done: int
+    checkpoint_time: float
+    monitors_continued: bool = False
+
+
+def _agent_timesteps(path: str) -> int | None:
+    """``num_timesteps`` of an SB3 agent zip, without loading the agent."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return int(json.loads(archive.read("data"))["num_timesteps"])
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+
+
+def _is_callback_reward_model(path: Any, preference_dir: str) -> bool:
+    """Whether a wrapper's ``reward_model`` is the one the callback saves (``<preference_dir>/reward_model.pt``), as
+    the saved ``config.yml`` names it for ``rl_zoo3.enjoy`` (relative to the directory the run was started in)."""
+    if not isinstance(path, str):
+        return False
+    path = os.path.normpath(path)
+    return os.path.basename(path) == "reward_model.pt" and os.path.basename(os.path.dirname(path)) == os.path.basename(
+        preference_dir
+    )
+
+
+def plan_resume(run_dir: str | os.PathLike) -> ResumePlan:
+    """Read what a killed ``sb3-sequel train`` run was (``run_info.json``, ``<env>/args.yml``, ``<env>/config.yml``)
+    and where its PreferenceCallback's last checkpoint is; raises :class:`ResumeError` with one sentence when the run
+    cannot be continued."""
+    run_dir = os.path.normpath(os.fspath(run_dir))
+    if not os.path.isdir(run_dir):
+        raise ResumeError(f"{run_dir} is not a folder")
+    folder = params_dir(run_dir)
+    if folder is None:
+        raise ResumeError(f"{run_dir} is not an RL Zoo run directory (no <env>/args.yml and <env>/config.yml)")
+    config_file = os.path.join(folder, "config.yml")
+    try:
+        args, hyperparams = load_run_file(os.path.join(folder, "args.yml")), load_run_file(config_file)
+    except yaml.YAMLError as exc:
+        raise ResumeError(f"cannot read the settings saved in {folder}: {exc}") from None
+    if not isinstance(args, dict) or not isinstance(hyperparams, dict) or not {"env", "algo"} <= set(args):
+        raise ResumeError(f"{folder}/args.yml and config.yml are not the files RL Zoo writes")
+    args, hyperparams = dict(args), dict(hyperparams)
+    if args.get("optimize_hyperparameters"):
+        raise ResumeError(f"{run_dir} is a hyperparameter search (-optimize), which cannot be resumed")
+    settings = preference_settings(hyperparams)
+    if settings is None:
+        raise ResumeError(f"{run_dir} holds no checkpoint: it was trained without a PreferenceCallback (--method true)")
+    save_path = settings.get("save_path", "auto")
+    if save_path is None:
+        raise ResumeError(f"{run_dir} holds no checkpoint: its PreferenceCallback had save_path None")
+    preference_dir = os.path.join(run_dir, "preference") if save_path == "auto" else os.fspath(save_path)
+    checkpoint = os.path.join(preference_dir, "checkpoint")
+    manifest = read_manifest(checkpoint, missing_ok=True)  # a corrupted one raises ValueError
+    if manifest is None:
+        raise ResumeError(
+            f"{run_dir} holds no checkpoint (no {os.path.join(checkpoint, 'manifest.json')}): the callback writes one "
+            "after each feedback session"
+        )
+    agent = checkpoint_file(checkpoint, "agent")
+    if agent is None:
+        raise ResumeError(f"the checkpoint in {checkpoint} holds no agent")
+    n_timesteps = (run_info(run_dir) or {}).get("n_timesteps")  # what RL Zoo resolved: -n, else the YAML's
+    if not n_timesteps:
+        n_timesteps = args["n_timesteps"] if (args.get("n_timesteps") or -1) > 0 else hyperparams.get("n_timesteps")
+    if not n_timesteps:
+        raise ResumeError(f"{run_dir} does not say how many timesteps it was started for (run_info.json, args.yml)")
+    n_timesteps = int(float(n_timesteps))
+    final = _agent_timesteps(os.path.join(run_dir, os.path.basename(folder) + ".zip"))
+    if final is not None and final >= n_timesteps:
+        raise ResumeError(f"{run_dir} finished: its agent was saved after {final} of {n_timesteps} timesteps")
+
+    hyperparams = copy.deepcopy(hyperparams)
+    callbacks = _items(hyperparams.get("callback"), "callback", "")
+    for i, (name, kwargs) in enumerate(callbacks):
+        cls = _resolve_class(name)
+        if cls is not None and issubclass(cls, PreferenceCallback):
+            callbacks[i] = (name, {**(kwargs or {}), "resume_from": preference_dir})
+            break
+    hyperparams["callback"] = _spec(callbacks)
+    # config.yml points the wrapper at the callback's reward model for rl_zoo3.enjoy; the run itself started without
+    # one, and the callback restores the checkpoint's
+    wrappers = _items(hyperparams.get("vec_env_wrapper"), "vec_env_wrapper", "")
+    for i, (name, kwargs) in enumerate(wrappers):
+        cls = _resolve_class(name)
+        ours = _is_callback_reward_model((kwargs or {}).get("reward_model"), preference_dir)
+        if cls is not None and issubclass(cls, PreferenceRewardWrapper) and ours:
+            kwargs = {k: v for k, v in (kwargs or {}).items() if k != "reward_model"}
+            wrappers[i] = (name, kwargs or None)
+    if wrappers:
+        hyperparams["vec_env_wrapper"] = _spec(wrappers)
+    return ResumePlan(
+        run_dir=run_dir,
+        env=str(args["env"]),
+        algo=str(args["algo"]),
+        args=args,
+        config_file=config_file,
+        hyperparams=hyperparams,
+        n_timesteps=n_timesteps,
+        preference_dir=preference_dir,
+        agent=agent,
+        replay_buffer=checkpoint_file(checkpoint, "replay_buffer"),
+        vecnormalize=checkpoint_file(checkpoint, "vecnormalize"),
+        done=int(manifest.get("num_timesteps", 0)),
+        # the manifest is written last, after every step up to the checkpoint and before any later one
+        checkpoint_time=os.path.getmtime(os.path.join(checkpoint, "manifest.json")),
+    )
+
+
+@contextlib.contextmanager
+def resuming(plan: ResumePlan) -> Iterator[ResumePlan]:
+    """Within this block, the RL Zoo run started in this process continues ``plan``'s run (see :func:`install`)."""
+    global _resume
+    if _resume is not None:
+        raise RuntimeError(f"already resuming {_resume.run_dir}")
+    _resume = plan
+    try:
+        yield plan
+    finally:
+        _resume = None
+
+
+def continue_monitor_files(run_dir: str | os.PathLike, until: float, now: float | None = None) -> int:
+    """Make a run's Monitor CSVs ready for the resumed run's Monitors to append to; returns the episodes kept.
+
+    Episodes that ended after ``until`` (the checkpoint's wall time) are dropped: the resumed run plays those
+    timesteps again. The kept rows' times ``t`` are shifted to count from ``now``, the new ``t_start`` of the header,
+    so that they are negative and the new Monitors' (counted from their own start, just after ``now``) follow them:
+    the file stays one run in time order, with every episode's absolute time ``t_start + t`` unchanged. A row cut by
+    the kill (the file does not end with a newline) is dropped.
+    """
+    now = time.time() if now is None else now
+    kept = 0
+    for path in sorted(glob.glob(os.path.join(os.fspath(run_dir), "*.monitor.csv"))):
+        with open(path, newline="") as f:
+            text = f.read()
+        lines = text.splitlines(keepends=True)
+        if lines and not lines[-1].endswith("\n"):
+            lines.pop()
+        header: dict[str, Any] = {}
+        if lines and lines[0].startswith("#"):
+            header = json.loads(lines.pop(0)[1:])
+        t_start = float(header.get("t_start", now))
+        reader = csv.DictReader(lines)
+        fields = list(reader.fieldnames or ("r", "l", "t"))
+        rows = []
+        for row in reader:
+            try:
+                t = float(row["t"])
+            except (KeyError, TypeError, ValueError):
+                continue
+            if t_start + t <= until:
+                rows.append({**row, "t": round(t_start + t - now, 6)})
+        out = io.StringIO(newline="")
+        out.write(f"#{json.dumps({**header, 't_start': now})}\n")
+        writer = csv.DictWriter(out, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+        atomic_write_bytes(path, out.getvalue().encode())
+        kept += len(rows)
+    return kept
 
 
 # ------------------------------------------------------------------------------------------------- optuna
@@ -386,10 +606,69 @@ def install() -> None:
             raise SystemExit(f"sb3-sequel: error: {exc}") from None
         return original_preprocess(self, hyperparams)
 
+    # --resume: the experiment's folder, settings, agent, replay buffer and VecNormalize are the killed run's
+    original_setup_experiment = manager.setup_experiment
+
+    def setup_experiment(self: Any) -> Any:
+        if _resume is not None:
+            self.save_path = _resume.run_dir
+            self.params_path = f"{self.save_path}/{self.env_name}"
+        return original_setup_experiment(self)
+
+    original_read_hyperparameters = manager.read_hyperparameters
+
+    def read_hyperparameters(self: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        if _resume is None:
+            return original_read_hyperparameters(self)
+        print(f"Loading hyperparameters from: {_resume.config_file}")
+        hyperparams = copy.deepcopy(_resume.hyperparams)
+        if "env_kwargs" in hyperparams and self.env_kwargs and self._eval_env_kwargs_args is None:
+            self.eval_env_kwargs = hyperparams["env_kwargs"]  # as RL Zoo's read_hyperparameters
+        return hyperparams, OrderedDict(sorted(hyperparams.items()))
+
+    original_load_pretrained_agent = manager._load_pretrained_agent
+
+    def _load_pretrained_agent(self: Any, hyperparams: dict[str, Any], env: Any) -> Any:
+        model = original_load_pretrained_agent(self, hyperparams, env)
+        if _resume is not None and _resume.replay_buffer is not None and hasattr(model, "load_replay_buffer"):
+            print("Loading the checkpoint's replay buffer")
+            model.load_replay_buffer(_resume.replay_buffer, truncate_last_traj=self.truncate_last_trajectory)
+        return model
+
+    original_maybe_normalize = manager._maybe_normalize
+
+    def _maybe_normalize(self: Any, env: Any, eval_env: bool) -> Any:
+        if _resume is None or _resume.vecnormalize is None:
+            return original_maybe_normalize(self, env, eval_env)
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        print("Loading the checkpoint's VecNormalize stats")
+        env = VecNormalize.load(_resume.vecnormalize, env)
+        if eval_env:
+            env.training = False
+            env.norm_reward = False
+        return env
+
+    original_make_vec_env = exp_manager.make_vec_env
+
+    def make_vec_env(*args: Any, **kwargs: Any) -> Any:
+        resume, monitor_dir = _resume, kwargs.get("monitor_dir")  # setup_experiment made it the run's (eval env: None)
+        if resume is not None and monitor_dir is not None and monitor_dir == resume.run_dir:
+            n_envs = int(kwargs.get("n_envs", 1))
+            if all(os.path.isfile(os.path.join(monitor_dir, f"{rank}.monitor.csv")) for rank in range(n_envs)):
+                if not resume.monitors_continued:
+                    continue_monitor_files(monitor_dir, resume.checkpoint_time)
+                    resume.monitors_continued = True
+                kwargs["monitor_kwargs"] = {**(kwargs.get("monitor_kwargs") or {}), "override_existing": False}
+        return original_make_vec_env(*args, **kwargs)
+
     original_save_config = manager._save_config
 
     def _save_config(self: Any, saved_hyperparams: dict[str, Any]) -> None:
         global _last_run_dir
+        if _resume is not None:  # the run keeps the files it was started with
+            _last_run_dir = self.save_path
+            return
         resolved = resolve_hyperparams(saved_hyperparams, seed=self.seed, run_dir=self.save_path, where=where(self))
         original_save_config(self, resolved)
         info = _describe(resolved, self.env_name.gym_id, self.algo, self.seed)
@@ -457,6 +736,11 @@ def install() -> None:
             algo_params = hyperparams_opt.HYPERPARAMS_CONVERTER[self.algo](algo_params)
         return {**algo_params, PREFERENCE_KEY: preference} if preference else algo_params
 
+    manager.setup_experiment = setup_experiment  # type: ignore[method-assign]
+    manager.read_hyperparameters = read_hyperparameters  # type: ignore[method-assign]
+    manager._load_pretrained_agent = _load_pretrained_agent  # type: ignore[method-assign]
+    manager._maybe_normalize = _maybe_normalize  # type: ignore[method-assign]
+    exp_manager.make_vec_env = make_vec_env  # type: ignore[assignment]
     manager._preprocess_hyperparams = _preprocess_hyperparams  # type: ignore[method-assign]
     manager._save_config = _save_config  # type: ignore[method-assign]
     manager.learn = learn  # type: ignore[method-assign]

@@ -52,12 +52,45 @@ def runs(log_folder):
 
 
 # ------------------------------------------------------------------------------------------------ registry
+SUBCOMMANDS = ("train", "plot", "label", "latent", "reward-fit", "dataset")
+
+
 def test_console_script_lists_the_subcommands():
     exe = shutil.which("sb3-sequel")
     args = [exe, "--help"] if exe else [sys.executable, "-m", "sb3_sequel.cli", "--help"]
     result = subprocess.run(args, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0
-    assert "train" in result.stdout and "plot" in result.stdout
+    listed = re.findall(r"^    (\S+)", result.stdout, re.M)
+    assert listed == list(SUBCOMMANDS)
+
+
+def test_top_level_help_imports_no_subcommand_module():
+    code = (
+        "import sys\nfrom sb3_sequel import cli\ntry:\n    cli.main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "print(sorted(m for m in sys.modules if m in ('rl_zoo3', 'sb3_sequel.teachers.human', 'sb3_sequel.offline', "
+        "'sb3_sequel.latent_plot', 'sb3_sequel.plotting', 'matplotlib')))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert result.stdout.strip().splitlines()[-1] == "[]"
+
+
+@pytest.mark.parametrize(
+    ("argv", "option"),
+    [
+        (["label"], "--port"),
+        (["latent"], "--perplexity"),
+        (["reward-fit"], "--holdout"),
+        (["dataset"], "merge"),
+        (["dataset", "info"], "--json"),
+        (["train"], "--resume"),
+    ],
+)
+def test_every_subcommand_has_its_help(argv, option, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([*argv, "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: sb3-sequel {' '.join(argv)} ") and option in out
 
 
 def test_a_new_subcommand_is_a_few_lines():
@@ -145,6 +178,41 @@ def test_plot_reads_method_and_seed_back_from_rl_zoo_files(runs, tmp_path):
     assert steps[-1] <= 1024 and len(steps) == len(returns) > 0
     times, accuracy = found.accuracy()
     assert list(times) == [512, 768, 1024] and np.all((accuracy >= 0) & (accuracy <= 1))
+
+
+# ---------------------------------------------------------------------- label, latent, reward-fit, dataset
+def test_label_without_human_sessions_says_so(tmp_path, capsys):
+    assert cli.main(["label", str(tmp_path)]) == 2
+    assert "no labeling session was ever written" in capsys.readouterr().err
+
+
+def test_latent_draws_the_figure_of_a_sequel_run(runs, tmp_path, capsys):
+    from PIL import Image
+
+    out = tmp_path / "latent.png"
+    run_dir = runs[("sequel", 0)]  # the RL Zoo run directory: latent reads its preference/ folder
+    assert cli.main(["latent", run_dir, "--out", str(out), "--pairs", "2", "--max-points", "30", "--perplexity", "5"]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    assert Image.open(out).size[0] > 0
+
+
+def test_reward_fit_and_dataset_info_on_the_dataset_a_run_wrote(runs, tmp_path, capsys):
+    from sb3_sequel import RewardModel
+
+    dataset = os.path.join(runs[("sequel", 0)], "preference", "preferences")
+    assert cli.main(["dataset", "info", dataset, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_queries"] == 40 and info["sessions"] == [0, 1, 2, 3]  # 4 sessions of 10 queries, all answered
+
+    out = tmp_path / "rm.pt"
+    argv = ["reward-fit", dataset, "--out", str(out), "--epochs", "2", "--hidden-sizes", "8", "--n-members", "2"]
+    assert cli.main([*argv, "--holdout", "0.25", "--quiet"]) == 0
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert (report["n_train"], report["n_heldout"]) == (30, 10)
+    model = RewardModel.load(out)
+    hopper_obs, hopper_act = 11, 3
+    assert model.predict_reward(np.zeros((5, hopper_obs), np.float32), np.zeros((5, hopper_act), np.float32)).shape == (5,)
+    assert cli.main(["reward-fit", str(tmp_path / "missing")]) == 2
 
 
 def test_aggregate_is_mean_and_standard_error_over_seeds():

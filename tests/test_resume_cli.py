@@ -1,0 +1,180 @@
+"""``sb3-sequel train --resume RUN_DIR``: a real RL Zoo run killed with SIGKILL continues in its own directory."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import zipfile
+
+import numpy as np
+import pytest
+import yaml
+
+from sb3_sequel import PreferenceDataset, cli, plotting, zoo
+from sb3_sequel.checkpoint import read_manifest
+
+N_TIMESTEPS, N_STEPS, FEEDBACK_FREQ, QUERIES, BUDGET = 2560, 256, 512, 20, 80
+# The YAML's callback settings differ from the command line's: a resume that re-read the YAML would break the schedule.
+CONF = {
+    "Pendulum-v1": {
+        "normalize": True,
+        "n_envs": 1,
+        "policy": "MlpPolicy",
+        "n_timesteps": 100_000,
+        "n_steps": N_STEPS,
+        "batch_size": 64,
+        "n_epochs": 2,
+        "policy_kwargs": "dict(net_arch=[16])",
+        "vec_env_wrapper": "sb3_sequel.PreferenceRewardWrapper",
+        "callback": [{"sb3_sequel.PreferenceCallback": {"teacher": "oracle", "max_feedback": 1000, "queries_per_session": 10,
+                                                        "feedback_freq": 256, "min_segments": 5, "vae_max_steps": 5,
+                                                        "vae_epochs": 1}}],
+    }
+}  # fmt: skip
+TRAIN = ["train", "--env", "Pendulum-v1", "-f", "logs", "-n", str(N_TIMESTEPS), "--no-progress", "--verbose", "0",
+         "--eval-freq", "-1", "--method", "sequel", "--teacher", "mistake", "--max-feedback", str(BUDGET),
+         "--pref", "hidden_sizes:[16]", "eval_queries:50", "max_reward_steps:5", f"feedback_freq:{FEEDBACK_FREQ}",
+         f"queries_per_session:{QUERIES}", "segment_length:20"]  # fmt: skip
+
+
+def schedule():
+    """Session timesteps the callback's schedule implies: the first rollout end, then every feedback_freq, within budget."""
+    sessions, next_at = [], 0
+    for t in range(N_STEPS, N_TIMESTEPS + 1, N_STEPS):  # PPO's rollout ends
+        if t >= next_at and len(sessions) * QUERIES < BUDGET:
+            sessions.append(t)
+            next_at = t + FEEDBACK_FREQ
+    return sessions
+
+
+def monitor_rows(path):
+    with open(path) as f:
+        lines = f.read().splitlines()
+    assert lines[0].startswith("#") and lines[1] == "r,l,t" and not any(line.startswith("#") for line in lines[2:])
+    return [(float(r["r"]), int(r["l"]), float(r["t"])) for r in csv.DictReader(lines[1:])]
+
+
+def agent_timesteps(path):
+    with zipfile.ZipFile(path) as archive:
+        return json.loads(archive.read("data"))["num_timesteps"]
+
+
+def test_sigkill_after_the_second_session_then_resume(tmp_path):
+    conf = tmp_path / "pendulum.yml"
+    conf.write_text(yaml.safe_dump(CONF))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "sb3_sequel.cli", *TRAIN, "--conf-file", str(conf)], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)  # fmt: skip
+    watchdog = threading.Timer(120, proc.kill)
+    watchdog.start()
+    output = []
+    for line in proc.stdout:
+        output.append(line)
+        if line.startswith("[sb3-sequel] session 2 "):  # printed once the session's checkpoint is on disk
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait(timeout=30)
+    watchdog.cancel()
+    assert proc.returncode == -signal.SIGKILL, "".join(output)[-3000:]
+    run = tmp_path / "logs" / "ppo" / "Pendulum-v1_1"
+    run_dir, pref = str(run), run / "preference"
+    checkpoint = read_manifest(str(pref / "checkpoint"))
+    assert checkpoint["sessions"] == 2 and not os.path.exists(run / "Pendulum-v1.zip")
+    before = PreferenceDataset.load(pref / "preferences").arrays()
+    asked_before = json.loads((pref / "progress.json").read_text())["labels_used"]
+    rows_before = monitor_rows(run / "0.monitor.csv")
+    saved_settings = {name: (run / "Pendulum-v1" / name).read_text() for name in ("args.yml", "config.yml")}
+    conf.unlink()  # the run directory alone says what the run is
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+
+    out = subprocess.run([sys.executable, "-m", "sb3_sequel.cli", "train", "--resume", run_dir, "--no-progress", "--verbose",
+                          "0"], cwd=elsewhere, capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    assert f"resuming {run_dir} at {checkpoint['num_timesteps']} of {N_TIMESTEPS} timesteps" in out.stdout
+    assert f"Run directory: {run_dir}\n" in out.stdout
+    assert os.listdir(tmp_path / "logs" / "ppo") == ["Pendulum-v1_1"]  # no second run directory
+    for name, text in saved_settings.items():
+        assert (run / "Pendulum-v1" / name).read_text() == text
+
+    # the budget is spent once, on the schedule: sessions feedback_freq apart, the counter continued from the checkpoint
+    progress = json.loads((pref / "progress.json").read_text())
+    steps = [int(h["timesteps"]) for h in progress["history"]]
+    assert steps == schedule() and len(steps) == 4
+    assert all(b - a >= FEEDBACK_FREQ for a, b in zip(steps, steps[1:]))
+    assert progress["labels_used"] == len(steps) * QUERIES == BUDGET
+    # every answer given before the kill is still there, unchanged, at the same index; none was asked twice
+    after = PreferenceDataset.load(pref / "preferences").arrays()
+    n = len(before["labels"])
+    assert asked_before == 2 * QUERIES and 0 < n <= asked_before < len(after["labels"]) <= progress["labels_used"]
+    for key in ("labels", "seg0_obs", "seg1_obs", "seg0_actions", "seg1_actions", "sessions"):
+        np.testing.assert_array_equal(after[key][:n], before[key])
+    assert np.bincount(after["sessions"].astype(int)).max() <= QUERIES and set(after["sessions"][n:]) == {2, 3}
+    assert agent_timesteps(run / "Pendulum-v1.zip") >= N_TIMESTEPS
+
+    # one Monitor file, in time order: the episodes that ended by the checkpoint, then the resumed run's
+    rows = monitor_rows(run / "0.monitor.csv")
+    kept = next(i for i, row in enumerate(rows) if row[2] > 0)
+    assert 0 < kept <= len(rows_before) and len(rows) > kept
+    assert [row[:2] for row in rows[:kept]] == [row[:2] for row in rows_before[:kept]]
+    assert all(a[2] < b[2] for a, b in zip(rows, rows[1:]))
+    assert kept * 200 <= checkpoint["num_timesteps"] and sum(length for _, length, _ in rows) <= N_TIMESTEPS
+    (found,) = plotting.find_runs([tmp_path / "logs"])  # one run per seed for `sb3-sequel plot`
+    returns_steps, _ = found.returns()
+    assert len(returns_steps) == len(rows) and returns_steps[-1] > N_TIMESTEPS - 2 * 200
+
+
+# ------------------------------------------------------------------------------------------------ mistakes
+def _fake_run(tmp_path, callback=True):
+    run_dir = tmp_path / "logs" / "ppo" / "Pendulum-v1_1"
+    (run_dir / "Pendulum-v1").mkdir(parents=True)
+    config = {"n_timesteps": 1000, "policy": "MlpPolicy"}
+    if callback:
+        config["vec_env_wrapper"] = [{"sb3_sequel.PreferenceRewardWrapper": {"reward_model": "x/preference/reward_model.pt"}}]
+        config["callback"] = [{"sb3_sequel.PreferenceCallback": {"max_feedback": 40, "queries_per_session": 10}}]
+    (run_dir / "Pendulum-v1" / "config.yml").write_text(yaml.safe_dump(config))
+    (run_dir / "Pendulum-v1" / "args.yml").write_text(yaml.safe_dump({"env": "Pendulum-v1", "algo": "ppo", "seed": 0}))
+    return str(run_dir)
+
+
+@pytest.mark.parametrize(
+    ("setup", "extra", "message"),
+    [
+        (lambda tmp: str(tmp / "nothing"), [], "nothing is not a folder"),
+        (lambda tmp: str(tmp), [], "is not an RL Zoo run directory (no <env>/args.yml and <env>/config.yml)"),
+        (_fake_run, [], "holds no checkpoint (no "),
+        (lambda tmp: _fake_run(tmp, callback=False), [], "holds no checkpoint: it was trained without a PreferenceCallback"),
+        (_fake_run, ["--env", "Hopper-v5", "--seed", "1"], "with the settings it was started with: drop --env --seed"),
+    ],
+)  # fmt: skip
+def test_resume_mistakes_are_one_line(tmp_path, setup, extra, message, capfd):
+    run_dir = setup(tmp_path)
+    assert cli.main(["train", "--resume", run_dir, *extra]) == 2
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("sb3-sequel: error: ") and message in err, err
+
+
+def test_train_needs_env_or_resume(capfd):
+    assert cli.main(["train"]) == 2
+    assert capfd.readouterr().err == "sb3-sequel: error: train needs --env ENV (or --resume RUN_DIR)\n"
+
+
+# ------------------------------------------------------------------------------------------- Monitor files
+def test_monitor_files_keep_the_episodes_before_the_checkpoint_in_time_order(tmp_path):
+    from stable_baselines3.common.monitor import ResultsWriter
+
+    path = tmp_path / "0.monitor.csv"
+    path.write_text('#{"t_start": 1000.0, "env_id": "Pendulum-v1"}\nr,l,t\n-1.0,200,1.5\n-2.0,200,2.5\n-3.0,200,3.5\n-4.0,2')
+    assert zoo.continue_monitor_files(tmp_path, until=1002.5, now=2000.0) == 2
+    lines = path.read_text().splitlines()
+    assert json.loads(lines[0][1:]) == {"t_start": 2000.0, "env_id": "Pendulum-v1"}
+    assert lines[1:] == ["r,l,t", "-1.0,200,-998.5", "-2.0,200,-997.5"]  # absolute times 1001.5 and 1002.5 kept
+    writer = ResultsWriter(str(path), extra_keys=(), override_existing=False)  # what the resumed Monitor does
+    writer.write_row({"r": -5.0, "l": 100, "t": 0.25})
+    writer.close()
+    steps, returns = plotting.Run(str(tmp_path), "Pendulum-v1", "ppo", "sequel", 0).returns()
+    np.testing.assert_array_equal(steps, [200, 400, 500])
+    np.testing.assert_array_equal(returns, [-1.0, -2.0, -5.0])
