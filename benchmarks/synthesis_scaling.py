@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> None:
         w.writerows(rows)
     with open(os.path.join(args.out, "synthesis_scaling.md"), "w") as f:
         f.write(
-            f"Command: `python benchmarks/synthesis_scaling.py --queries {' '.join(map(str, args.queries))}`; one torch "
+            f"Command: `python benchmarks/synthesis_scaling.py --queries {' '.join(map(str, args.queries))} "
+            f"--hidden {' '.join(map(str, args.hidden))}`; one torch "
             f"thread, reward ensemble 3 × {args.hidden}, VAE defaults, Hopper-v5 segments of 50 steps\n\n"
         )
         f.write("| queries | case | seconds | synthesized pairs | ms per query |\n|---|---|---|---|---|\n")
