@@ -423,7 +423,11 @@ def test_preference_callback_trains_on_human_answers(tmp_path: Path) -> None:
                 time.sleep(0.05)
                 continue
             client = Client(teacher.server.port)
-            status, q = client.json("GET", "/api/query")
+            try:
+                status, q = client.json("GET", "/api/query")
+            except OSError:  # the server is between sessions or already closed
+                time.sleep(0.05)
+                continue
             if q["done"]:
                 time.sleep(0.05)
                 continue
