@@ -209,9 +209,22 @@ def test_surf_and_sequel_train_on_a_known_reward_and_report_heldout_accuracy(aug
 
     env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
     model = PPO("MlpPolicy", env, n_steps=512, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-    cb = PreferenceCallback("oracle", max_feedback=120, queries_per_session=30, feedback_freq=1000, segment_length=25,
-                            hidden_sizes=[32, 32], eval_queries=300, min_segments=10, save_path=None, seed=0, verbose=0,
-                            augmentation=augmentation, mu=2, max_reward_steps=40)
+    cb = PreferenceCallback(
+        "oracle",
+        max_feedback=120,
+        queries_per_session=30,
+        feedback_freq=1000,
+        segment_length=25,
+        hidden_sizes=[32, 32],
+        eval_queries=300,
+        min_segments=10,
+        save_path=None,
+        seed=0,
+        verbose=0,
+        augmentation=augmentation,
+        mu=2,
+        max_reward_steps=40,
+    )
     model.learn(4096, callback=cb)
     accuracies = [h["eval_accuracy"] for h in cb.history if "eval_accuracy" in h]
     assert len(accuracies) == 3  # measured at the start of sessions 2-4 on fresh, never-trained-on segments
