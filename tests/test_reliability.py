@@ -103,14 +103,13 @@ class _FailingTeacher(Teacher):
         return (seg1.returns() > seg0.returns()).astype(float)
 
 
-def test_teacher_exception_stops_training_with_consistent_data(tmp_path):
-    env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
-    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-    cb = PreferenceCallback(
-        _FailingTeacher(),
+def _fault_callback(teacher, feedback_freq, tmp_path):
+    """A small callback for the fault tests: 20 queries a session, saving into tmp_path."""
+    return PreferenceCallback(
+        teacher,
         max_feedback=100,
         queries_per_session=20,
-        feedback_freq=256,
+        feedback_freq=feedback_freq,
         segment_length=20,
         hidden_sizes=[16],
         eval_queries=0,
@@ -118,6 +117,12 @@ def test_teacher_exception_stops_training_with_consistent_data(tmp_path):
         save_path=tmp_path,
         verbose=0,
     )
+
+
+def test_teacher_exception_stops_training_with_consistent_data(tmp_path):
+    env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = _fault_callback(_FailingTeacher(), 256, tmp_path)
     with pytest.raises(RuntimeError, match="labeling service"):
         model.learn(2048, callback=cb)
     ds = PreferenceDataset.load(tmp_path / "preferences")
@@ -136,18 +141,7 @@ class _Crash(gym.Wrapper):
 def test_dead_subprocess_worker_stops_training_with_consistent_data(tmp_path):
     venv = PreferenceRewardWrapper(SubprocVecEnv([lambda: _Crash(gym.make("Pendulum-v1")) for _ in range(2)]))
     model = PPO("MlpPolicy", venv, n_steps=128, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-    cb = PreferenceCallback(
-        "oracle",
-        max_feedback=100,
-        queries_per_session=20,
-        feedback_freq=128,
-        segment_length=20,
-        hidden_sizes=[16],
-        eval_queries=0,
-        min_segments=5,
-        save_path=tmp_path,
-        verbose=0,
-    )
+    cb = _fault_callback("oracle", 128, tmp_path)
     with pytest.raises(EnvWorkerDiedError, match="worker process died"):
         model.learn(2048, callback=cb)
     ds = PreferenceDataset.load(tmp_path / "preferences")
