@@ -2,10 +2,15 @@
 
 For every env × method: the final true return (mean of the last 20 episodes, then mean ± standard error over
 seeds), the normalized return (method − random policy) / (PPO on the true reward − random), the labels needed to
-reach 80% of the reference's final return (where the mean curve gets there), the final reward accuracy on fresh
-oracle-judged queries, and the wall-clock time against PPO on the true reward in the same suite.
+reach 80% of the reference's final return, the success rate where the Monitor records one (Meta-World,
+SocialNav) (where the mean curve gets there), the final reward accuracy on fresh
+oracle-judged queries, the final accuracy on the held-out answers of the teacher (runs with ``holdout_fraction``),
+and the wall-clock time against PPO on the true reward in the same suite. Lines and rows are the run's tag (the
+method, or an ablation / teacher variant). Several suites can be read together, e.g. an ablation with the quick
+tier's runs of the same env as its baselines:
 
     python benchmarks/analyze.py benchmarks/runs/quick --out benchmarks/results/quick
+    python benchmarks/analyze.py benchmarks/runs/quick benchmarks/runs/ablation --envs Hopper-v5 --out benchmarks/results/ablation
 """
 
 from __future__ import annotations
@@ -24,6 +29,12 @@ import sb3_sequel  # noqa: F401  (registers SocialNav and the Meta-World aliases
 from sb3_sequel.plotting import aggregate, find_runs, plot
 
 ORDER = ["true", "pref", "surf", "sequel"]
+
+
+def tag_order(tag: str) -> tuple[int, str]:
+    """Reference first, then the methods in ORDER, variants after their method (``surf_tau0.9`` after ``surf``)."""
+    method = tag.split("_")[0]
+    return (ORDER.index(method) if method in ORDER else len(ORDER), tag)
 
 
 def random_return(env_id: str, episodes: int = 20, seed: int = 0) -> float:
@@ -62,18 +73,23 @@ def labels_at(run, timesteps: float) -> float | None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("suite", help="a suite's output folder, e.g. benchmarks/runs/quick")
+    parser.add_argument("suites", nargs="+", help="suite output folders, e.g. benchmarks/runs/quick")
     parser.add_argument("--out", required=True)
+    parser.add_argument("--envs", nargs="*", default=None, help="only these envs")
     parser.add_argument("--last", type=int, default=20, help="episodes averaged for the final return")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
-    runs = find_runs([os.path.join(args.suite, "logs")])
-    wall = walls(args.suite)
+    runs, wall = [], {}
+    for suite in args.suites:
+        wall.update(walls(suite))
+        for run in find_runs([os.path.join(suite, "logs")]):
+            # the run's tag (method or variant) is the folder name below the env: logs/<env>/<tag>/seed<k>/...
+            run.method = os.path.relpath(run.path, os.path.join(suite, "logs")).split(os.sep)[1]
+            if args.envs is None or run.env in args.envs:
+                runs.append(run)
 
-    # the run's tag (method or ablation variant) is the folder name below the env: logs/<env>/<tag>/seed<k>/...
     def tag_of(run) -> str:
-        rel = os.path.relpath(run.path, os.path.join(args.suite, "logs")).split(os.sep)
-        return rel[1]
+        return run.method
 
     rows = []
     groups: dict[tuple[str, str], list] = defaultdict(list)
@@ -85,18 +101,22 @@ def main(argv: list[str] | None = None) -> int:
         if (run.env, tag, run.seed) not in wall:
             continue  # still running, or failed: only finished runs count
         final = float(np.mean(ret[-args.last :]))
+        succ = run.successes()
         hist = (run.progress() or {}).get("history", [])
         accs = [h["eval_accuracy"] for h in hist if "eval_accuracy" in h and h["eval_accuracy"] == h["eval_accuracy"]]
+        held = [h["holdout_accuracy"] for h in hist if h.get("holdout_accuracy", float("nan")) == h.get("holdout_accuracy")]
         rows.append(
             {
                 "env": run.env,
                 "method": tag,
                 "seed": run.seed,
                 "final_return": round(final, 2),
+                "final_success": round(float(np.mean(succ[1][-args.last :])), 4) if succ is not None else "",
                 "episodes": len(ret),
                 "timesteps": int(steps[-1]),
                 "labels": run.labels_used() or 0,
                 "final_accuracy": round(accs[-1], 4) if accs else "",
+                "holdout_accuracy": round(held[-1], 4) if held else "",
                 "wall_seconds": wall.get((run.env, tag, run.seed), ""),
             }
         )
@@ -116,12 +136,15 @@ def main(argv: list[str] | None = None) -> int:
         ref_wall = (
             float(np.mean([r["wall_seconds"] for r in ref_rows if r["wall_seconds"] != ""])) if ref_rows else float("nan")
         )
-        tags = sorted({r["method"] for r in env_rows}, key=lambda t: (ORDER.index(t) if t in ORDER else 99, t))
+        tags = sorted({r["method"] for r in env_rows}, key=tag_order)
         for tag in tags:
             sel = [r for r in env_rows if r["method"] == tag]
             finals = np.array([r["final_return"] for r in sel])
             se = finals.std(ddof=1) / np.sqrt(len(finals)) if len(finals) > 1 else 0.0
             accs = [r["final_accuracy"] for r in sel if r["final_accuracy"] != ""]
+            held = [r["holdout_accuracy"] for r in sel if r["holdout_accuracy"] != ""]
+            succ = np.array([r["final_success"] for r in sel if r["final_success"] != ""])
+            succ_se = succ.std(ddof=1) / np.sqrt(len(succ)) if len(succ) > 1 else 0.0
             wall_s = [r["wall_seconds"] for r in sel if r["wall_seconds"] != ""]
             # labels to 80% of the reference: first point where the seed-mean curve reaches it
             to80 = ""
@@ -142,9 +165,11 @@ def main(argv: list[str] | None = None) -> int:
                     "method": tag,
                     "seeds": len(sel),
                     "final_return": f"{finals.mean():.1f} ± {se:.1f}",
+                    "success": f"{100 * succ.mean():.0f}% ± {100 * succ_se:.0f}" if len(succ) else "",
                     "normalized": f"{(finals.mean() - rnd) / (ref - rnd):.2f}" if ref == ref and ref != rnd else "",
                     "labels_to_80%": to80 if tag != "true" else "",
                     "final_accuracy": f"{100 * np.mean(accs):.1f}%" if accs else "",
+                    "holdout_accuracy": f"{100 * np.mean(held):.1f}%" if held else "",
                     "wall_vs_true": f"{np.mean(wall_s) / ref_wall:.2f}×" if wall_s and ref_wall == ref_wall else "",
                     "random_return": f"{rnd:.1f}",
                 }
@@ -153,18 +178,25 @@ def main(argv: list[str] | None = None) -> int:
         w = csv.DictWriter(f, list(table[0]))
         w.writeheader()
         w.writerows(table)
+    with_holdout = any(t["holdout_accuracy"] for t in table)
+    cols = ["env", "method", "seeds", "final_return", "normalized", "labels_to_80%", "final_accuracy"]
+    names = ["env", "method", "seeds", "final true return (mean ± s.e.)", "normalized", "labels to 80% of reference"]
+    if any(t["success"] for t in table):
+        cols.insert(4, "success")
+        names.insert(4, f"success rate (last {args.last} episodes)")
+    names.append("final reward accuracy (oracle, fresh queries)")
+    if with_holdout:
+        cols.append("holdout_accuracy")
+        names.append("held-out accuracy (teacher's labels)")
+    cols.append("wall_vs_true")
+    names.append("wall-clock vs true")
     with open(os.path.join(args.out, "summary.md"), "w") as f:
-        f.write(
-            "| env | method | seeds | final true return (mean ± s.e.) | normalized | labels to 80% of reference | "
-            "final reward accuracy | wall-clock vs true |\n|---|---|---|---|---|---|---|---|\n"
-        )
+        f.write("| " + " | ".join(names) + " |\n|" + "---|" * len(names) + "\n")
         for t in table:
-            f.write(
-                f"| {t['env']} | {t['method']} | {t['seeds']} | {t['final_return']} | {t['normalized']} | "
-                f"{t['labels_to_80%']} | {t['final_accuracy']} | {t['wall_vs_true']} |\n"
-            )
+            f.write("| " + " | ".join(str(t[c]) for c in cols) + " |\n")
         f.write("\nRandom-policy returns: " + ", ".join(sorted({f"{t['env']} {t['random_return']}" for t in table})) + "\n")
-    plot([os.path.join(args.suite, "logs")], out_dir=args.out)
+    done = [run for run in runs if (run.env, run.method, run.seed) in wall]
+    plot([args.out], out_dir=args.out, runs=done)
     with open(os.path.join(args.out, "summary.md")) as f:
         print(f.read())
     return 0

@@ -9,7 +9,9 @@ Tiers (the same script, sized for the machine):
   (paper schedule: a session every 20k steps).
 - ``ablation``: Hopper-v5, 3 seeds, quick-tier budget: SEQUEL with temporal cropping, SEQUEL with τ = 0.8 and
   0.95, δ = 0.05, and SURF with τ = 0.9 (against the quick tier's τ = 0.99 runs).
-- ``socialnav``: SocialNav-v0 with a human-like teacher (B-Pref ``mistake`` preset), 30% uniform queries.
+- ``socialnav``: SocialNav-v0, 2e5 steps, 3 seeds, with teachers that err like people (B-Pref ``mistake``, ``skip``
+  and ``noisy``), 30% uniform queries and 20% of the answers held out for accuracy (the paper's Table I setting);
+  the YAML's schedule (25 queries every 20k steps).
 
 Every preference method of one environment gets the same PPO settings (the YAML entry), query selection
 (disagreement), feedback schedule and label budget. A run that finished is skipped when the suite is started
@@ -49,6 +51,8 @@ ALL_ENVS = (
 #: (3×256 costs ~0.5 s per step on one core, ~5× that with μ = 4), batch 64, at most 50 steps per session.
 CPU_PROFILE = ["hidden_sizes:[64,64,64]", "reward_batch_size:64", "max_reward_steps:50", "vae_max_steps:100"]
 QUICK_SCHEDULE = ["feedback_freq:10000", "queries_per_session:40"]
+#: B-Pref teachers of the SocialNav table, the one closest to a careful person first (runs start in this order)
+SOCIALNAV_TEACHERS = ("mistake", "skip", "noisy")
 
 
 def tier_runs(tier: str) -> list[dict[str, Any]]:
@@ -88,11 +92,17 @@ def tier_runs(tier: str) -> list[dict[str, Any]]:
                     )
                 )
     elif tier == "socialnav":
-        for method in METHODS:
-            for seed in range(3):
-                pref = [] if method == "true" else [*CPU_PROFILE, "uniform_fraction:0.3"]
-                extra = [] if method == "true" else ["--teacher", "mistake"]
-                runs.append(dict(env="SocialNav-v0", method=method, seed=seed, n=200_000, pref=pref, extra=extra, tag=method))
+        # the paper's human-study setting with scripted teachers that err like people: 30% of each session's
+        # queries drawn uniformly, 20% of the answers held out to measure accuracy against the teacher's labels
+        for teacher in SOCIALNAV_TEACHERS:
+            for method in ("pref", "surf", "sequel"):
+                for seed in range(3):
+                    pref = [*CPU_PROFILE, "uniform_fraction:0.3", "holdout_fraction:0.2"]
+                    extra = ["--teacher", teacher]
+                    tag = f"{method}_{teacher}"
+                    runs.append(dict(env="SocialNav-v0", method=method, seed=seed, n=200_000, pref=pref, extra=extra, tag=tag))
+        for seed in range(3):
+            runs.append(dict(env="SocialNav-v0", method="true", seed=seed, n=200_000, pref=[], extra=[], tag="true"))
     else:
         raise ValueError(f"tier must be one of quick, full, ablation, socialnav, got {tier!r}")
     return runs
@@ -177,7 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
     todo = [r for r in runs if not os.path.exists(os.path.join(out, "status", run_name(r) + ".json"))]
     # the slowest runs first, so that the last ones to finish are short
-    todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
+    # (the tier's order otherwise: in the SocialNav tier the mistake teacher's runs come first)
+    order = {run_name(r): k for k, r in enumerate(runs)}
+    todo.sort(key=lambda r: (r["method"] == "true", -r["n"], order[run_name(r)] // 9 if r["env"] == "SocialNav-v0" else 0, r["seed"]))
     print(
         f"{len(runs)} runs in tier {args.tier}, {len(runs) - len(todo)} already done, {len(todo)} to run with {args.jobs} jobs"
     )

@@ -171,6 +171,7 @@ Reacher-v5:                    # RL Zoo Reacher-v2 (tuned)
 MetaWorld-door-close-v3: &metaworld
   <<: *ppo-untuned
   n_timesteps: !!float 1e6
+  monitor_kwargs: "dict(info_keywords=('success',))"  # success at the episode's last step, in monitor.csv
   vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
   callback:
     - sb3_sequel.PreferenceCallback:
@@ -212,6 +213,7 @@ SocialNav-v0:
   <<: *ppo-untuned
   n_timesteps: !!float 5e5
   n_steps: 1024
+  monitor_kwargs: "dict(info_keywords=('is_success',))"  # reached the end of the corridor
   vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
   callback:
     - sb3_sequel.PreferenceCallback:

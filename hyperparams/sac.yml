@@ -65,6 +65,7 @@ Reacher-v5:                    # not in RL Zoo for SAC: the MuJoCo defaults; 50-
 
 MetaWorld-door-close-v3: &metaworld
   n_timesteps: !!float 1e6
+  monitor_kwargs: "dict(info_keywords=('success',))"
   policy: 'MlpPolicy'
   learning_rate: !!float 3e-4
   batch_size: 512
@@ -115,6 +116,7 @@ FetchReach-v4:
 
 SocialNav-v0:                  # SB3 SAC defaults; 5e5 steps and 30% uniform queries as in ppo.yml
   n_timesteps: !!float 5e5
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
   policy: 'MlpPolicy'
   learning_starts: 1000
   vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper

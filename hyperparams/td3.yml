@@ -65,6 +65,7 @@ Reacher-v5:                    # 50-step episodes
 SocialNav-v0:
   <<: *mujoco
   n_timesteps: !!float 5e5
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
   learning_starts: 1000
   callback:
     - sb3_sequel.PreferenceCallback:

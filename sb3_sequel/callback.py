@@ -97,6 +97,9 @@ class PreferenceCallback(BaseCallback):
         decoding the encoder mean; 1 is what predicting the mean segment gets) is at most this: a decoder that
         cannot reproduce segments yet would turn labeled queries into noise carrying confident labels
     :param eval_queries: fresh pairs judged by the oracle to measure accuracy each session (0: off)
+    :param holdout_fraction: fraction of the answered queries kept out of training to measure accuracy against the
+        teacher's own labels (the paper's human study: 0.2); they are saved in ``save_path/holdout`` like D_l and
+        count against ``max_feedback``. Logged after every session as ``preference/holdout_accuracy``
     :param relabel_buffer: relabel an off-policy replay buffer with the new reward after each session
     :param background_training: after the first session, train the reward model in a background thread (on the
         machine's second core) while the agent keeps collecting with the last published reward; the new reward
@@ -148,6 +151,7 @@ class PreferenceCallback(BaseCallback):
         vae_max_steps: int = 100,
         vae_max_error: float = 0.5,
         eval_queries: int = 1000,
+        holdout_fraction: float = 0.0,
         relabel_buffer: bool = True,
         background_training: bool = True,
         background_lag: int | None = None,
@@ -217,6 +221,7 @@ class PreferenceCallback(BaseCallback):
         check_range("vae_epochs", vae_epochs, 1, None, integer=True)
         check_range("vae_max_steps", vae_max_steps, 1, None, integer=True)
         check_range("eval_queries", eval_queries, 0, None, integer=True)
+        check_range("holdout_fraction", holdout_fraction, 0.0, 1.0, high_inclusive=False)
         check_range("seed", seed, 0, None, integer=True)
         self.teacher = teacher
         self.max_feedback = int(max_feedback)
@@ -255,6 +260,7 @@ class PreferenceCallback(BaseCallback):
         check_range("vae_max_error", vae_max_error, 0.0, None, low_inclusive=False)
         self.vae_max_error = float(vae_max_error)
         self.eval_queries = int(eval_queries)
+        self.holdout_fraction = float(holdout_fraction)
         self.relabel_buffer = bool(relabel_buffer)
         self.background_training = bool(background_training)
         if background_lag is not None:
@@ -276,6 +282,7 @@ class PreferenceCallback(BaseCallback):
         self.reward_model: RewardModel | None = None
         self.buffer: SegmentBuffer | None = None
         self.dataset: PreferenceDataset | None = None
+        self.holdout: PreferenceDataset | None = None  # answered queries kept out of training (holdout_fraction)
         self.vae: Any = None
         self.synthesized = SynthesizedPool(self.synthesized_capacity)
         self.labels_used = 0
@@ -328,6 +335,7 @@ class PreferenceCallback(BaseCallback):
             self.dataset = PreferenceDataset(
                 self.stored_length, fl.obs_dim, fl.act_dim, fl.describe(), crop_window=self.crop_window
             )
+            self.holdout = self.dataset._like()
         wrapper.recorder = SegmentRecorder(wrapper.num_envs, self.buffer)  # type: ignore[attr-defined]
         self.trainer = RewardTrainer(
             self.reward_model,
@@ -461,14 +469,17 @@ class PreferenceCallback(BaseCallback):
             raise ValueError(f"the teacher returned labels of shape {labels.shape} for {n_queries} queries")
         self.labels_used += n_queries
         answered = np.flatnonzero(~np.isnan(labels))
+        stats["labels_answered"] = float(len(answered))
+        answered = self._hold_out(seg0, seg1, labels, answered)
         new0, new1, new_labels = seg0[answered], seg1[answered], labels[answered].astype(np.float32)
         self.dataset.add(
             new0, new1, new_labels, teacher=self.teacher.name, timestep=self.num_timesteps, session=self.n_sessions
         )
         stats["labels_used"] = float(self.labels_used)
         stats["labels_left"] = float(self.labels_left)
-        stats["labels_answered"] = float(len(answered))
         stats["D_l_size"] = float(len(self.dataset))
+        if self.holdout_fraction > 0:
+            stats["holdout_size"] = float(len(self.holdout))  # type: ignore[arg-type]
 
         sources: list[UnlabeledSource] = []
         if self.use_latent_interpolation and len(answered) and not vae_ready:
@@ -552,6 +563,10 @@ class PreferenceCallback(BaseCallback):
             stats.update(source.stats())
         if isinstance(self.model, OffPolicyAlgorithm) and self.relabel_buffer:
             stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
+        if self.holdout is not None and len(self.holdout):
+            h0, h1 = self.holdout.segments(0), self.holdout.segments(1)
+            w, l = self.crop_window, self.segment_length
+            stats["holdout_accuracy"] = self.reward_model.accuracy(h0.window(w, l), h1.window(w, l), self.holdout.labels)
         stats["sessions"] = float(self.n_sessions)
         stats["published_at"] = float(self.num_timesteps)
         # in the background the session's cost to the agent is the time spent outside the training thread
@@ -573,6 +588,32 @@ class PreferenceCallback(BaseCallback):
                 f"{stats['session_seconds']:.1f}s"
             )
         return stats
+
+    def _hold_out(self, seg0: Segments, seg1: Segments, labels: np.ndarray, answered: np.ndarray) -> np.ndarray:
+        """Move a random ``holdout_fraction`` of the answered queries into the held-out set; returns the rest.
+
+        The count keeps the held-out share of all answers so far at the fraction (rounded), so small sessions
+        still hold out their part.
+        """
+        if self.holdout_fraction == 0 or len(answered) == 0:
+            return answered
+        assert self.holdout is not None and self.dataset is not None
+        total = len(self.dataset) + len(self.holdout) + len(answered)
+        k = int(np.clip(round(self.holdout_fraction * total) - len(self.holdout), 0, len(answered)))
+        if k == 0:
+            return answered
+        pick = np.zeros(len(answered), dtype=bool)
+        pick[self.rng.choice(len(answered), size=k, replace=False)] = True
+        held = answered[pick]
+        self.holdout.add(
+            seg0[held],
+            seg1[held],
+            labels[held].astype(np.float32),
+            teacher=self.teacher.name,
+            timestep=self.num_timesteps,
+            session=self.n_sessions,
+        )
+        return answered[~pick]
 
     def _fresh_slots(self) -> np.ndarray:
         assert self.buffer is not None
@@ -618,6 +659,8 @@ class PreferenceCallback(BaseCallback):
     def _save_dataset(self) -> None:
         if self.save_path is not None and self.dataset is not None:
             self.dataset.save(os.path.join(self.save_path, "preferences"))
+            if self.holdout is not None and len(self.holdout):
+                self.holdout.save(os.path.join(self.save_path, "holdout"))
             self._save_progress(self.save_path)
 
     def _progress(self) -> dict[str, Any]:
@@ -643,6 +686,8 @@ class PreferenceCallback(BaseCallback):
         os.makedirs(folder, exist_ok=True)
         self.reward_model.save(os.path.join(folder, "reward_model.pt"))
         self.dataset.save(os.path.join(folder, "preferences"))
+        if self.holdout is not None and len(self.holdout):
+            self.holdout.save(os.path.join(folder, "holdout"))
         if self.vae is not None:
             self.vae.save(os.path.join(folder, "vae.pt"))
         self._save_progress(folder)
@@ -734,6 +779,8 @@ class PreferenceCallback(BaseCallback):
             self.teacher.rng.bit_generator.state = state["rng"]["teacher"]  # type: ignore[attr-defined]
         # D_l on disk may be newer than the checkpoint (answers are saved before training): keep every answer
         self.dataset = PreferenceDataset.load(os.path.join(run_dir, "preferences"))
+        holdout_base = os.path.join(run_dir, "holdout")
+        self.holdout = PreferenceDataset.load(holdout_base) if os.path.exists(holdout_base + ".npz") else self.dataset._like()
         latest = progress
         progress_path = os.path.join(run_dir, "progress.json")
         if os.path.exists(progress_path):

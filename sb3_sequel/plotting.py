@@ -43,21 +43,36 @@ class Run:
     seed: int | None
     info: dict[str, Any] = field(default_factory=dict)
 
-    def returns(self, smooth: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """(timesteps at each episode end, true episode return averaged over the last ``smooth`` episodes)."""
-        rows = []
+    def _episodes(self) -> list[dict[str, str]]:
+        """The Monitor rows of every ``*.monitor.csv`` of the run, in the order they ended (wall time)."""
+        rows: list[dict[str, str]] = []
         for path in sorted(glob.glob(os.path.join(self.path, "*.monitor.csv"))):
             with open(path) as f:
                 first = f.readline()
                 if not first.startswith("#"):  # Monitor's JSON header line; without it, the CSV header is first
                     f.seek(0)
-                rows += [(float(r["t"]), float(r["l"]), float(r["r"])) for r in csv.DictReader(f)]
+                rows += list(csv.DictReader(f))
+        rows.sort(key=lambda r: float(r["t"]))  # several envs' files interleave as they ran
+        return rows
+
+    def returns(self, smooth: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(timesteps at each episode end, true episode return averaged over the last ``smooth`` episodes)."""
+        rows = self._episodes()
         if not rows:
             return np.zeros(0), np.zeros(0)
-        rows.sort()  # by wall time, so that several envs' files interleave as they ran
-        table = np.asarray(rows)
-        steps, rewards = np.cumsum(table[:, 1]), table[:, 2]
-        return steps, moving_average(rewards, smooth)
+        steps = np.cumsum([float(r["l"]) for r in rows])
+        return steps, moving_average(np.array([float(r["r"]) for r in rows]), smooth)
+
+    def successes(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(timesteps at each episode end, 1.0 where the episode's last step succeeded), or None when the Monitor
+        did not record ``success`` (Meta-World) or ``is_success`` (Gymnasium-Robotics, SocialNav)."""
+        rows = self._episodes()
+        key = next((k for k in ("success", "is_success") if rows and k in rows[0]), None)
+        if key is None:
+            return None
+        steps = np.cumsum([float(r["l"]) for r in rows])
+        flags = np.array([r[key].strip().lower() in ("1", "1.0", "true") for r in rows], dtype=np.float64)
+        return steps, flags
 
     def progress(self) -> dict[str, Any] | None:
         path = os.path.join(self.path, "preference", "progress.json")
@@ -240,6 +255,7 @@ def plot(
     dpi: int = 100,
     envs: Sequence[str] | None = None,
     methods: Sequence[str] | None = None,
+    runs: Sequence[Run] | None = None,
 ) -> dict[str, str]:
     """Write ``learning_curves.png`` (true return) and ``reward_accuracy.png`` for the runs below ``folders``.
 
@@ -254,11 +270,13 @@ def plot(
     :param dpi: pixels per inch
     :param envs: only these envs (default: all)
     :param methods: only these methods (default: all)
+    :param runs: plot these runs instead of searching ``folders`` (e.g. runs whose ``method`` was renamed to an
+        ablation variant: every distinct ``method`` gets its own line)
     :return: ``{"learning_curves": path, "reward_accuracy": path}`` for the images written (no accuracy image
         when no run measured any)
     :raises ValueError: when no run is found
     """
-    runs = find_runs(folders)
+    runs = list(runs) if runs is not None else find_runs(folders)
     runs = [r for r in runs if (envs is None or r.env in envs) and (methods is None or r.method in methods)]
     if not runs:
         raise ValueError(

@@ -37,6 +37,31 @@ def test_schedule_budget_and_run_directory(tmp_path):
     cb.on_training_end()
 
 
+def test_holdout_keeps_a_fifth_of_the_answers_out_of_training(tmp_path):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"))]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(
+        "mistake", max_feedback=60, queries_per_session=12, feedback_freq=256, holdout_fraction=0.2, save_path=tmp_path, **SMALL
+    )
+    model.learn(1536, callback=cb)
+    train, held = PreferenceDataset.load(tmp_path / "preferences"), PreferenceDataset.load(tmp_path / "holdout")
+    answered = [int(h["labels_answered"]) for h in cb.history]
+    # every answer is kept, in exactly one of the two sets, and the held-out share stays at round(20%)
+    assert len(train) + len(held) == sum(answered)
+    assert len(held) == round(0.2 * sum(answered)) and len(held) > 0
+    assert [int(h["holdout_size"]) for h in cb.history] == [
+        round(0.2 * sum(answered[: k + 1])) for k in range(len(answered))
+    ]
+    def pairs(ds):
+        return {a.tobytes() + b.tobytes() for a, b in zip(ds.segments(0).obs, ds.segments(1).obs)}
+
+    assert not pairs(train) & pairs(held)
+    assert all(0.0 <= h["holdout_accuracy"] <= 1.0 for h in cb.history if h["holdout_size"] > 0)
+    # the held-out labels are the teacher's, and the model never saw them
+    expected = cb.reward_model.accuracy(held.segments(0).window(0, 20), held.segments(1).window(0, 20), held.labels)
+    assert cb.history[-1]["holdout_accuracy"] == pytest.approx(expected)
+
+
 def test_wrapper_missing_is_a_clear_error():
     model = PPO("MlpPolicy", gym.make("Pendulum-v1"), n_steps=64, batch_size=32)
     with pytest.raises(ValueError, match="PreferenceRewardWrapper"):
@@ -64,6 +89,7 @@ def test_segment_longer_than_the_episode_limit_is_refused():
         ({"teacher": "lazy"}, "preset"),
         ({"temporal_crop": True, "crop_window": 0}, "crop_window"),
         ({"mu": 0}, "mu"),
+        ({"holdout_fraction": 1.0}, "holdout_fraction"),
     ],
 )
 def test_bad_arguments_name_the_argument(kwargs, name):

@@ -223,3 +223,22 @@ def test_aggregate_is_mean_and_standard_error_over_seeds():
     np.testing.assert_allclose(mean, [1.0, 2.0, 3.0, 5.0])
     np.testing.assert_allclose(se, [1.0, 1.0, 1.0, 0.0])  # std (ddof 1) of two values a, b is |a - b| / sqrt(2)
     np.testing.assert_allclose(plotting.moving_average(np.array([1.0, 3.0, 5.0]), 2), [1.0, 2.0, 4.0])
+
+
+def test_success_is_read_from_the_monitor_files(tmp_path):
+    def monitor(name, key, values, lengths, t0):
+        lines = ['#{"t_start": 0, "env_id": "x"}', f"r,l,t,{key}"]
+        lines += [f"1.0,{n},{t0 + k},{v}" for k, (v, n) in enumerate(zip(values, lengths))]
+        (tmp_path / name).write_text("\n".join(lines) + "\n")
+
+    run = plotting.Run(str(tmp_path), "SocialNav-v0", "ppo", "sequel", 0)
+    (tmp_path / "0.monitor.csv").write_text('#{"t_start": 0}\nr,l,t\n1.0,10,0.5\n')
+    assert run.successes() is None  # no success column: nothing to report
+    monitor("0.monitor.csv", "is_success", ["False", "True", "True"], [250, 100, 120], 0.0)
+    monitor("1.monitor.csv", "is_success", ["False"], [250], 0.5)  # a second env, interleaved by wall time
+    steps, flags = run.successes()
+    np.testing.assert_array_equal(steps, [250, 500, 600, 720])
+    np.testing.assert_array_equal(flags, [0.0, 0.0, 1.0, 1.0])
+    (tmp_path / "1.monitor.csv").unlink()
+    monitor("0.monitor.csv", "success", ["0.0", "1.0"], [500, 500], 0.0)  # Meta-World writes floats
+    np.testing.assert_array_equal(run.successes()[1], [0.0, 1.0])

@@ -38,16 +38,20 @@ def test_sigkill_after_the_second_session_then_resume(tmp_path):
     before = PreferenceDataset.load(os.path.join(run, "preferences"))
     asked_before = _sessions(run)["labels_used"]
     answered = before.arrays()
+    held_before = PreferenceDataset.load(os.path.join(run, "holdout")).arrays()
     out = subprocess.run([sys.executable, SCRIPT, run, "4000", "--resume"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     progress = _sessions(run)
     after = PreferenceDataset.load(os.path.join(run, "preferences"))
     # the budget is spent exactly once: 6 sessions of 20 queries, none asked twice
     assert progress["labels_used"] == 120 and progress["sessions"] == 6
-    assert len(after) + 0 <= 120 and len(after) >= len(before)
-    # every answer given before the kill is still there, unchanged, at the same place
+    held = PreferenceDataset.load(os.path.join(run, "holdout"))
+    # the mistake teacher answers every query: a quarter of the 120 answers is held out, the rest trained on
+    assert (len(after), len(held)) == (90, 30)
+    # every answer given before the kill is still there, unchanged, at the same place (held-out ones too)
     for key in ("labels", "seg0_obs", "seg1_obs"):
         np.testing.assert_array_equal(after.arrays()[key][: len(before)], answered[key])
+        np.testing.assert_array_equal(held.arrays()[key][: len(held_before[key])], held_before[key])
     steps = [h["timesteps"] for h in progress["history"]]
     assert steps == sorted(steps) and len(steps) == 6
     # the schedule continued from where it stopped: sessions stay feedback_freq apart, timesteps never restart

@@ -34,6 +34,7 @@ else:
         segment_length=20,
         hidden_sizes=[16],
         eval_queries=50,
+        holdout_fraction=0.25,
         min_segments=5,
         save_path=run_dir,
         seed=0,
