@@ -6,6 +6,7 @@ import json
 import os
 import threading
 import time
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -470,6 +471,13 @@ class PreferenceCallback(BaseCallback):
         self.labels_used += n_queries
         answered = np.flatnonzero(~np.isnan(labels))
         stats["labels_answered"] = float(len(answered))
+        if len(answered) == 0 and n_queries > 0:
+            warnings.warn(
+                f"the teacher {self.teacher.name} skipped all {n_queries} queries of session {self.n_sessions + 1} "
+                "(they still count against max_feedback); a scripted skip teacher's threshold is eps_skip × the mean "
+                "segment return",
+                stacklevel=2,
+            )
         answered = self._hold_out(seg0, seg1, labels, answered)
         new0, new1, new_labels = seg0[answered], seg1[answered], labels[answered].astype(np.float32)
         self.dataset.add(

@@ -192,3 +192,16 @@ def test_sac_learns_from_preferences_on_pendulum_with_relabelling():
     )
     mean, _ = evaluate_policy(model, Monitor(gym.make("Pendulum-v1")), n_eval_episodes=10)
     assert mean > -700, mean
+
+
+def test_a_session_without_any_answer_warns():
+    class Silent(ScriptedTeacher):
+        def label(self, seg0, seg1):
+            return np.full(len(seg0), np.nan)
+
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"))]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(Silent(), max_feedback=10, queries_per_session=10, save_path=None, **SMALL)
+    with pytest.warns(UserWarning, match="skipped all 10 queries of session 1"):
+        model.learn(256, callback=cb)
+    assert cb.labels_used == 10 and len(cb.dataset) == 0

@@ -54,8 +54,12 @@ def test_skip_and_equal_use_the_margin_once():
     t.set_margin(10.0)  # skip threshold 1.0 on returns
     labels = t.label(_segs(np.array([0.05, 0.5])), _segs(np.array([0.08, 0.0])))  # returns 0.5/0.8 and 5/0
     assert math.isnan(labels[0]) and labels[1] == 0.0
+    # a negative mean return (SocialNav) gives a negative threshold, as in B-Pref: skip only when both are worse
+    t.set_margin(-20.0)  # skip threshold -2.0
+    labels = t.label(_segs(np.array([-0.5, -0.1])), _segs(np.array([-0.3, -0.3])))  # returns -5/-3 and -1/-3
+    assert math.isnan(labels[0]) and labels[1] == 0.0
     e = ScriptedTeacher("equal")
-    e.set_margin(10.0)  # equal threshold 1.0
+    e.set_margin(-10.0)  # equal threshold 1.0: a width, so the sign does not matter
     labels = e.label(_segs(np.array([0.0, 0.0])), _segs(np.array([0.05, 0.5])))  # differences 0.5 and 5
     np.testing.assert_array_equal(labels, [0.5, 1.0])
 

@@ -27,16 +27,18 @@ class ScriptedTeacher(Teacher):
 
     For a query (σ0, σ1) with true step rewards r, in this order:
 
-    1. **skip**: the query is dropped (NaN) when both returns are below ``eps_skip × margin``;
+    1. **skip**: the query is dropped (NaN) when both returns are below ``eps_skip × margin``, with the margin's
+       sign as in B-Pref: where the mean return is negative (SocialNav), only queries whose two segments are both
+       worse than ``eps_skip ×`` that mean are skipped (a threshold of ``eps_skip × |margin|`` would skip them all);
     2. **myopic**: step t of a segment of length H is weighted γ^(H−1−t) (later steps count more);
     3. **rationality**: with β = ∞ the label is 1 if R1 > R0, 0 if R0 > R1 (0.5 on an exact tie); otherwise
        y ~ Bernoulli(softmax(β·[R0, R1])[1]);
     4. **mistake**: a 0/1 label is flipped with probability ``eps_mistake``;
-    5. **equal**: the label becomes 0.5 when |R0 − R1| < ``eps_equal × margin``.
+    5. **equal**: the label becomes 0.5 when |R0 − R1| < ``eps_equal × |margin|``.
 
     ``margin`` is the mean true return of recent segments (B-Pref: mean episode return × segment length /
     episode length), given by the callback through :meth:`set_margin` before each session; until it is given,
-    the mean absolute return of the queried segments is used. Each ε multiplies the margin once (B-Pref applies
+    the mean return of the queried segments is used. Each ε multiplies the margin once (B-Pref applies
     it twice, a known bug).
 
     :param preset: one of ``oracle``, ``mistake``, ``noisy``, ``skip``, ``myopic``, ``equal``; explicit arguments
@@ -95,7 +97,8 @@ class ScriptedTeacher(Teacher):
         return cls("oracle", seed=seed)
 
     def set_margin(self, margin: float) -> None:
-        self.margin = float(abs(margin))
+        """The mean true return of recent segments (signed: it sets the skip threshold's sign)."""
+        self.margin = float(margin)
 
     def weighted_returns(self, seg: Segments) -> np.ndarray:
         """Returns with the myopic weights γ^(H−1−t) applied."""
@@ -110,7 +113,7 @@ class ScriptedTeacher(Teacher):
         if len(seg1) != n:
             raise ValueError(f"seg0 and seg1 must hold the same number of segments, got {n} and {len(seg1)}")
         raw0, raw1 = seg0.returns().astype(np.float64), seg1.returns().astype(np.float64)
-        margin = self.margin if self.margin is not None else float(np.mean(np.abs(np.concatenate([raw0, raw1])))) if n else 0.0
+        margin = self.margin if self.margin is not None else float(np.mean(np.concatenate([raw0, raw1]))) if n else 0.0
         r0, r1 = self.weighted_returns(seg0), self.weighted_returns(seg1)
         if math.isinf(self.beta):
             labels = np.where(r1 > r0, 1.0, np.where(r0 > r1, 0.0, 0.5))
@@ -122,7 +125,7 @@ class ScriptedTeacher(Teacher):
             flip = (self.rng.random(n) < self.eps_mistake) & (labels != 0.5)
             labels = np.where(flip, 1.0 - labels, labels)
         if self.eps_equal > 0:
-            labels = np.where(np.abs(r1 - r0) < self.eps_equal * margin, 0.5, labels)
+            labels = np.where(np.abs(r1 - r0) < self.eps_equal * abs(margin), 0.5, labels)
         if self.eps_skip > 0:
             labels = np.where(np.maximum(raw0, raw1) < self.eps_skip * margin, np.nan, labels)
         return labels
