@@ -71,6 +71,28 @@ def labels_at(run, timesteps: float) -> float | None:
     return float(used[-1]) if used else 0.0
 
 
+def across_envs(rows: list[dict], refs: dict[str, tuple[float, float]], n_boot: int = 2000, seed: int = 0) -> list[dict]:
+    """Mean normalized return of each method over the envs (each env weighted equally), with a 95% bootstrap
+    interval that resamples the seeds within every env; only envs where every method of the table ran count."""
+    tags = sorted({r["method"] for r in rows if r["method"] != "true"}, key=tag_order)
+    envs = [e for e in sorted(refs) if all(any(r["env"] == e and r["method"] == t for r in rows) for t in tags)]
+    rng = np.random.default_rng(seed)
+    out = []
+    for tag in tags:
+        per_env = []
+        for env in envs:
+            rnd, ref = refs[env]
+            finals = np.array([r["final_return"] for r in rows if r["env"] == env and r["method"] == tag])
+            per_env.append((finals - rnd) / (ref - rnd))
+        if not per_env:
+            continue
+        mean = float(np.mean([v.mean() for v in per_env]))
+        boot = np.mean([[rng.choice(v, len(v)).mean() for v in per_env] for _ in range(n_boot)], axis=1)
+        low, high = np.percentile(boot, [2.5, 97.5])
+        out.append({"method": tag, "envs": len(envs), "normalized": f"{mean:.2f}", "ci95": f"[{low:.2f}, {high:.2f}]"})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("suites", nargs="+", help="suite output folders, e.g. benchmarks/runs/quick")
@@ -127,12 +149,15 @@ def main(argv: list[str] | None = None) -> int:
         w.writerows(rows)
 
     table = []
+    refs: dict[str, tuple[float, float]] = {}
     envs = sorted({r["env"] for r in rows})
     for env in envs:
         rnd = random_return(env)
         env_rows = [r for r in rows if r["env"] == env]
         ref_rows = [r for r in env_rows if r["method"] == "true"]
         ref = float(np.mean([r["final_return"] for r in ref_rows])) if ref_rows else float("nan")
+        if ref == ref and ref != rnd:
+            refs[env] = (rnd, ref)
         ref_wall = (
             float(np.mean([r["wall_seconds"] for r in ref_rows if r["wall_seconds"] != ""])) if ref_rows else float("nan")
         )
@@ -195,6 +220,14 @@ def main(argv: list[str] | None = None) -> int:
         for t in table:
             f.write("| " + " | ".join(str(t[c]) for c in cols) + " |\n")
         f.write("\nRandom-policy returns: " + ", ".join(sorted({f"{t['env']} {t['random_return']}" for t in table})) + "\n")
+        overall = across_envs(rows, refs) if len(refs) > 1 else []
+        if overall:
+            f.write(
+                "\nAcross environments (normalized return, each env weighted equally; 95% bootstrap interval over "
+                "seeds):\n\n| method | envs | mean normalized return | 95% interval |\n|---|---|---|---|\n"
+            )
+            for o in overall:
+                f.write(f"| {o['method']} | {o['envs']} | {o['normalized']} | {o['ci95']} |\n")
     done = [run for run in runs if (run.env, run.method, run.seed) in wall]
     plot([args.out], out_dir=args.out, runs=done)
     with open(os.path.join(args.out, "summary.md")) as f:
