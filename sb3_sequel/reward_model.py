@@ -382,7 +382,18 @@ class RewardModel:
 
     def check_compatible(self, space_description: dict[str, Any]) -> None:
         """Raise ValueError when this model was trained for other observation/action spaces."""
-        if self.obs_dim != space_description["obs_dim"] or self.act_dim != space_description["act_dim"]:
+        def kinds(desc: dict[str, Any] | None) -> tuple[str, str] | None:
+            # "Box(-1.0, 1.0, (3,), float32)" -> "Box": bounds may differ between versions of a task, the kind may not
+            if not desc or "observation_space" not in desc or "action_space" not in desc:
+                return None
+            return str(desc["observation_space"]).split("(")[0], str(desc["action_space"]).split("(")[0]
+
+        mine, theirs = kinds(self.space_description), kinds(space_description)
+        if (
+            self.obs_dim != space_description["obs_dim"]
+            or self.act_dim != space_description["act_dim"]
+            or (mine is not None and theirs is not None and mine != theirs)
+        ):
             raise ValueError(
                 "the reward model was trained for observation/action spaces "
                 f"{self.space_description or (self.obs_dim, self.act_dim)} but the environment has "

@@ -86,6 +86,12 @@ def test_incompatible_spaces_are_refused():
     model = RewardModel(4, 2, hidden_sizes=(8,))
     with pytest.raises(ValueError, match="trained for observation/action spaces"):
         model.check_compatible({"obs_dim": 5, "act_dim": 2, "observation_space": "Box(5)", "action_space": "Box(2)"})
+    # the same flat sizes but another kind of space: one-hot Discrete(4) actions are not a Box(4)
+    box = {"obs_dim": 3, "act_dim": 4, "observation_space": "Box(-1.0, 1.0, (3,), float32)"}
+    trained = RewardModel(3, 4, hidden_sizes=(8,), space_description={**box, "action_space": "Box(-1.0, 1.0, (4,), float32)"})
+    trained.check_compatible({**box, "action_space": "Box(-2.0, 2.0, (4,), float32)"})  # other bounds are fine
+    with pytest.raises(ValueError, match="Discrete"):
+        trained.check_compatible({**box, "action_space": "Discrete(4)"})
 
 
 @pytest.mark.parametrize(
