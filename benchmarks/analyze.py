@@ -5,7 +5,8 @@ seeds), the normalized return (method − random policy) / (PPO on the true rewa
 reach 80% of the reference's final return, the success rate where the Monitor records one (Meta-World,
 SocialNav) (where the mean curve gets there), the final reward accuracy on fresh
 oracle-judged queries, the final accuracy on the held-out answers of the teacher (runs with ``holdout_fraction``),
-and the wall-clock time against PPO on the true reward in the same suite. Lines and rows are the run's tag (the
+and the wall-clock and CPU time against PPO on the true reward in the same suite (CPU time only where every run
+recorded it). Lines and rows are the run's tag (the
 method, or an ablation / teacher variant). Several suites can be read together, e.g. an ablation with the quick
 tier's runs of the same env as its baselines:
 
@@ -53,12 +54,13 @@ def random_return(env_id: str, episodes: int = 20, seed: int = 0) -> float:
     return float(np.mean(total))
 
 
-def walls(suite: str) -> dict[tuple[str, str, int], float]:
+def walls(suite: str) -> dict[tuple[str, str, int], tuple[float, float | str]]:
+    """(wall seconds, CPU seconds or "" for runs recorded before CPU time was) of every finished run."""
     out = {}
     for path in glob.glob(os.path.join(suite, "status", "*.json")):
         with open(path) as f:
             rec = json.load(f)
-        out[(rec["env"], rec["tag"], rec["seed"])] = rec["wall_seconds"]
+        out[(rec["env"], rec["tag"], rec["seed"])] = (rec["wall_seconds"], rec.get("cpu_seconds", ""))
     return out
 
 
@@ -139,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
                 "labels": run.labels_used() or 0,
                 "final_accuracy": round(accs[-1], 4) if accs else "",
                 "holdout_accuracy": round(held[-1], 4) if held else "",
-                "wall_seconds": wall.get((run.env, tag, run.seed), ""),
+                "wall_seconds": wall[(run.env, tag, run.seed)][0],
+                "cpu_seconds": wall[(run.env, tag, run.seed)][1],
             }
         )
         groups[(run.env, tag)].append(run)
@@ -158,9 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         ref = float(np.mean([r["final_return"] for r in ref_rows])) if ref_rows else float("nan")
         if ref == ref and ref != rnd:
             refs[env] = (rnd, ref)
-        ref_wall = (
-            float(np.mean([r["wall_seconds"] for r in ref_rows if r["wall_seconds"] != ""])) if ref_rows else float("nan")
-        )
+        ref_wall = float(np.mean([r["wall_seconds"] for r in ref_rows])) if ref_rows else float("nan")
+        ref_cpu_s = [r["cpu_seconds"] for r in ref_rows if r["cpu_seconds"] != ""]
+        ref_cpu = float(np.mean(ref_cpu_s)) if ref_cpu_s and len(ref_cpu_s) == len(ref_rows) else float("nan")
         tags = sorted({r["method"] for r in env_rows}, key=tag_order)
         for tag in tags:
             sel = [r for r in env_rows if r["method"] == tag]
@@ -170,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             held = [r["holdout_accuracy"] for r in sel if r["holdout_accuracy"] != ""]
             succ = np.array([r["final_success"] for r in sel if r["final_success"] != ""])
             succ_se = succ.std(ddof=1) / np.sqrt(len(succ)) if len(succ) > 1 else 0.0
-            wall_s = [r["wall_seconds"] for r in sel if r["wall_seconds"] != ""]
+            wall_s = [r["wall_seconds"] for r in sel]
+            cpu_s = [r["cpu_seconds"] for r in sel if r["cpu_seconds"] != ""]
             # labels to 80% of the reference: first point where the seed-mean curve reaches it
             to80 = ""
             if tag != "true" and ref == ref:
@@ -196,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
                     "final_accuracy": f"{100 * np.mean(accs):.1f}%" if accs else "",
                     "holdout_accuracy": f"{100 * np.mean(held):.1f}%" if held else "",
                     "wall_vs_true": f"{np.mean(wall_s) / ref_wall:.2f}×" if wall_s and ref_wall == ref_wall else "",
+                    "cpu_vs_true": f"{np.mean(cpu_s) / ref_cpu:.2f}×" if len(cpu_s) == len(sel) and ref_cpu == ref_cpu else "",
                     "random_return": f"{rnd:.1f}",
                 }
             )
@@ -215,6 +220,9 @@ def main(argv: list[str] | None = None) -> int:
         names.append("held-out accuracy (teacher's labels)")
     cols.append("wall_vs_true")
     names.append("wall-clock vs true")
+    if any(t["cpu_vs_true"] for t in table):
+        cols.append("cpu_vs_true")
+        names.append("CPU time vs true")
     with open(os.path.join(args.out, "summary.md"), "w") as f:
         f.write("| " + " | ".join(names) + " |\n|" + "---|" * len(names) + "\n")
         for t in table:

@@ -16,7 +16,7 @@ Tiers (the same script, sized for the machine):
 Every preference method of one environment gets the same PPO settings (the YAML entry), query selection
 (disagreement), feedback schedule and label budget. A run that finished is skipped when the suite is started
 again, so a suite can be resumed; each run records its command, seed, package versions and wall time in
-``<out>/status/<run>.json``.
+``<out>/status/<run>.json`` (with its CPU time, user + system, which parallel jobs do not inflate).
 
     python benchmarks/suite.py --tier quick --jobs 2
     python benchmarks/analyze.py benchmarks/runs/quick --out benchmarks/results/quick
@@ -156,12 +156,16 @@ def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     start = time.time()
     with open(log_path, "w") as log:
-        proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": "osmesa"})
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": "osmesa"})
+        # wait4 gives this run's own CPU time, which other jobs on the machine do not inflate as they do wall time
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
     record = {
         **run,
         "command": " ".join(cmd),
         "returncode": proc.returncode,
         "wall_seconds": round(time.time() - start, 1),
+        "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 1),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(start)),
         "versions": versions(),
         "machine": {"processor": platform.processor() or platform.machine(), "cores": os.cpu_count()},
