@@ -237,7 +237,8 @@ def main(argv: list[str] | None = None) -> int:
             for o in overall:
                 f.write(f"| {o['method']} | {o['envs']} | {o['normalized']} | {o['ci95']} |\n")
     done = [run for run in runs if (run.env, run.method, run.seed) in wall]
-    plot([args.out], out_dir=args.out, runs=done)
+    # a single panel (an ablation) gets more room for its many lines
+    plot([args.out], out_dir=args.out, runs=done, panel_size=(8.0, 4.5) if len(envs) == 1 else (4.0, 3.0))
     with open(os.path.join(args.out, "summary.md")) as f:
         print(f.read())
     return 0

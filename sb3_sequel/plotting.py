@@ -143,7 +143,11 @@ def _line_key(run: Run, several_algos: bool) -> str:
 
 def _line_label(key: str) -> str:
     method, _, algo = key.partition(":")
-    label = METHOD_STYLE.get(method, (method, ""))[0]
+    base, _, variant = method.partition("_")  # a variant of a method: "surf_tau0.9" -> "SURF (tau0.9)"
+    if method not in METHOD_STYLE and base in METHOD_STYLE and variant:
+        label = f"{METHOD_STYLE[base][0]} ({variant})"
+    else:
+        label = METHOD_STYLE.get(method, (method, ""))[0]
     return f"{label} ({algo.upper()})" if algo else label
 
 
@@ -235,7 +239,7 @@ def _plot_panels(
         [handles[k] for k in keys],
         [_line_label(k) for k in keys],
         loc="outside lower center",
-        ncol=min(len(keys), 4),
+        ncol=min(len(keys), 2 * min(len(envs), max_cols), 5),  # labels must fit the figure's width
         frameon=False,
         fontsize=9,
     )

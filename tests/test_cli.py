@@ -242,3 +242,9 @@ def test_success_is_read_from_the_monitor_files(tmp_path):
     (tmp_path / "1.monitor.csv").unlink()
     monitor("0.monitor.csv", "success", ["0.0", "1.0"], [500, 500], 0.0)  # Meta-World writes floats
     np.testing.assert_array_equal(run.successes()[1], [0.0, 1.0])
+
+
+def test_variant_lines_are_named_after_their_method():
+    assert plotting._line_label("surf_tau0.9") == "SURF (tau0.9)"
+    assert plotting._line_label("sequel:sac") == "SEQUEL (SAC)"
+    assert plotting._line_label("custom_thing") == "custom_thing"
