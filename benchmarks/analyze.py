@@ -11,7 +11,8 @@ method, or an ablation / teacher variant). Several suites can be read together, 
 tier's runs of the same env as its baselines:
 
     python benchmarks/analyze.py benchmarks/runs/quick --out benchmarks/results/quick
-    python benchmarks/analyze.py benchmarks/runs/quick benchmarks/runs/ablation --envs Hopper-v5 --out benchmarks/results/ablation
+    python benchmarks/analyze.py benchmarks/runs/quick benchmarks/runs/ablation --envs Hopper-v5 \\
+        --out benchmarks/results/ablation
 """
 
 from __future__ import annotations

@@ -193,7 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     # the slowest runs first, so that the last ones to finish are short
     # (the tier's order otherwise: in the SocialNav tier the mistake teacher's runs come first)
     order = {run_name(r): k for k, r in enumerate(runs)}
-    todo.sort(key=lambda r: (r["method"] == "true", -r["n"], order[run_name(r)] // 9 if r["env"] == "SocialNav-v0" else 0, r["seed"]))
+    todo.sort(
+        key=lambda r: (r["method"] == "true", -r["n"], order[run_name(r)] // 9 if r["env"] == "SocialNav-v0" else 0, r["seed"])
+    )
     print(
         f"{len(runs)} runs in tier {args.tier}, {len(runs) - len(todo)} already done, {len(todo)} to run with {args.jobs} jobs"
     )

@@ -81,10 +81,11 @@ class Run:
         with open(path) as f:
             return json.load(f)
 
-    def accuracy(self) -> tuple[np.ndarray, np.ndarray]:
-        """(timesteps of each feedback session, reward accuracy measured at its start on fresh oracle queries)."""
+    def accuracy(self, key: str = "eval_accuracy") -> tuple[np.ndarray, np.ndarray]:
+        """(timesteps of each feedback session, reward accuracy measured at its start on fresh oracle queries);
+        ``key="holdout_accuracy"``: the accuracy on the held-out answers after the session's training."""
         progress = self.progress() or {}
-        points = [(h["timesteps"], h["eval_accuracy"]) for h in progress.get("history", []) if "eval_accuracy" in h]
+        points = [(h["timesteps"], h[key]) for h in progress.get("history", []) if key in h]
         if not points:
             return np.zeros(0), np.zeros(0)
         table = np.asarray(points, dtype=np.float64)
@@ -188,7 +189,7 @@ def _plot_panels(
     data: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = {}
     queries: dict[str, int] = {}
     for run in runs:
-        xy = run.returns(smooth) if curve == "returns" else run.accuracy()
+        xy = run.returns(smooth) if curve == "returns" else run.accuracy(curve)
         if len(xy[0]) == 0:
             continue
         data.setdefault(run.env, {}).setdefault(_line_key(run, several_algos), []).append(xy)
@@ -217,7 +218,7 @@ def _plot_panels(
             color = colors[key]
             mean, se, count = aggregate(data[env][key], grid)
             ok = count > 0
-            marker = "o" if curve == "accuracy" and ok.sum() < 2 else None
+            marker = "o" if curve != "returns" and ok.sum() < 2 else None
             (line,) = ax.plot(
                 grid[ok],
                 mean[ok],
@@ -261,7 +262,8 @@ def plot(
     methods: Sequence[str] | None = None,
     runs: Sequence[Run] | None = None,
 ) -> dict[str, str]:
-    """Write ``learning_curves.png`` (true return) and ``reward_accuracy.png`` for the runs below ``folders``.
+    """Write ``learning_curves.png`` (true return), ``reward_accuracy.png`` and, for runs that held answers out,
+    ``holdout_accuracy.png`` for the runs below ``folders``.
 
     Each image is ``min(n_envs, max_cols) * panel_size[0]`` by ``rows * panel_size[1]`` inches at ``dpi``.
 
@@ -276,8 +278,8 @@ def plot(
     :param methods: only these methods (default: all)
     :param runs: plot these runs instead of searching ``folders`` (e.g. runs whose ``method`` was renamed to an
         ablation variant: every distinct ``method`` gets its own line)
-    :return: ``{"learning_curves": path, "reward_accuracy": path}`` for the images written (no accuracy image
-        when no run measured any)
+    :return: ``{"learning_curves": path, "reward_accuracy": path, "holdout_accuracy": path}`` for the images
+        written (no accuracy image when no run measured that accuracy)
     :raises ValueError: when no run is found
     """
     runs = list(runs) if runs is not None else find_runs(folders)
@@ -292,7 +294,16 @@ def plot(
     path = _plot_panels(runs, os.path.join(out, "learning_curves.png"), "returns", "true return", **common)  # type: ignore[arg-type]
     if path:
         written["learning_curves"] = path
-    path = _plot_panels(runs, os.path.join(out, "reward_accuracy.png"), "accuracy", "reward accuracy", **common)  # type: ignore[arg-type]
+    path = _plot_panels(runs, os.path.join(out, "reward_accuracy.png"), "eval_accuracy", "reward accuracy", **common)  # type: ignore[arg-type]
     if path:
         written["reward_accuracy"] = path
+    path = _plot_panels(
+        runs,
+        os.path.join(out, "holdout_accuracy.png"),
+        "holdout_accuracy",
+        "held-out accuracy",
+        **common,  # type: ignore[arg-type]
+    )
+    if path:
+        written["holdout_accuracy"] = path
     return written

@@ -382,6 +382,7 @@ class RewardModel:
 
     def check_compatible(self, space_description: dict[str, Any]) -> None:
         """Raise ValueError when this model was trained for other observation/action spaces."""
+
         def kinds(desc: dict[str, Any] | None) -> tuple[str, str] | None:
             # "Box(-1.0, 1.0, (3,), float32)" -> "Box": bounds may differ between versions of a task, the kind may not
             if not desc or "observation_space" not in desc or "action_space" not in desc:

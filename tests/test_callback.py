@@ -1,4 +1,5 @@
 import json
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -8,7 +9,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, RewardModel, ScriptedTeacher
+from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, RewardModel, ScriptedTeacher, plotting
 
 SMALL = dict(hidden_sizes=(32, 32), eval_queries=100, segment_length=20, min_segments=10, verbose=0)
 
@@ -38,20 +39,20 @@ def test_schedule_budget_and_run_directory(tmp_path):
 
 
 def test_holdout_keeps_a_fifth_of_the_answers_out_of_training(tmp_path):
-    env = PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"))]))
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"), str(tmp_path / "0"))]))
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    run = tmp_path / "preference"
     cb = PreferenceCallback(
-        "mistake", max_feedback=60, queries_per_session=12, feedback_freq=256, holdout_fraction=0.2, save_path=tmp_path, **SMALL
+        "mistake", max_feedback=60, queries_per_session=12, feedback_freq=256, holdout_fraction=0.2, save_path=run, **SMALL
     )
     model.learn(1536, callback=cb)
-    train, held = PreferenceDataset.load(tmp_path / "preferences"), PreferenceDataset.load(tmp_path / "holdout")
+    train, held = PreferenceDataset.load(run / "preferences"), PreferenceDataset.load(run / "holdout")
     answered = [int(h["labels_answered"]) for h in cb.history]
     # every answer is kept, in exactly one of the two sets, and the held-out share stays at round(20%)
     assert len(train) + len(held) == sum(answered)
     assert len(held) == round(0.2 * sum(answered)) and len(held) > 0
-    assert [int(h["holdout_size"]) for h in cb.history] == [
-        round(0.2 * sum(answered[: k + 1])) for k in range(len(answered))
-    ]
+    assert [int(h["holdout_size"]) for h in cb.history] == [round(0.2 * sum(answered[: k + 1])) for k in range(len(answered))]
+
     def pairs(ds):
         return {a.tobytes() + b.tobytes() for a, b in zip(ds.segments(0).obs, ds.segments(1).obs)}
 
@@ -60,6 +61,15 @@ def test_holdout_keeps_a_fifth_of_the_answers_out_of_training(tmp_path):
     # the held-out labels are the teacher's, and the model never saw them
     expected = cb.reward_model.accuracy(held.segments(0).window(0, 20), held.segments(1).window(0, 20), held.labels)
     assert cb.history[-1]["holdout_accuracy"] == pytest.approx(expected)
+    # the held-out accuracy curve is read back and drawn
+    found = plotting.Run(str(tmp_path), "Pendulum-v1", "ppo", "pref", 0)
+    steps, acc = found.accuracy("holdout_accuracy")
+    assert list(steps) == [h["timesteps"] for h in cb.history if "holdout_accuracy" in h] and acc[-1] == pytest.approx(
+        expected
+    )
+    written = plotting.plot([tmp_path], runs=[found], dpi=20)
+    assert set(written) == {"learning_curves", "reward_accuracy", "holdout_accuracy"}
+    assert os.path.getsize(written["holdout_accuracy"]) > 0
 
 
 def test_wrapper_missing_is_a_clear_error():
