@@ -9,9 +9,11 @@ Tiers (the same script, sized for the machine):
   (paper schedule: a session every 20k steps).
 - ``ablation``: Hopper-v5, 3 seeds, quick-tier budget: SEQUEL with temporal cropping, SEQUEL with τ = 0.8 and
   0.95, δ = 0.05, and SURF with τ = 0.9 (against the quick tier's τ = 0.99 runs).
-- ``socialnav``: SocialNav-v0, 2e5 steps, 3 seeds, with teachers that err like people (B-Pref ``mistake``, ``skip``
-  and ``noisy``), 30% uniform queries and 20% of the answers held out for accuracy (the paper's Table I setting);
-  the YAML's schedule (25 queries every 20k steps).
+- ``socialnav``: the paper's Table I protocol on SocialNav-v0: PPO pre-trained on the default reward for 5e5 steps
+  (one run), then 3 seeds × 1e5 steps of fine-tuning from it per method, with teachers that err like people
+  (B-Pref ``mistake``, ``skip`` and ``noisy``), 25 queries every 10k steps (250 labels), 30% of them drawn
+  uniformly, 20% of the answers held out for accuracy; the reference continues the pre-trained agent on the
+  true reward.
 
 Every preference method of one environment gets the same PPO settings (the YAML entry), query selection
 (disagreement), feedback schedule and label budget. A run that finished is skipped when the suite is started
@@ -53,6 +55,9 @@ CPU_PROFILE = ["hidden_sizes:[64,64,64]", "reward_batch_size:64", "max_reward_st
 QUICK_SCHEDULE = ["feedback_freq:10000", "queries_per_session:40"]
 #: B-Pref teachers of the SocialNav table, the one closest to a careful person first (runs start in this order)
 SOCIALNAV_TEACHERS = ("mistake", "skip", "noisy")
+SOCIALNAV_SCHEDULE = ["feedback_freq:10000", "queries_per_session:25"]
+#: the pre-trained SocialNav agent that every fine-tuning run starts from (RL Zoo's --trained-agent), below <out>
+PRETRAINED = "{out}/logs/SocialNav-v0/pretrain/seed0/ppo/SocialNav-v0_1/SocialNav-v0.zip"
 
 
 def tier_runs(tier: str) -> list[dict[str, Any]]:
@@ -92,17 +97,20 @@ def tier_runs(tier: str) -> list[dict[str, Any]]:
                     )
                 )
     elif tier == "socialnav":
-        # the paper's human-study setting with scripted teachers that err like people: 30% of each session's
-        # queries drawn uniformly, 20% of the answers held out to measure accuracy against the teacher's labels
+        # the paper's human-study protocol with scripted teachers that err like people: a policy pre-trained on
+        # the default reward (5e5 steps), then fine-tuned from preferences; 30% of each session's queries drawn
+        # uniformly, 20% of the answers held out to measure accuracy against the teacher's own labels
+        runs.append(dict(env="SocialNav-v0", method="true", seed=0, n=500_000, pref=[], extra=[], tag="pretrain"))
+        start = ["-i", PRETRAINED]
         for teacher in SOCIALNAV_TEACHERS:
             for method in ("pref", "surf", "sequel"):
                 for seed in range(3):
-                    pref = [*CPU_PROFILE, "uniform_fraction:0.3", "holdout_fraction:0.2"]
-                    extra = ["--teacher", teacher]
+                    pref = [*CPU_PROFILE, *SOCIALNAV_SCHEDULE, "uniform_fraction:0.3", "holdout_fraction:0.2"]
+                    extra = ["--teacher", teacher, "--max-feedback", "250", *start]
                     tag = f"{method}_{teacher}"
-                    runs.append(dict(env="SocialNav-v0", method=method, seed=seed, n=200_000, pref=pref, extra=extra, tag=tag))
+                    runs.append(dict(env="SocialNav-v0", method=method, seed=seed, n=100_000, pref=pref, extra=extra, tag=tag))
         for seed in range(3):
-            runs.append(dict(env="SocialNav-v0", method="true", seed=seed, n=200_000, pref=[], extra=[], tag="true"))
+            runs.append(dict(env="SocialNav-v0", method="true", seed=seed, n=100_000, pref=[], extra=start, tag="true"))
     else:
         raise ValueError(f"tier must be one of quick, full, ablation, socialnav, got {tier!r}")
     return runs
@@ -132,7 +140,7 @@ def command(run: dict[str, Any], out: str) -> list[str]:
         "-1",
         "--num-threads",
         "1",
-        *run["extra"],
+        *(arg.format(out=out) for arg in run["extra"]),
     ]
     if run["pref"]:
         cmd += ["--pref", *run["pref"]]
@@ -191,11 +199,11 @@ def main(argv: list[str] | None = None) -> int:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
     todo = [r for r in runs if not os.path.exists(os.path.join(out, "status", run_name(r) + ".json"))]
     # the slowest runs first, so that the last ones to finish are short
-    # (the tier's order otherwise: in the SocialNav tier the mistake teacher's runs come first)
-    order = {run_name(r): k for k, r in enumerate(runs)}
-    todo.sort(
-        key=lambda r: (r["method"] == "true", -r["n"], order[run_name(r)] // 9 if r["env"] == "SocialNav-v0" else 0, r["seed"])
-    )
+    todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
+    # SocialNav: the mistake teacher's runs, then the reference, then the other teachers
+    rank = {"mistake": 0, "true": 1, **{t: 2 + k for k, t in enumerate(SOCIALNAV_TEACHERS[1:])}}
+    if args.tier == "socialnav":
+        todo.sort(key=lambda r: (rank.get(r["tag"].split("_")[-1], 0), r["seed"]))
     print(
         f"{len(runs)} runs in tier {args.tier}, {len(runs) - len(todo)} already done, {len(todo)} to run with {args.jobs} jobs"
     )
@@ -204,11 +212,16 @@ def main(argv: list[str] | None = None) -> int:
             print(" ".join(command(r, out)))
         return 0
     failed = 0
-    with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-        for record in pool.map(lambda r: execute(r, out), todo):
-            ok = record["returncode"] == 0
-            failed += not ok
-            print(f"{'done' if ok else 'FAILED'} {run_name(record)} in {record['wall_seconds']} s", flush=True)
+    # runs that others start from (the SocialNav pre-training) go first, alone
+    first = [r for r in todo if r["tag"] == "pretrain"]
+    for batch in (first, [r for r in todo if r["tag"] != "pretrain"]):
+        if failed:
+            break
+        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
+            for record in pool.map(lambda r: execute(r, out), batch):
+                ok = record["returncode"] == 0
+                failed += not ok
+                print(f"{'done' if ok else 'FAILED'} {run_name(record)} in {record['wall_seconds']} s", flush=True)
     return 1 if failed else 0
 
 

@@ -47,6 +47,7 @@ COMMAND_MODULES: tuple[str, ...] = ()
 RUN_SETTINGS: dict[str, Any] = {
     "env": None, "method": "sequel", "algo": "ppo", "seed": 0, "n_timesteps": None, "max_feedback": None, "teacher": None,
     "log_folder": "logs", "conf_file": None, "pref": None, "hyperparams": None, "eval_freq": None,
+    "trained_agent": None,
 }  # fmt: skip
 
 
@@ -238,6 +239,14 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
         help="RL Zoo hyperparameter overrides, as rl_zoo3.train's --hyperparams",
     )
     parser.add_argument("--eval-freq", type=int, default=None, help="RL Zoo's evaluation period (-1: none)")
+    parser.add_argument(
+        "-i",
+        "--trained-agent",
+        metavar="AGENT_ZIP",
+        default=None,
+        help="start from this saved agent (RL Zoo's --trained-agent), e.g. one pre-trained on the true reward, and "
+        "fine-tune it from preferences",
+    )
     parser.add_argument("--verbose", type=int, default=1, help="0 quiet, 1 RL Zoo's and the sessions' output")
 
 
@@ -309,6 +318,10 @@ def train(args: argparse.Namespace) -> int:
         argv += ["--n-timesteps", str(args.n_timesteps)]
     if args.eval_freq is not None:
         argv += ["--eval-freq", str(args.eval_freq)]
+    if args.trained_agent is not None:
+        if not (args.trained_agent.endswith(".zip") and os.path.isfile(args.trained_agent)):
+            raise CLIError(f"--trained-agent must be an existing agent .zip file, got {args.trained_agent!r}")
+        argv += ["--trained-agent", args.trained_agent]
     if args.progress:
         argv.append("--progress")
     if items:

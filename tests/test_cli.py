@@ -120,6 +120,7 @@ def test_a_new_subcommand_is_a_few_lines():
         (["--env", "Hopper-v5", "--hyperparams", "callback:None"], "--hyperparams callback is set by --method"),
         (["--env", "CartPole-v1"], "has no entry for CartPole-v1"),
         (["--env", "Hopper-v5", "--algo", "a2c"], "ships no hyperparameters for --algo a2c"),
+        (["--env", "Hopper-v5", "-i", "missing.zip"], "--trained-agent must be an existing agent .zip file"),
     ],
 )  # fmt: skip
 def test_train_mistakes_are_one_line(args, message, capfd):
@@ -151,6 +152,25 @@ def test_train_runs_rl_zoo_with_the_method_set_by_one_value(runs):
             progress = json.loads(Path(run_dir, "preference", "progress.json").read_text())
             assert progress["labels_used"] == 40 and progress["sessions"] == 4  # 10 a session at 256, 512, 768, 1024
         assert os.path.isfile(os.path.join(run_dir, f"{info['env']}.zip"))
+
+
+def test_a_true_reward_agent_is_fine_tuned_from_preferences(runs, tmp_path):
+    from stable_baselines3 import PPO
+
+    pretrained = os.path.join(runs[("true", 0)], "Hopper-v5.zip")
+    run_dir = train("--env", "Hopper-v5", "--method", "pref", "-i", pretrained, "-n", "512", "-f", str(tmp_path), *TINY)
+    progress = json.loads(Path(run_dir, "preference", "progress.json").read_text())
+    assert progress["labels_used"] == 20 and progress["sessions"] == 2  # the loop ran on the loaded agent
+
+    def weights(path):
+        return np.concatenate([p.detach().numpy().ravel() for p in PPO.load(path).policy.parameters()])
+
+    before, after = weights(pretrained), weights(os.path.join(run_dir, "Hopper-v5.zip"))
+    other = weights(os.path.join(runs[("sequel", 1)], "Hopper-v5.zip"))  # another init, trained as long
+    # it trained (the weights moved) from the pre-trained weights (it stayed far closer to them than another run)
+    assert 0 < np.linalg.norm(after - before) < 0.5 * np.linalg.norm(other - before)
+    args = zoo.load_run_file(os.path.join(run_dir, "Hopper-v5", "args.yml"))
+    assert args["trained_agent"] == pretrained
 
 
 def test_plot_writes_png_of_the_expected_size(runs, log_folder, tmp_path, capsys):
