@@ -2,13 +2,13 @@
 
 For every env × method: the final true return (mean of the last 20 episodes, then mean ± standard error over
 seeds), the normalized return (method − random policy) / (PPO on the true reward − random), the labels needed to
-reach 80% of the reference's final return, the success rate where the Monitor records one (Meta-World,
-SocialNav) (where the mean curve gets there), the final reward accuracy on fresh
-oracle-judged queries, the final accuracy on the held-out answers of the teacher (runs with ``holdout_fraction``),
-and the wall-clock and CPU time against PPO on the true reward in the same suite (CPU time only where every run
-recorded it). Lines and rows are the run's tag (the
-method, or an ablation / teacher variant). Several suites can be read together, e.g. an ablation with the quick
-tier's runs of the same env as its baselines:
+reach 80% of the reference's final return (where the seed-mean curve gets there), the success rate where the
+Monitor records one (Meta-World, SocialNav), the final reward accuracy on fresh oracle-judged queries, the final
+accuracy on the held-out answers of the teacher (runs with ``holdout_fraction``), and the wall-clock and CPU time
+against PPO on the true reward in the same suite (CPU time only where every run recorded it). Lines and rows are
+the run's tag (the method, or an ablation / teacher variant); the SocialNav pre-training run that the others start
+from is left out. Several suites can be read together, e.g. an ablation with the quick tier's runs of the same env
+as its baselines:
 
     python benchmarks/analyze.py benchmarks/runs/quick --out benchmarks/results/quick
     python benchmarks/analyze.py benchmarks/runs/quick benchmarks/runs/ablation --envs Hopper-v5 \\
@@ -75,24 +75,25 @@ def labels_at(run, timesteps: float) -> float | None:
 
 
 def across_envs(rows: list[dict], refs: dict[str, tuple[float, float]], n_boot: int = 2000, seed: int = 0) -> list[dict]:
-    """Mean normalized return of each method over the envs (each env weighted equally), with a 95% bootstrap
-    interval that resamples the seeds within every env; only envs where every method of the table ran count."""
+    """Mean normalized return of each method over the envs where it and the reference ran (each env weighted
+    equally), with a 95% bootstrap interval that resamples the seeds within every env; methods that ran in fewer
+    than two such envs are left out."""
     tags = sorted({r["method"] for r in rows if r["method"] != "true"}, key=tag_order)
-    envs = [e for e in sorted(refs) if all(any(r["env"] == e and r["method"] == t for r in rows) for t in tags)]
     rng = np.random.default_rng(seed)
     out = []
     for tag in tags:
         per_env = []
-        for env in envs:
+        for env in sorted(refs):
             rnd, ref = refs[env]
             finals = np.array([r["final_return"] for r in rows if r["env"] == env and r["method"] == tag])
-            per_env.append((finals - rnd) / (ref - rnd))
-        if not per_env:
+            if len(finals):
+                per_env.append((finals - rnd) / (ref - rnd))
+        if len(per_env) < 2:
             continue
         mean = float(np.mean([v.mean() for v in per_env]))
         boot = np.mean([[rng.choice(v, len(v)).mean() for v in per_env] for _ in range(n_boot)], axis=1)
         low, high = np.percentile(boot, [2.5, 97.5])
-        out.append({"method": tag, "envs": len(envs), "normalized": f"{mean:.2f}", "ci95": f"[{low:.2f}, {high:.2f}]"})
+        out.append({"method": tag, "envs": len(per_env), "normalized": f"{mean:.2f}", "ci95": f"[{low:.2f}, {high:.2f}]"})
     return out
 
 
@@ -100,17 +101,21 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("suites", nargs="+", help="suite output folders, e.g. benchmarks/runs/quick")
     parser.add_argument("--out", required=True)
-    parser.add_argument("--envs", nargs="*", default=None, help="only these envs")
+    parser.add_argument("--envs", nargs="+", default=None, help="only these envs")
     parser.add_argument("--last", type=int, default=20, help="episodes averaged for the final return")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     runs, wall = [], {}
     for suite in args.suites:
-        wall.update(walls(suite))
+        times = walls(suite)
+        twice = sorted(set(times) & set(wall))
+        if twice:
+            raise SystemExit(f"analyze: {suite} holds runs that an earlier suite holds too, e.g. {twice[0]}")
+        wall.update(times)
         for run in find_runs([os.path.join(suite, "logs")]):
             # the run's tag (method or variant) is the folder name below the env: logs/<env>/<tag>/seed<k>/...
             run.method = os.path.relpath(run.path, os.path.join(suite, "logs")).split(os.sep)[1]
-            if args.envs is None or run.env in args.envs:
+            if (args.envs is None or run.env in args.envs) and run.method != "pretrain":
                 runs.append(run)
 
     def tag_of(run) -> str:
@@ -147,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
             }
         )
         groups[(run.env, tag)].append(run)
+    if not rows:
+        only = f" for {args.envs}" if args.envs else ""
+        raise SystemExit(f"analyze: no finished run below {', '.join(args.suites)}{only}")
     with open(os.path.join(args.out, "runs.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, list(rows[0]))
         w.writeheader()
@@ -229,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         for t in table:
             f.write("| " + " | ".join(str(t[c]) for c in cols) + " |\n")
         f.write("\nRandom-policy returns: " + ", ".join(sorted({f"{t['env']} {t['random_return']}" for t in table})) + "\n")
-        overall = across_envs(rows, refs) if len(refs) > 1 else []
+        overall = across_envs(rows, refs)
         if overall:
             f.write(
                 "\nAcross environments (normalized return, each env weighted equally; 95% bootstrap interval over "

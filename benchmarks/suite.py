@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import glob
 import importlib.metadata
 import json
 import os
@@ -56,8 +57,15 @@ QUICK_SCHEDULE = ["feedback_freq:10000", "queries_per_session:40"]
 #: B-Pref teachers of the SocialNav table, the one closest to a careful person first (runs start in this order)
 SOCIALNAV_TEACHERS = ("mistake", "skip", "noisy")
 SOCIALNAV_SCHEDULE = ["feedback_freq:10000", "queries_per_session:25"]
-#: the pre-trained SocialNav agent that every fine-tuning run starts from (RL Zoo's --trained-agent), below <out>
-PRETRAINED = "{out}/logs/SocialNav-v0/pretrain/seed0/ppo/SocialNav-v0_1/SocialNav-v0.zip"
+#: placeholder for the pre-trained SocialNav agent that every fine-tuning run starts from (RL Zoo's --trained-agent)
+PRETRAINED = "<pretrained SocialNav agent>"
+
+
+def pretrained_agent(out: str) -> str:
+    """The agent of the suite's finished pre-training run (the newest RL Zoo run folder that saved one)."""
+    pattern = os.path.join(out, "logs", "SocialNav-v0", "pretrain", "seed0", "ppo", "SocialNav-v0_*", "SocialNav-v0.zip")
+    found = sorted(glob.glob(pattern), key=lambda p: int(p.split("_")[-1].split(os.sep)[0]))
+    return found[-1] if found else pattern.replace("SocialNav-v0_*", "SocialNav-v0_1")  # not there yet: the CLI says so
 
 
 def tier_runs(tier: str) -> list[dict[str, Any]]:
@@ -140,7 +148,7 @@ def command(run: dict[str, Any], out: str) -> list[str]:
         "-1",
         "--num-threads",
         "1",
-        *(arg.format(out=out) for arg in run["extra"]),
+        *(pretrained_agent(out) if arg == PRETRAINED else arg for arg in run["extra"]),
     ]
     if run["pref"]:
         cmd += ["--pref", *run["pref"]]

@@ -788,7 +788,8 @@ class PreferenceCallback(BaseCallback):
         # D_l on disk may be newer than the checkpoint (answers are saved before training): keep every answer
         self.dataset = PreferenceDataset.load(os.path.join(run_dir, "preferences"))
         holdout_base = os.path.join(run_dir, "holdout")
-        self.holdout = PreferenceDataset.load(holdout_base) if os.path.exists(holdout_base + ".npz") else self.dataset._like()
+        # the JSON half is written last: without it no held-out answer was ever completely saved
+        self.holdout = PreferenceDataset.load(holdout_base) if os.path.exists(holdout_base + ".json") else self.dataset._like()
         latest = progress
         progress_path = os.path.join(run_dir, "progress.json")
         if os.path.exists(progress_path):

@@ -11,8 +11,9 @@ Layout of ``RUN/checkpoint/`` (``RUN`` is the callback's ``save_path``)::
 
 Every file of generation G is written (temporary file, fsync, rename) before ``manifest.json`` names G; only then
 are older generations deleted. A process killed at any moment leaves a manifest that names a complete generation.
-D_l itself lives in ``RUN/preferences.npz/json`` and is written as soon as answers arrive (before training), so it
-can be newer than the checkpoint; on resume the newer answers are kept and counted against the budget.
+D_l itself lives in ``RUN/preferences.npz/json`` (and the held-out answers of ``holdout_fraction`` in
+``RUN/holdout.npz/json``) and is written as soon as answers arrive (before training), so it can be newer than the
+checkpoint; on resume the newer answers are kept and counted against the budget.
 """
 
 from __future__ import annotations
