@@ -68,11 +68,11 @@ def pretrained_agent(out: str) -> str:
     return found[-1] if found else pattern.replace("SocialNav-v0_*", "SocialNav-v0_1")  # not there yet: the CLI says so
 
 
-def tier_runs(tier: str) -> list[dict[str, Any]]:
-    """The runs of a tier: env, method, seed, timesteps and extra CLI arguments."""
+def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
+    """The runs of a tier: env, method, seed, timesteps and extra CLI arguments (``envs``: the quick tier's envs)."""
     runs = []
     if tier == "quick":
-        for env in MUJOCO:
+        for env in envs or MUJOCO:
             for method in METHODS:
                 for seed in range(3):
                     pref = [] if method == "true" else [*CPU_PROFILE, *QUICK_SCHEDULE]
@@ -199,10 +199,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2)), help="runs in parallel")
     parser.add_argument("--out", default=None, help="default: benchmarks/runs/<tier>")
     parser.add_argument("--only", nargs="*", default=None, help="only runs whose name contains one of these strings")
+    parser.add_argument("--envs", nargs="+", default=None, help="quick tier: these envs instead of the MuJoCo three")
     parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     args = parser.parse_args(argv)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "runs", args.tier)
-    runs = tier_runs(args.tier)
+    if args.envs and args.tier != "quick":
+        parser.error("--envs applies to --tier quick only")
+    runs = tier_runs(args.tier, args.envs)
     if args.only:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
     todo = [r for r in runs if not os.path.exists(os.path.join(out, "status", run_name(r) + ".json"))]
