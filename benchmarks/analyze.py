@@ -118,16 +118,13 @@ def main(argv: list[str] | None = None) -> int:
             if (args.envs is None or run.env in args.envs) and run.method != "pretrain":
                 runs.append(run)
 
-    def tag_of(run) -> str:
-        return run.method
-
     rows = []
     groups: dict[tuple[str, str], list] = defaultdict(list)
     for run in runs:
         steps, ret = run.returns()
         if len(ret) == 0:
             continue
-        tag = tag_of(run)
+        tag = run.method  # the folder's tag, set above
         if (run.env, tag, run.seed) not in wall:
             continue  # still running, or failed: only finished runs count
         final = float(np.mean(ret[-args.last :]))
