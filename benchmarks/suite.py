@@ -2,6 +2,9 @@
 
 Tiers (the same script, sized for the machine):
 
+- ``first``: the README's first command (Hopper-v5, SEQUEL, ``hyperparams/ppo_fast.yml``, 3e5 steps) and true-reward
+  PPO with the same settings, seeds 0-2; ``benchmarks/first_run.py`` checks the README's claims on them.
+
 - ``quick``: Hopper-v5, Walker2d-v5, HalfCheetah-v5; methods true / pref / surf / sequel; 3 seeds; 1e5 steps;
   a feedback session every 10k steps with 40 queries (400 labels); reward ensemble 3 × 3×64 (see ``CPU_PROFILE``).
   Sized to finish on a 2-core machine within a working session.
@@ -39,6 +42,8 @@ import time
 from typing import Any
 
 METHODS = ("true", "pref", "surf", "sequel")
+TIERS = ("first", "quick", "full", "ablation", "socialnav")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MUJOCO = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 ALL_ENVS = (
     *MUJOCO,
@@ -78,6 +83,12 @@ def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
                     pref = [] if method == "true" else [*CPU_PROFILE, *QUICK_SCHEDULE]
                     extra = [] if method == "true" else ["--max-feedback", "400"]
                     runs.append(dict(env=env, method=method, seed=seed, n=100_000, pref=pref, extra=extra, tag=method))
+    elif tier == "first":
+        # the README's first command (hyperparams/ppo_fast.yml) against true-reward PPO with the same settings
+        conf = ["--conf-file", os.path.join(ROOT, "hyperparams", "ppo_fast.yml")]
+        for method in ("true", "sequel"):
+            for seed in range(3):
+                runs.append(dict(env="Hopper-v5", method=method, seed=seed, n=300_000, pref=[], extra=conf, tag=method))
     elif tier == "full":
         for env in ALL_ENVS:
             for method in METHODS:
@@ -120,7 +131,7 @@ def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
         for seed in range(3):
             runs.append(dict(env="SocialNav-v0", method="true", seed=seed, n=100_000, pref=[], extra=start, tag="true"))
     else:
-        raise ValueError(f"tier must be one of quick, full, ablation, socialnav, got {tier!r}")
+        raise ValueError(f"tier must be one of {', '.join(TIERS)}, got {tier!r}")
     return runs
 
 
@@ -195,7 +206,7 @@ def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tier", default="quick", choices=["quick", "full", "ablation", "socialnav"])
+    parser.add_argument("--tier", default="quick", choices=TIERS)
     parser.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2)), help="runs in parallel")
     parser.add_argument("--out", default=None, help="default: benchmarks/runs/<tier>")
     parser.add_argument("--only", nargs="*", default=None, help="only runs whose name contains one of these strings")

@@ -29,7 +29,7 @@ from sb3_sequel.selection import SELECTION_METHODS, random_pairs, select_queries
 from sb3_sequel.teachers.base import Teacher
 from sb3_sequel.teachers.scripted import ScriptedTeacher
 from sb3_sequel.trainer import PairTensors, RewardTrainer, UnlabeledSource
-from sb3_sequel.utils import atomic_write_json, check_choice, check_range
+from sb3_sequel.utils import atomic_write_json, check_choice, check_range, resolve_device
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
 AUGMENTATIONS = ("none", "surf", "sequel")
@@ -274,6 +274,7 @@ class PreferenceCallback(BaseCallback):
         self._init_kwargs = {k: (list(v) if isinstance(v, tuple) else v) for k, v in init_kwargs.items()}
         self._init_kwargs["save_path"] = None if save_path is None else os.fspath(save_path)
         self.seed = int(seed)
+        resolve_device(device)  # fail here, not at the first session
         self.device = device
         self.oracle = ScriptedTeacher.oracle(seed=seed)
         self.rng = np.random.default_rng(seed)

@@ -29,6 +29,7 @@ import importlib.util
 import inspect
 import os
 import sys
+import time
 import types
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -47,7 +48,8 @@ COMMAND_MODULES: tuple[str, ...] = ()
 RUN_SETTINGS: dict[str, Any] = {
     "env": None, "method": "sequel", "algo": "ppo", "seed": 0, "n_timesteps": None, "max_feedback": None, "teacher": None,
     "log_folder": "logs", "conf_file": None, "pref": None, "hyperparams": None, "eval_freq": None,
-    "trained_agent": None,
+    "trained_agent": None, "gym_packages": (), "tensorboard_log": "", "track": False, "vec_env": "dummy",
+    "n_eval_envs": None,
 }  # fmt: skip
 
 
@@ -99,14 +101,54 @@ def parse_pairs(items: Sequence[str] | None, option: str) -> dict[str, Any]:
     return out
 
 
-def default_conf_file(algo: str) -> str:
-    """The packaged ``hyperparams/<algo>.yml`` (inside the package, or at the root of a source checkout)."""
+def our_conf_file(algo: str) -> str | None:
+    """sb3-sequel's ``hyperparams/<algo>.yml`` (inside the package, or at the root of a source checkout), or None."""
     package = Path(__file__).resolve().parent
     for folder in (package / "hyperparams", package.parent / "hyperparams"):
         path = folder / f"{algo}.yml"
         if path.is_file():
             return str(path)
-    raise CLIError(f"sb3-sequel ships no hyperparameters for --algo {algo}; give a YAML file with --conf-file")
+    return None
+
+
+def default_conf_file(algo: str) -> str:
+    """sb3-sequel's ``hyperparams/<algo>.yml``; a CLIError when it ships none for ``algo``."""
+    path = our_conf_file(algo)
+    if path is None:
+        raise CLIError(f"sb3-sequel ships no hyperparameters for --algo {algo}; give a YAML file with --conf-file")
+    return path
+
+
+def _resolve_entry(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
+    """The conf file to hand to ``rl_zoo3.train`` and the env's entry, from ``--conf-file`` or :mod:`sb3_sequel.hyperparams`.
+
+    Without ``--conf-file``, an env that our YAML does not list gets RL Zoo's tuned entry (or SB3's defaults) with our
+    preference settings, written to ``<log folder>/hyperparams/<algo>-<env>.yml``. Prints where the entry came from.
+    """
+    import yaml
+
+    from sb3_sequel import hyperparams
+
+    if args.conf_file is not None:
+        entry = _load_entry(args.conf_file, args.env)
+        print(f"sb3-sequel: hyperparameters: {args.conf_file} [{args.env}]")
+        return args.conf_file, entry
+    ours = our_conf_file(args.algo)
+    try:
+        source = hyperparams.find(args.env, args.algo, ours)
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        raise CLIError(f"cannot read the hyperparameters for --algo {args.algo}: {exc}") from None
+    if source is None:
+        raise CLIError(
+            f"neither sb3-sequel nor RL Zoo has hyperparameters for --algo {args.algo}; give a YAML file with --conf-file"
+        )
+    print(f"sb3-sequel: {source.describe(args.env)}")
+    if source.kind == "sb3-sequel":
+        return source.file, source.entry
+    block = hyperparams.read_yaml(ours or default_conf_file("ppo")).get(hyperparams.PREFERENCE_BLOCK) or {}
+    entry = hyperparams.add_preference(source.entry, dict(block), args.env)
+    name = f"{args.algo}-{args.env.replace('/', '_').replace(os.sep, '_')}.yml"
+    return hyperparams.write_entry(os.path.join(args.log_folder, "hyperparams", name), args.env, entry, source), entry
 
 
 def _load_entry(conf_file: str, env_id: str) -> dict[str, Any]:
@@ -131,14 +173,24 @@ def _load_entry(conf_file: str, env_id: str) -> dict[str, Any]:
     raise CLIError(f"{conf_file} has no entry for {env_id}{hint}; it has: {', '.join(envs)}")
 
 
-def _gym_packages(env_id: str) -> list[str]:
-    """Modules ``rl_zoo3.train`` must import for ``env_id`` to exist (checked here, so a typo fails fast)."""
+def _gym_packages(env_id: str, extra: Sequence[str] = ()) -> list[str]:
+    """Modules ``rl_zoo3.train`` must import for ``env_id`` to exist (checked here, so a typo fails fast).
+
+    :param extra: modules the user named with ``--gym-packages`` (imported here first, as RL Zoo will)
+    """
     import gymnasium as gym
 
     from sb3_sequel import zoo
 
     zoo.register_envs()
     packages = ["sb3_sequel.zoo"]
+    for module in extra:
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise CLIError(f"--gym-packages {module} cannot be imported: {exc}") from None
+        if module not in packages:
+            packages.append(module)
     if env_id not in gym.registry and importlib.util.find_spec("gymnasium_robotics") is not None:
         importlib.import_module("gymnasium_robotics")
         if env_id in gym.registry:
@@ -188,6 +240,27 @@ def run_rl_zoo_train(argv: list[str], stored_args: dict[str, Any] | None = None)
         sys.argv = saved
         rl_zoo_train.argparse = saved_argparse
     return zoo.last_run_dir()
+
+
+def _print_summary(run_dir: str, seconds: float) -> None:
+    """A few lines a person can read at the end of ``train``: labels, final return, reward accuracy, time."""
+    from sb3_sequel.plotting import summarize
+
+    summary = summarize(run_dir)
+    minutes, secs = divmod(int(round(seconds)), 60)
+    print(f"sb3-sequel: finished in {minutes} min {secs:02d} s")
+    if summary["labels_used"] is not None:
+        print(f"  labels used:     {summary['labels_used']} of {summary['max_feedback']}, in {summary['sessions']} sessions")
+    if summary["final_return"] is not None:
+        n = min(20, summary["episodes"])
+        print(
+            f"  true return:     {summary['final_return']:.1f} (mean of the last {n} of {summary['episodes']} episodes; "
+            f"best {n}-episode mean {summary['best_return']:.1f})"
+        )
+    if summary["final_success"] is not None:
+        print(f"  success rate:    {100 * summary['final_success']:.0f}% of the last episodes")
+    if summary["final_accuracy"] is not None:
+        print(f"  reward accuracy: {100 * summary['final_accuracy']:.1f}% on fresh oracle-judged queries (last session)")
 
 
 def _print_run(run_dir: str, algo: str, env: str, log_folder: str, gym_packages: Sequence[str]) -> None:
@@ -247,7 +320,26 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
         help="start from this saved agent (RL Zoo's --trained-agent), e.g. one pre-trained on the true reward, and "
         "fine-tune it from preferences",
     )
-    parser.add_argument("--verbose", type=int, default=1, help="0 quiet, 1 RL Zoo's and the sessions' output")
+    parser.add_argument(
+        "--gym-packages",
+        nargs="+",
+        default=None,
+        metavar="MODULE",
+        help="modules that register the env (imported first, as by rl_zoo3.train), e.g. gymnasium_robotics",
+    )
+    parser.add_argument("-tb", "--tensorboard-log", default=None, help="TensorBoard log folder (rl_zoo3.train's)")
+    parser.add_argument("--track", action="store_true", default=None, help="track the run with Weights & Biases (rl_zoo3's)")
+    parser.add_argument("--vec-env", choices=("dummy", "subproc"), default=None, help="VecEnv type (rl_zoo3.train's)")
+    parser.add_argument("--n-eval-envs", type=int, default=None, help="envs for evaluation (rl_zoo3.train's)")
+    parser.add_argument(
+        "--verbose",
+        type=int,
+        nargs="?",
+        const=1,
+        default=0,
+        help="RL Zoo's verbosity: 0 (default) a line per feedback session and a summary at the end; --verbose (1) "
+        "adds SB3's per-iteration tables",
+    )
 
 
 @command("train", help="train an agent from preferences (or the true reward) with RL Zoo", arguments=_train_arguments)
@@ -263,9 +355,8 @@ def train(args: argparse.Namespace) -> int:
     for name, default in RUN_SETTINGS.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
-    gym_packages = _gym_packages(args.env)
-    conf_file = args.conf_file or default_conf_file(args.algo)
-    entry = _load_entry(conf_file, args.env)
+    gym_packages = _gym_packages(args.env, args.gym_packages or ())
+    conf_file, entry = _resolve_entry(args)
     for item in args.hyperparams or ():
         if item.partition(":")[0] in ("callback", "vec_env_wrapper", zoo.PREFERENCE_KEY):
             raise CLIError(
@@ -318,6 +409,13 @@ def train(args: argparse.Namespace) -> int:
         argv += ["--n-timesteps", str(args.n_timesteps)]
     if args.eval_freq is not None:
         argv += ["--eval-freq", str(args.eval_freq)]
+    if args.n_eval_envs is not None:
+        argv += ["--n-eval-envs", str(args.n_eval_envs)]
+    if args.tensorboard_log:
+        argv += ["--tensorboard-log", args.tensorboard_log]
+    if args.track:
+        argv.append("--track")
+    argv += ["--vec-env", args.vec_env]
     if args.trained_agent is not None:
         if not (args.trained_agent.endswith(".zip") and os.path.isfile(args.trained_agent)):
             raise CLIError(f"--trained-agent must be an existing agent .zip file, got {args.trained_agent!r}")
@@ -327,9 +425,11 @@ def train(args: argparse.Namespace) -> int:
     if items:
         argv += ["--hyperparams", *items]
     argv += args.passthrough
+    started = time.perf_counter()
     run_dir = run_rl_zoo_train(argv)
     if run_dir is None:  # -optimize passed through: RL Zoo wrote its report instead
         return 0
+    _print_summary(run_dir, time.perf_counter() - started)
     _print_run(run_dir, args.algo, args.env, args.log_folder, gym_packages)
     return 0
 
@@ -370,9 +470,11 @@ def resume(args: argparse.Namespace) -> int:
         "verbose": args.verbose,
     }
     print(f"sb3-sequel: resuming {plan.run_dir} at {plan.done} of {plan.n_timesteps} timesteps")
+    started = time.perf_counter()
     with zoo.resuming(plan):
         run_dir = run_rl_zoo_train([], stored_args=stored)
     assert run_dir is not None
+    _print_summary(run_dir, time.perf_counter() - started)
     _print_run(run_dir, plan.algo, plan.env, log_folder, gym_packages)
     return 0
 

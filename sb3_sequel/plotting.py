@@ -96,6 +96,36 @@ class Run:
         return None if progress is None else int(progress.get("labels_used", 0))
 
 
+def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
+    """What a person wants to know about a finished run, from its files.
+
+    :param last: episodes averaged for the final return, and the window of the best running mean
+    :return: ``episodes``, ``final_return`` (mean true return of the last ``last`` episodes), ``best_return`` (the
+        highest mean over ``last`` consecutive episodes), ``final_success`` (where the Monitor records success),
+        ``labels_used``, ``max_feedback``, ``final_accuracy`` (the last session's accuracy on fresh oracle queries) and
+        ``sessions``; None where the run has no such record
+    """
+    info = run_info(run_dir) or {}
+    run = Run(os.fspath(run_dir), str(info.get("env")), str(info.get("algo")), str(info.get("method")), info.get("seed"), info)
+    rows = run._episodes()
+    returns = np.array([float(r["r"]) for r in rows])
+    out: dict[str, Any] = {"episodes": len(rows), "final_return": None, "best_return": None, "final_success": None}
+    if len(returns):
+        window = min(last, len(returns))
+        out["final_return"] = float(returns[-window:].mean())
+        out["best_return"] = float(np.convolve(returns, np.ones(window) / window, mode="valid").max())
+    successes = run.successes()
+    if successes is not None and len(successes[1]):
+        out["final_success"] = float(successes[1][-min(last, len(successes[1])) :].mean())
+    progress = run.progress() or {}
+    accuracy = run.accuracy()[1]
+    out["labels_used"] = progress.get("labels_used")
+    out["max_feedback"] = progress.get("max_feedback")
+    out["sessions"] = progress.get("sessions")
+    out["final_accuracy"] = float(accuracy[-1]) if len(accuracy) else None
+    return out
+
+
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:
     """Mean of the last ``window`` values at each index (fewer at the start)."""
     if window <= 1 or len(values) == 0:

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_sequel.segments import Segments
-from sb3_sequel.utils import atomic_write_bytes, check_range
+from sb3_sequel.utils import atomic_write_bytes, check_range, resolve_device
 
 
 class EnsembleLinear(nn.Module):
@@ -195,10 +195,7 @@ class RewardModel:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         check_range("seed", seed, 0, 2**63 - 2, integer=True)  # torch seeds are unsigned 64-bit; seed + 1 is used too
         seed = int(seed)
-        try:
-            device = torch.device(device)
-        except (RuntimeError, TypeError) as exc:
-            raise ValueError(f"device must be a torch device such as 'cpu' or 'cuda', got {device!r}") from exc
+        device = resolve_device(device)
         self.obs_dim = obs_dim
         self.act_dim = act_dim
         self.n_members = n_members

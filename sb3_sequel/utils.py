@@ -77,3 +77,42 @@ def check_range(
         lb = "[" if low_inclusive and low is not None else "("
         hb = "]" if high_inclusive and high is not None else ")"
         raise ValueError(f"{name} must be in {lb}{lo}, {hi}{hb}, got {value!r}")
+
+
+def resolve_device(device: Any, name: str = "device") -> Any:
+    """The ``torch.device`` that ``device`` names, checked to be usable on this machine; raises ValueError otherwise.
+
+    ``"auto"`` picks the first CUDA GPU when one is usable, else the CPU (as SB3). A CUDA or MPS device is refused
+    with a ValueError naming ``name`` and what this machine has, whether torch is a CPU build (which knows no CUDA)
+    or a CUDA build without a driver or GPU: torch itself would fail only at the first tensor, with a RuntimeError or
+    AssertionError from deep inside.
+    """
+    import torch
+
+    if isinstance(device, str) and device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        # an int is a GPU index, as a CUDA build of torch reads it (a CPU build has no accelerator to index)
+        is_index = isinstance(device, int) and not isinstance(device, bool) and device >= 0
+        resolved = torch.device("cuda", device) if is_index else torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a torch device such as 'cpu', 'cuda', 'cuda:1' or 'auto', got {device!r}") from exc
+    available = ["cpu"]
+    if torch.cuda.is_available():
+        available += ["cuda"] + [f"cuda:{i}" for i in range(torch.cuda.device_count())]
+    if torch.backends.mps.is_available():
+        available.append("mps")
+    if resolved.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch is a CPU build" if torch.version.cuda is None else "no NVIDIA driver or GPU is usable"
+            raise ValueError(f"{name} {device!r} is not usable: {why}; available: {', '.join(available)}")
+        if resolved.index is not None and resolved.index >= torch.cuda.device_count():
+            raise ValueError(
+                f"{name} {device!r} is not usable: this machine has {torch.cuda.device_count()} CUDA GPU(s); "
+                f"available: {', '.join(available)}"
+            )
+    elif resolved.type == "mps" and "mps" not in available:
+        raise ValueError(f"{name} {device!r} is not usable: MPS is not available; available: {', '.join(available)}")
+    elif resolved.type not in ("cpu", "cuda", "mps"):
+        raise ValueError(f"{name} {device!r} is not supported: use one of {', '.join(available)}")
+    return resolved

@@ -16,10 +16,9 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from stable_baselines3.common.utils import get_device
 from torch import nn
 
-from sb3_sequel.utils import atomic_write_bytes, check_range
+from sb3_sequel.utils import atomic_write_bytes, check_range, resolve_device
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -138,10 +137,7 @@ class SegmentVAE(nn.Module):
             self.seed: int | None = _check_int("seed", seed, 0)
         else:
             self.seed = None
-        try:
-            self.device = get_device(device)
-        except (RuntimeError, TypeError) as error:
-            raise ValueError(f"device must be a valid torch device such as 'cpu', 'cuda' or 'auto', got {device!r}") from error
+        self.device = resolve_device(device)
 
         d, c, length = self.feature_dim, self.hidden_dim // 4, self.segment_length
         # Encoder output length: each Conv1d(k=4, s=2, p=1) maps T -> floor(T / 2).

@@ -15,6 +15,8 @@ import pytest
 
 from sb3_sequel import cli, plotting, zoo
 
+ROOT = Path(__file__).resolve().parents[1]
+
 # Small enough for seconds per run: tiny networks, a session at every 256-step rollout.
 TINY = ["--pref", "hidden_sizes:[32,32]", "max_reward_steps:5", "vae_max_steps:5", "vae_epochs:1", "eval_queries:20",
         "feedback_freq:256", "min_segments:4", "queries_per_session:10",
@@ -118,8 +120,9 @@ def test_a_new_subcommand_is_a_few_lines():
         (["--env", "Hopper-v5", "--pref", "feedback_frq:10"], "has no setting 'feedback_frq' (did you mean 'feedback_freq'?)"),
         (["--env", "Hopper-v5", "--method", "true", "--teacher", "noisy"], "need a preference method"),
         (["--env", "Hopper-v5", "--hyperparams", "callback:None"], "--hyperparams callback is set by --method"),
-        (["--env", "CartPole-v1"], "has no entry for CartPole-v1"),
-        (["--env", "Hopper-v5", "--algo", "a2c"], "ships no hyperparameters for --algo a2c"),
+        (["--env", "CartPole-v1", "--conf-file", str(ROOT / "hyperparams" / "ppo.yml")], "has no entry for CartPole-v1"),
+        (["--env", "Hopper-v5", "--algo", "nosuch"], "neither sb3-sequel nor RL Zoo has hyperparameters for --algo nosuch"),
+        (["--env", "Hopper-v5", "--gym-packages", "no_such_module"], "--gym-packages no_such_module cannot be imported"),
         (["--env", "Hopper-v5", "-i", "missing.zip"], "--trained-agent must be an existing agent .zip file"),
     ],
 )  # fmt: skip
@@ -171,6 +174,54 @@ def test_a_true_reward_agent_is_fine_tuned_from_preferences(runs, tmp_path):
     assert 0 < np.linalg.norm(after - before) < 0.5 * np.linalg.norm(other - before)
     args = zoo.load_run_file(os.path.join(run_dir, "Hopper-v5", "args.yml"))
     assert args["trained_agent"] == pretrained
+
+
+# Any registered env: RL Zoo's tuned entry (same id, or the same task under another version), else SB3's defaults;
+# the preference part is ours. n_envs is set to 1 so that the schedule below is the same for all.
+ANY_ENV = [
+    ("Pendulum-v1", (), "RL Zoo's tuned", {"gamma": 0.9, "use_sde": True}),
+    ("CartPole-v1", (), "RL Zoo's tuned", {"gamma": 0.98, "n_epochs": 20}),
+    ("InvertedDoublePendulum-v5", (), "RL Zoo's tuned", {"gamma": 0.98, "clip_range": 0.4}),
+    ("PointMaze_UMaze-v3", ("--gym-packages", "gymnasium_robotics"), "SB3's defaults", {"policy": "MultiInputPolicy"}),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("env_id", "extra", "source", "expected"), ANY_ENV, ids=[e[0] for e in ANY_ENV])
+def test_any_registered_env_trains_with_rl_zoo_or_default_hyperparameters(env_id, extra, source, expected, tmp_path):
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cli.main(["train", "--no-progress", "--verbose", "0", "--env", env_id, *extra, "--method", "pref",
+                         "-n", "1024", "-f", str(tmp_path), "--max-feedback", "20", *TINY, "n_envs:1"])  # fmt: skip
+    assert code == 0
+    printed = out.getvalue()
+    assert f"sb3-sequel: hyperparameters: {source}" in printed
+    run_dir = re.findall(r"^Run directory: (.+)$", printed, re.M)[-1]
+    config = zoo.load_run_file(os.path.join(run_dir, env_id, "config.yml"))
+    for key, value in expected.items():
+        assert config[key] == value, key
+    assert config["n_steps"] == 256  # --hyperparams still override
+    assert zoo.preference_settings(config)["augmentation"] == "none"
+    progress = json.loads(Path(run_dir, "preference", "progress.json").read_text())
+    assert progress["labels_used"] == 20 and progress["sessions"] == 2  # the preference loop ran
+    generated = Path(tmp_path, "hyperparams", f"ppo-{env_id}.yml")
+    assert generated.is_file() and source in generated.read_text().splitlines()[0]
+
+
+def test_rl_zoo_run_options_pass_through(tmp_path):
+    tb = tmp_path / "tb"
+    run_dir = train("--env", "Pendulum-v1", "--method", "true", "-n", "512", "-f", str(tmp_path / "logs"),
+                    "--vec-env", "subproc", "-tb", str(tb), "--n-eval-envs", "2",
+                    "--hyperparams", "n_steps:128", "n_envs:2", "policy_kwargs:dict(net_arch=[16])")  # fmt: skip
+    args = zoo.load_run_file(os.path.join(run_dir, "Pendulum-v1", "args.yml"))
+    assert (args["vec_env"], args["tensorboard_log"], args["n_eval_envs"]) == ("subproc", str(tb), 2)
+    assert list(tb.rglob("events.out.tfevents.*")), "no TensorBoard events written"
+
+
+def test_track_reaches_rl_zoo(monkeypatch, tmp_path):
+    seen = []
+    monkeypatch.setattr(cli, "run_rl_zoo_train", lambda argv, stored_args=None: seen.append(argv))
+    assert cli.main(["train", "--env", "Pendulum-v1", "--method", "true", "--track", "-f", str(tmp_path)]) == 0
+    assert "--track" in seen[0] and seen[0][seen[0].index("--vec-env") + 1] == "dummy"
 
 
 def test_plot_writes_png_of_the_expected_size(runs, log_folder, tmp_path, capsys):
