@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows
     )
     lines = [
-        "| seed | SEQUEL final (best) | true-reward PPO final (best) | SEQUEL / true | SEQUEL final / best | true final / best "
-        "| labels | reward accuracy | wall s (SEQUEL / true) |",
+        "| seed | SEQUEL final (best) | true-reward PPO final (best) | SEQUEL / true | SEQUEL final / best "
+        "| true final / best | labels | reward accuracy | wall s (SEQUEL / true) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -73,7 +73,9 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['labels']} | {acc} | {r['sequel_wall_s']} / {r['true_wall_s']} |"
         )
     lines.append("")
-    lines.append(f"All targets (≥ {TARGET:.0%} of true-reward PPO, ≥ {TARGET:.0%} of its own best) met: {'yes' if ok else 'no'}")
+    lines.append(
+        f"All targets (≥ {TARGET:.0%} of true-reward PPO, ≥ {TARGET:.0%} of its own best) met: {'yes' if ok else 'no'}"
+    )
     text = "\n".join(lines)
     print(text)
     if args.out:

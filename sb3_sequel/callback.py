@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import threading
 import time
 import warnings
@@ -21,7 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, unwrap_vec_wrapper
 from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
 from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
 from sb3_sequel.augment.temporal_crop import TemporalCrop
-from sb3_sequel.checkpoint import checkpoint_file, read_state, write_checkpoint
+from sb3_sequel.checkpoint import read_run, read_state, write_checkpoint
 from sb3_sequel.dataset import PreferenceDataset
 from sb3_sequel.reward_model import RewardModel
 from sb3_sequel.segments import SegmentBuffer, SegmentRecorder, Segments
@@ -296,6 +297,8 @@ class PreferenceCallback(BaseCallback):
         self._training_ended = False
         self._pending: tuple | None = None
         self._resumed = False
+        #: True until the run of resume_from is restored: nothing may be written over it before (see save())
+        self._restore_pending = resume_from is not None
 
     # ------------------------------------------------------------------------------------------------ settings
     @property
@@ -363,6 +366,13 @@ class PreferenceCallback(BaseCallback):
                 seed=self.seed,
             )
         self.save_path = self._resolve_save_path()
+        if self.resume_from is None and self.save_path is not None and not self._resumed:
+            held = _stored_queries(os.path.join(self.save_path, "preferences"))
+            if held:
+                raise ValueError(
+                    f"save_path {self.save_path!r} already holds a preference run with {held} answers: continue it "
+                    "with PreferenceCallback.load(save_path) (or resume_from=save_path), or choose another save_path"
+                )
         if self.resume_from is not None and not self._resumed:
             self._restore(self.resume_from)
         self._training_ended = False
@@ -666,11 +676,32 @@ class PreferenceCallback(BaseCallback):
 
     # ------------------------------------------------------------------------------------------------ save
     def _save_dataset(self) -> None:
-        if self.save_path is not None and self.dataset is not None:
-            self.dataset.save(os.path.join(self.save_path, "preferences"))
-            if self.holdout is not None and len(self.holdout):
-                self.holdout.save(os.path.join(self.save_path, "holdout"))
-            self._save_progress(self.save_path)
+        if self.save_path is not None and self.dataset is not None and not self._restore_pending:
+            self._write_data(self.save_path)
+
+    def _write_data(self, folder: str) -> list[str]:
+        """Write D_l, the held-out answers and progress into ``folder``, never over a fuller version of one of them.
+
+        A file on disk with more answers (or a later progress) than this callback holds is the only copy of labels
+        that this process does not have (another process's, or a run this one failed to restore): it is kept, and
+        its name returned.
+        """
+        assert self.dataset is not None
+        kept = []
+        for name, data in (("preferences", self.dataset), ("holdout", self.holdout)):
+            if data is None or (name == "holdout" and not len(data)):
+                continue
+            base = os.path.join(folder, name)
+            if _stored_queries(base) > len(data):
+                kept.append(f"{name}.npz/json")
+                continue
+            data.save(base)
+        progress_path = os.path.join(folder, "progress.json")
+        if _stored_labels_used(progress_path) > self.labels_used:
+            kept.append("progress.json")
+        else:
+            self._save_progress(folder)
+        return kept
 
     def _progress(self) -> dict[str, Any]:
         return {
@@ -688,18 +719,32 @@ class PreferenceCallback(BaseCallback):
         atomic_write_json(os.path.join(folder, "progress.json"), self._progress())
 
     def save(self, path: str | os.PathLike | None = None) -> str | None:
-        """Write reward model, VAE, preference data and progress into the run directory."""
+        """Write reward model, VAE, preference data and progress into the run directory.
+
+        Writes nothing while a ``resume_from`` run is not restored (a failed resume leaves the run as it was), and
+        never replaces a file with an emptier one (fewer answers, fewer reward updates, an earlier progress): those
+        are kept and named in a warning.
+        """
         folder = os.fspath(path) if path is not None else self.save_path
         if folder is None or self.reward_model is None or self.dataset is None:
             return None
+        if self._restore_pending:
+            print(f"sb3-sequel: {self.resume_from} was not restored: nothing of it was written over", file=sys.stderr)
+            return None
         os.makedirs(folder, exist_ok=True)
-        self.reward_model.save(os.path.join(folder, "reward_model.pt"))
-        self.dataset.save(os.path.join(folder, "preferences"))
-        if self.holdout is not None and len(self.holdout):
-            self.holdout.save(os.path.join(folder, "holdout"))
+        kept = []
+        model_path = os.path.join(folder, "reward_model.pt")
+        if _stored_updates(model_path) > self.reward_model.n_updates:
+            kept.append("reward_model.pt")
+        else:
+            self.reward_model.save(model_path)
+        kept += self._write_data(folder)
         if self.vae is not None:
             self.vae.save(os.path.join(folder, "vae.pt"))
-        self._save_progress(folder)
+        if kept:
+            warnings.warn(
+                f"kept {', '.join(kept)} in {folder}: the files there hold more than this run (not replaced)", stacklevel=2
+            )
         return folder
 
     # ------------------------------------------------------------------------------------------- checkpoints
@@ -720,6 +765,8 @@ class PreferenceCallback(BaseCallback):
     def checkpoint(self) -> int | None:
         """Write a crash-safe checkpoint of the whole run into ``save_path/checkpoint`` (see :mod:`sb3_sequel.checkpoint`)."""
         if self.save_path is None or self.reward_model is None or self.buffer is None or self.dataset is None:
+            return None
+        if self._restore_pending:
             return None
         buf = self.buffer
         rngs: dict[str, Any] = {
@@ -758,53 +805,50 @@ class PreferenceCallback(BaseCallback):
 
     def _restore(self, run_dir: str) -> None:
         assert self.buffer is not None and self.wrapper is not None
-        folder = os.path.join(run_dir, "checkpoint")
-        state = read_state(folder)
+        # every file is read and checked first (read_run); the callback changes only once all of them are fine
+        data = read_run(run_dir, device=self.device)
+        if data.manifest.get("fallback"):
+            print(f"sb3-sequel: {data.manifest['fallback']}", file=sys.stderr)
+        state = data.state
         progress = state["progress"]
-        self.reward_model = RewardModel.from_state(state["reward_model"], device=self.device)
-        self.reward_model.check_compatible(self.wrapper.flattener.describe())
-        self.trainer.model = self.reward_model
+        reward_model = data.reward_model
+        reward_model.check_compatible(self.wrapper.flattener.describe())
         b = state["buffer"]
         if b["obs"].shape[1:] != self.buffer.obs.shape[1:]:
             raise ValueError(
                 f"the checkpoint in {run_dir} stores segments of shape {b['obs'].shape[1:]}, this run needs "
                 f"{self.buffer.obs.shape[1:]} (segment_length/crop_window or the env changed)"
             )
-        self.buffer = SegmentBuffer(b["obs"].shape[0], b["obs"].shape[1], b["obs"].shape[2], b["actions"].shape[2])
+        buffer = SegmentBuffer(b["obs"].shape[0], b["obs"].shape[1], b["obs"].shape[2], b["actions"].shape[2])
         for key in ("obs", "actions", "rewards", "mask", "states", "serial"):
-            setattr(self.buffer, key, b[key])
-        self.buffer.total_added = int(b["total_added"])
-        self.wrapper.recorder = SegmentRecorder(self.wrapper.num_envs, self.buffer)
+            setattr(buffer, key, b[key])
+        buffer.total_added = int(b["total_added"])
         self.synthesized.load_state(state["synthesized"])
-        vae_path = checkpoint_file(folder, "vae")
-        if vae_path is not None:
-            from sb3_sequel.vae import SegmentVAE
-
-            self.vae = SegmentVAE.load(vae_path, device=self.device)
+        self.reward_model = reward_model
+        self.trainer.model = reward_model
+        self.buffer = buffer
+        self.wrapper.recorder = SegmentRecorder(self.wrapper.num_envs, self.buffer)
+        if data.vae is not None:
+            self.vae = data.vae
         self.rng.bit_generator.state = state["rng"]["callback"]
         self.oracle.rng.bit_generator.state = state["rng"]["oracle"]
         self.torch_generator.set_state(state["rng"]["torch"])
         if "teacher" in state["rng"] and isinstance(getattr(self.teacher, "rng", None), np.random.Generator):
             self.teacher.rng.bit_generator.state = state["rng"]["teacher"]  # type: ignore[attr-defined]
         # D_l on disk may be newer than the checkpoint (answers are saved before training): keep every answer
-        self.dataset = PreferenceDataset.load(os.path.join(run_dir, "preferences"))
-        holdout_base = os.path.join(run_dir, "holdout")
-        # the JSON half is written last: without it no held-out answer was ever completely saved
-        self.holdout = PreferenceDataset.load(holdout_base) if os.path.exists(holdout_base + ".json") else self.dataset._like()
+        self.dataset = data.dataset
+        self.holdout = data.holdout if data.holdout is not None else data.dataset._like()
         latest = progress
-        progress_path = os.path.join(run_dir, "progress.json")
-        if os.path.exists(progress_path):
-            with open(progress_path) as f:
-                on_disk = json.load(f)
-            if on_disk.get("labels_used", 0) > progress["labels_used"]:
-                latest = {
-                    **progress,
-                    **{
-                        k: on_disk[k]
-                        for k in ("labels_used", "sessions", "next_session_at", "last_session_serial")
-                        if k in on_disk
-                    },
-                }
+        on_disk = data.progress
+        if on_disk is not None and on_disk.get("labels_used", 0) > progress["labels_used"]:
+            latest = {
+                **progress,
+                **{
+                    k: on_disk[k]
+                    for k in ("labels_used", "sessions", "next_session_at", "last_session_serial")
+                    if k in on_disk
+                },
+            }
         self.labels_used = int(latest["labels_used"])
         self.n_sessions = int(latest["sessions"])
         self.next_session_at = int(latest["next_session_at"])
@@ -816,6 +860,7 @@ class PreferenceCallback(BaseCallback):
             # RL Zoo restarts the step counter when it continues an agent; the run's clock must not restart
             self.model.num_timesteps = int(progress["num_timesteps"])
         self._resumed = True
+        self._restore_pending = False
 
     @classmethod
     def load(
@@ -837,3 +882,31 @@ class PreferenceCallback(BaseCallback):
             if teacher is None:
                 raise ValueError(f"the run in {run_dir} used a non-scripted teacher: pass teacher=... to load it")
         return cls(teacher=teacher, resume_from=run_dir, **kwargs)
+
+
+# ------------------------------------------------------------------------------------------ what is on disk
+def _stored_queries(base: str) -> int:
+    """Queries of the dataset at ``base`` as its JSON half says (0 when there is none or it cannot be read)."""
+    try:
+        with open(base + ".json") as f:
+            return int(json.load(f).get("n_queries", 0))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return 0
+
+
+def _stored_labels_used(path: str) -> int:
+    try:
+        with open(path) as f:
+            return int(json.load(f).get("labels_used", 0))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return 0
+
+
+def _stored_updates(path: str) -> int:
+    """Updates of the reward model saved at ``path`` (0 when there is none or it cannot be read)."""
+    if not os.path.exists(path):
+        return 0
+    try:
+        return int(RewardModel.load(path).n_updates)
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError):
+        return 0

@@ -9,8 +9,11 @@ Layout of ``RUN/checkpoint/`` (``RUN`` is the callback's ``save_path``)::
     replay_buffer-G.pkl      off-policy replay buffer
     vecnormalize-G.pkl       VecNormalize statistics, when present
 
-Every file of generation G is written (temporary file, fsync, rename) before ``manifest.json`` names G; only then
-are older generations deleted. A process killed at any moment leaves a manifest that names a complete generation.
+Every file of generation G is written (temporary file, fsync, rename) before ``manifest.json`` names G with the
+SHA-256 of each file and the previous generation G-1 under ``"previous"``; only then are older generations (G-2
+and before) deleted. A process killed at any moment leaves a manifest that names a complete generation, and a
+generation damaged later (a truncated or changed file) is detected by its checksums: :func:`read_manifest` then
+falls back to G-1 and says so.
 D_l itself lives in ``RUN/preferences.npz/json`` (and the held-out answers of ``holdout_fraction`` in
 ``RUN/holdout.npz/json``) and is written as soon as answers arrive (before training), so it can be newer than the
 checkpoint; on resume the newer answers are kept and counted against the budget.
@@ -19,15 +22,18 @@ checkpoint; on resume the newer answers are kept and counted against the budget.
 from __future__ import annotations
 
 import glob
+import hashlib
 import io
 import json
 import os
 import tempfile
+import zipfile
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 
-from sb3_sequel.utils import atomic_write_bytes, atomic_write_json
+from sb3_sequel.utils import atomic_write_bytes, atomic_write_json, safe_torch_load
 
 FORMAT_NAME = "sb3_sequel.checkpoint"
 FORMAT_VERSION = 1
@@ -48,12 +54,28 @@ def _atomic_via_tmp(path: str, writer: Any) -> None:
             os.unlink(tmp)
 
 
+def sha256_file(path: str) -> str:
+    """Hex SHA-256 of a file, read in chunks (replay buffers can be large)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
 def write_checkpoint(
     folder: str, state: dict[str, Any], model: Any = None, vae: Any = None, extra: dict[str, Any] | None = None
 ) -> int:
-    """Write a new generation and return its number."""
+    """Write a new generation and return its number.
+
+    The manifest names the new generation with the SHA-256 of each of its files, and the previous complete one
+    under ``"previous"``; files of older generations are deleted only after the manifest was renamed into place.
+    """
     os.makedirs(folder, exist_ok=True)
-    previous = read_manifest(folder, missing_ok=True)
+    try:
+        previous = read_manifest(folder, missing_ok=True)
+    except ValueError:  # a damaged checkpoint: start a new generation next to it, keep nothing of it
+        previous = None
     generation = 0 if previous is None else int(previous["generation"]) + 1
     files: dict[str, str] = {}
     buf = io.BytesIO()
@@ -73,16 +95,48 @@ def write_checkpoint(
         if vec_normalize is not None:
             files["vecnormalize"] = f"vecnormalize-{generation:06d}.pkl"
             _atomic_via_tmp(os.path.join(folder, files["vecnormalize"]), vec_normalize.save)
-    manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "generation": generation, "files": files, **(extra or {})}
+    sha256 = {key: sha256_file(os.path.join(folder, name)) for key, name in files.items()}
+    current = {"generation": generation, "files": files, "sha256": sha256, **(extra or {})}
+    kept_previous = None
+    if previous is not None:
+        kept_previous = {k: v for k, v in previous.items() if k not in ("format", "version", "previous", "fallback")}
+    manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **current, "previous": kept_previous}
     atomic_write_json(os.path.join(folder, "manifest.json"), manifest)
-    keep = set(files.values()) | {"manifest.json"}
+    keep = set(files.values()) | {"manifest.json"} | set((kept_previous or {}).get("files", {}).values())
     for path in glob.glob(os.path.join(folder, "*")):
         if os.path.basename(path) not in keep and not os.path.basename(path).startswith(".tmp-"):
             os.unlink(path)
     return generation
 
 
-def read_manifest(folder: str, missing_ok: bool = False) -> dict[str, Any] | None:
+def _generation_problem(folder: str, generation: dict[str, Any], verify: bool) -> str | None:
+    """Why one generation of a manifest cannot be used (None when it can)."""
+    files = generation.get("files")
+    if not isinstance(files, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+        return f'its "files" must map names to file names, got {files!r}'
+    if "state" not in files:
+        return "it names no state file"
+    if not isinstance(generation.get("generation"), int):
+        return f'its "generation" must be an integer, got {generation.get("generation")!r}'
+    sha256 = generation.get("sha256") or {}
+    for key, name in files.items():
+        if os.path.basename(name) != name:
+            return f"it names {name!r}, which is not a file of the checkpoint folder"
+        path = os.path.join(folder, name)
+        if not os.path.isfile(path):
+            return f"it names {name}, which is missing"
+        if verify and key in sha256 and sha256_file(path) != sha256[key]:
+            return f"{name} does not match its checksum (the file was changed or damaged)"
+    return None
+
+
+def read_manifest(folder: str, missing_ok: bool = False, verify: bool = True) -> dict[str, Any] | None:
+    """The newest complete generation of the checkpoint in ``folder``: the manifest's own, or the previous one.
+
+    With ``verify``, each file is checked against the SHA-256 the manifest recorded. When the newest generation is
+    damaged and the previous one is intact, the previous one is returned with ``"fallback"`` saying why (one line);
+    a ValueError names the file and the problem when neither can be used.
+    """
     path = os.path.join(folder, "manifest.json")
     if not os.path.exists(path):
         if missing_ok:
@@ -91,31 +145,44 @@ def read_manifest(folder: str, missing_ok: bool = False) -> dict[str, Any] | Non
     try:
         with open(path) as f:
             manifest = json.load(f)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path} is corrupted: {exc}") from exc
-    if manifest.get("format") != FORMAT_NAME or manifest.get("version") != FORMAT_VERSION:
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME or manifest.get("version") != FORMAT_VERSION:
         raise ValueError(f"{path} is not an sb3-sequel checkpoint of version {FORMAT_VERSION}")
-    for name in manifest["files"].values():
-        if not os.path.exists(os.path.join(folder, name)):
-            raise ValueError(f"checkpoint {folder} names {name}, which is missing")
-    return manifest
+    problem = _generation_problem(folder, manifest, verify)
+    if problem is None:
+        return manifest
+    previous = manifest.get("previous")
+    if isinstance(previous, dict) and _generation_problem(folder, previous, verify) is None:
+        reason = f"generation {manifest.get('generation')} of {folder} is damaged ({problem}); using generation " \
+                 f"{previous['generation']}"  # fmt: skip
+        return {"format": FORMAT_NAME, "version": FORMAT_VERSION, **previous, "previous": None, "fallback": reason}
+    raise ValueError(f"checkpoint {path}: {problem}")
 
 
-def checkpoint_file(folder: str, key: str) -> str | None:
-    """Path of the current generation's file ``key`` (``agent``, ``replay_buffer``, ``vecnormalize``, …) or None."""
-    manifest = read_manifest(folder)
+def checkpoint_file(folder: str, key: str, manifest: dict[str, Any] | None = None) -> str | None:
+    """Path of the usable generation's file ``key`` (``agent``, ``replay_buffer``, ``vecnormalize``, …) or None.
+
+    :param manifest: what :func:`read_manifest` returned (read again, with checksums, when not given)
+    """
+    if manifest is None:
+        manifest = read_manifest(folder)
     assert manifest is not None
     name = manifest["files"].get(key)
     return None if name is None else os.path.join(folder, name)
 
 
-def read_state(folder: str) -> dict[str, Any]:
-    path = checkpoint_file(folder, "state")
+def read_state(folder: str, manifest: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The callback state of the usable generation, loaded without running code (see :func:`safe_torch_load`)."""
+    path = checkpoint_file(folder, "state", manifest)
     assert path is not None
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"{path} is not a readable checkpoint state (truncated or corrupted): {exc}") from exc
+    state = safe_torch_load(path, "checkpoint state")
+    missing = [
+        k for k in ("config", "progress", "rng", "reward_model", "buffer") if not isinstance(state, dict) or k not in state
+    ]
+    if missing:
+        raise ValueError(f"{path} is not an sb3-sequel checkpoint state (missing {', '.join(missing)})")
+    return state
 
 
 def load_agent(run_dir: str | os.PathLike, algo_class: type, venv: Any, device: str = "auto") -> Any:
@@ -129,14 +196,87 @@ def load_agent(run_dir: str | os.PathLike, algo_class: type, venv: Any, device: 
     from stable_baselines3.common.vec_env import VecNormalize
 
     folder = os.path.join(os.fspath(run_dir), "checkpoint")
-    vecnorm = checkpoint_file(folder, "vecnormalize")
+    manifest = read_manifest(folder)
+    assert manifest is not None
+    if manifest.get("fallback"):
+        print(f"sb3-sequel: {manifest['fallback']}")
+    vecnorm = checkpoint_file(folder, "vecnormalize", manifest)
     if vecnorm is not None:
         venv = VecNormalize.load(vecnorm, venv)
-    agent_path = checkpoint_file(folder, "agent")
+    agent_path = checkpoint_file(folder, "agent", manifest)
     if agent_path is None:
         raise ValueError(f"the checkpoint in {run_dir} holds no agent")
     model = algo_class.load(agent_path, env=venv, device=device)  # type: ignore[attr-defined]
-    buffer_path = checkpoint_file(folder, "replay_buffer")
+    buffer_path = checkpoint_file(folder, "replay_buffer", manifest)
     if buffer_path is not None and hasattr(model, "load_replay_buffer"):
         model.load_replay_buffer(buffer_path)
     return model
+
+
+@dataclass
+class RunData:
+    """Everything a run directory holds for its callback to continue, read and checked before anything is changed.
+
+    :param manifest: the usable checkpoint generation (``"fallback"`` says why it is not the newest)
+    :param state: the callback state of that generation
+    :param reward_model: the reward model of the checkpoint
+    :param vae: the segment VAE of the checkpoint (None without SEQUEL)
+    :param dataset: D_l, ``preferences.npz/json`` (can be newer than the checkpoint)
+    :param holdout: the held-out answers (None when the run holds none out)
+    :param progress: ``progress.json`` (None when missing)
+    """
+
+    manifest: dict[str, Any]
+    state: dict[str, Any]
+    reward_model: Any
+    vae: Any
+    dataset: Any
+    holdout: Any
+    progress: dict[str, Any] | None
+
+
+def read_run(run_dir: str | os.PathLike, device: Any = "cpu") -> RunData:
+    """Read and check every file a resumed run needs; a ValueError names the file and what is wrong.
+
+    Nothing is written: a run that cannot be restored is refused here, with every file left as it was.
+    """
+    from sb3_sequel.dataset import PreferenceDataset
+    from sb3_sequel.reward_model import RewardModel
+
+    run_dir = os.fspath(run_dir)
+    folder = os.path.join(run_dir, "checkpoint")
+    manifest = read_manifest(folder)
+    assert manifest is not None
+    state = read_state(folder, manifest)
+    state_path = checkpoint_file(folder, "state", manifest)
+    try:
+        reward_model = RewardModel.from_state(state["reward_model"], device=device)
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"{state_path}: the reward model in it cannot be restored: {exc}") from None
+    vae = None
+    vae_path = checkpoint_file(folder, "vae", manifest)
+    if vae_path is not None:
+        from sb3_sequel.vae import SegmentVAE
+
+        try:
+            vae = SegmentVAE.load(vae_path, device=device)
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise ValueError(f"{vae_path} is not a readable sb3-sequel VAE: {exc}") from None
+    agent_path = checkpoint_file(folder, "agent", manifest)
+    if agent_path is not None and not zipfile.is_zipfile(agent_path):
+        raise ValueError(f"{agent_path} is not a readable SB3 agent (not a zip archive: truncated or corrupted)")
+    dataset = PreferenceDataset.load(os.path.join(run_dir, "preferences"))
+    holdout_base = os.path.join(run_dir, "holdout")
+    # the JSON half is written last: without it no held-out answer was ever completely saved
+    holdout = PreferenceDataset.load(holdout_base) if os.path.exists(holdout_base + ".json") else None
+    progress = None
+    progress_path = os.path.join(run_dir, "progress.json")
+    if os.path.exists(progress_path):
+        try:
+            with open(progress_path) as f:
+                progress = json.load(f)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{progress_path} is not valid JSON (truncated or corrupted): {exc}") from None
+        if not isinstance(progress, dict) or not isinstance(progress.get("labels_used", 0), int):
+            raise ValueError(f"{progress_path} is not an sb3-sequel progress file")
+    return RunData(manifest, state, reward_model, vae, dataset, holdout, progress)

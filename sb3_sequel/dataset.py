@@ -64,6 +64,7 @@ import io
 import json
 import os
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -191,6 +192,9 @@ class PreferenceDataset:
             times = np.asarray(times, dtype=np.float64).reshape(-1)
             if len(times) != n:
                 raise ValueError(f"got {len(times)} times for {n} labels")
+            if not np.isfinite(times).all():
+                raise ValueError(f"times must be finite unix times, got {times[~np.isfinite(times)][:3]}")
+
         if n == 0:
             return
         if teacher not in self.teachers:
@@ -393,11 +397,14 @@ class PreferenceDataset:
         self._known_files[key] = self._signature(base)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> PreferenceDataset:
+    def load(cls, path: str | os.PathLike, drop_invalid: bool = False) -> PreferenceDataset:
         """Read a dataset written by :meth:`save` (any readable version).
 
         A missing file raises FileNotFoundError; a truncated, corrupted, inconsistent or foreign file, or one of an
-        unknown (future) format version, raises ValueError saying which file and what is wrong.
+        unknown (future) format version, raises ValueError saying which file and what is wrong. So do NaN or infinite
+        values in the segments or answer times (naming the array and the first bad query), unless ``drop_invalid``:
+        then those queries are left out (with a warning that counts them) and the rest is loaded; the files on disk
+        are not changed.
         """
         base = _base(path)
         meta = _read_metadata(base)
@@ -411,9 +418,23 @@ class PreferenceDataset:
         ds = cls(meta["segment_length"], meta["obs_dim"], meta["act_dim"], meta["spaces"], meta["crop_window"])
         ds.teachers = list(meta["teachers"])
         arrays = _checked_arrays(base, arrays, meta)
-        if meta["n_queries"]:
+        bad = _invalid_rows(arrays)
+        if bad.any():
+            if not drop_invalid:
+                key = next(k for k in sorted(arrays) if _row_invalid(arrays[k]).any())
+                first = int(np.flatnonzero(_row_invalid(arrays[key]))[0])
+                raise ValueError(
+                    f"{base}.npz: array {key!r} holds NaN or infinite values ({int(bad.sum())} of {len(bad)} queries, "
+                    f"the first is query {first}); load it with drop_invalid=True (sb3-sequel dataset ... "
+                    "--drop-invalid) to leave those queries out"
+                )
+            left_out = f"left out {int(bad.sum())} of {len(bad)} queries with NaN or infinite values"
+            warnings.warn(f"{base}.npz: {left_out}", stacklevel=2)
+            arrays = {k: v[~bad] for k, v in arrays.items()}
+        if len(arrays["labels"]):
             ds._parts = [arrays]
-        ds._known_files[os.path.abspath(base)] = ds._signature(base)
+        if not bad.any():  # a dataset with rows left out is not what is on disk: save() must not replace it silently
+            ds._known_files[os.path.abspath(base)] = ds._signature(base)
         return ds
 
     # ------------------------------------------------------------------------------------------------ export
@@ -531,6 +552,22 @@ def _read_metadata(base: str) -> dict[str, Any]:
     if meta["spaces"] is not None and not isinstance(meta["spaces"], dict):
         raise ValueError(f"{name}: 'spaces' must be an object or null, got {meta['spaces']!r}")
     return meta
+
+
+def _row_invalid(values: np.ndarray) -> np.ndarray:
+    """(N,) True where a float array holds a NaN or an infinity in that query's row."""
+    if values.dtype.kind != "f" or len(values) == 0:
+        return np.zeros(len(values), dtype=bool)
+    return ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+
+
+def _invalid_rows(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """(N,) True for the queries whose segments or answer time hold non-finite values."""
+    n = len(arrays["labels"])
+    bad = np.zeros(n, dtype=bool)
+    for value in arrays.values():
+        bad |= _row_invalid(value)
+    return bad
 
 
 def _checked_arrays(base: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, np.ndarray]:

@@ -58,7 +58,10 @@ class Source:
         if self.kind == "rl-zoo":
             other = "" if self.key == env_id else f" (the same task, another version than {env_id})"
             return f"hyperparameters: RL Zoo's tuned {self.file} [{self.key}]{other}, with sb3-sequel's preference settings"
-        return f"hyperparameters: SB3's defaults ({self.file} [default]: no tuned entry for {env_id}), with sb3-sequel's preference settings"
+        return (
+            f"hyperparameters: SB3's defaults ({self.file} [default]: no tuned entry for {env_id}), "
+            "with sb3-sequel's preference settings"
+        )
 
 
 def read_yaml(path: str | os.PathLike) -> dict[str, Any]:

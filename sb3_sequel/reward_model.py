@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_sequel.segments import Segments
-from sb3_sequel.utils import atomic_write_bytes, check_range, resolve_device
+from sb3_sequel.utils import atomic_write_bytes, check_range, resolve_device, safe_torch_load
 
 
 class EnsembleLinear(nn.Module):
@@ -367,12 +367,7 @@ class RewardModel:
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> RewardModel:
         """Load a reward model written by :meth:`save`; a truncated or foreign file raises a clear ValueError."""
-        try:
-            state = torch.load(path, map_location=device, weights_only=False)
-        except FileNotFoundError:
-            raise
-        except Exception as exc:  # torch raises many types for corrupted zips
-            raise ValueError(f"{path} is not a readable sb3-sequel reward model (truncated or corrupted file): {exc}") from exc
+        state = safe_torch_load(path, "reward model")
         if not isinstance(state, dict) or state.get("format") != "sb3_sequel.reward_model":
             raise ValueError(f"{path} is not an sb3-sequel reward model file")
         return cls.from_state(state, device)

@@ -116,3 +116,47 @@ def resolve_device(device: Any, name: str = "device") -> Any:
     elif resolved.type not in ("cpu", "cuda", "mps"):
         raise ValueError(f"{name} {device!r} is not supported: use one of {', '.join(available)}")
     return resolved
+
+
+def _numpy_globals() -> list[Any]:
+    """The numpy names a pickled array needs (array rebuild, dtype and its classes, scalars): data, no code."""
+    import numpy as np
+
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray  # type: ignore[no-redef]
+    names: list[Any] = [multiarray._reconstruct, multiarray.scalar, np.ndarray, np.dtype]
+    dtypes = getattr(np, "dtypes", None)
+    if dtypes is not None:
+        names += [getattr(dtypes, n) for n in dir(dtypes) if n.endswith("DType") and isinstance(getattr(dtypes, n), type)]
+    return names
+
+
+def safe_torch_load(path: str | os.PathLike, what: str, map_location: Any = "cpu") -> Any:
+    """Load a torch file that may come from someone else, without running code from it.
+
+    ``torch.load(weights_only=True)`` with the numpy array types allowed: tensors, containers, numbers, strings and
+    numpy arrays load; a pickle that names any other callable (a ``__reduce__`` payload such as ``os.system``) is
+    refused with a ValueError naming the file. A truncated or foreign file is a ValueError too.
+
+    :param what: what the file should be, for the error (``"reward model"``, ``"checkpoint state"``, ...)
+    """
+    import pickle
+
+    import torch
+
+    try:
+        with torch.serialization.safe_globals(_numpy_globals()):
+            return torch.load(os.fspath(path), map_location=map_location, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except pickle.UnpicklingError as exc:
+        first = str(exc).strip().splitlines()
+        detail = next((line.strip() for line in first if "GLOBAL" in line or "Unsupported" in line), first[0] if first else "")
+        raise ValueError(
+            f"{path} is not a readable sb3-sequel {what}: it holds objects other than tensors and arrays (refused, "
+            f"nothing from it was run): {detail[:300]}"
+        ) from None
+    except Exception as exc:  # torch raises many types for truncated zips
+        raise ValueError(f"{path} is not a readable sb3-sequel {what} (truncated or corrupted file): {exc}") from None

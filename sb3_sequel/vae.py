@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_sequel.utils import atomic_write_bytes, check_range, resolve_device
+from sb3_sequel.utils import atomic_write_bytes, check_range, resolve_device, safe_torch_load
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -246,8 +246,8 @@ class SegmentVAE(nn.Module):
         :param device: device to load onto (overrides the saved one).
         :return: the restored VAE.
         """
-        payload = torch.load(os.fspath(path), map_location="cpu", weights_only=True)
-        version = payload.get("format_version")
+        payload = safe_torch_load(path, "VAE")
+        version = payload.get("format_version") if isinstance(payload, dict) else None
         if version != FORMAT_VERSION:
             raise ValueError(f"{path} has VAE format_version {version!r}, this code reads version {FORMAT_VERSION}")
         kwargs = dict(payload["init_kwargs"])

@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 from sb3_sequel.reward_model import RewardModel
 from sb3_sequel.segments import SegmentRecorder
 from sb3_sequel.spaces import SpaceFlattener
-from sb3_sequel.utils import atomic_write_bytes
+from sb3_sequel.utils import atomic_write_bytes, safe_torch_load
 
 
 class EnvWorkerDiedError(RuntimeError):
@@ -103,6 +103,8 @@ class PreferenceRewardWrapper(VecEnvWrapper):
     def reset(self) -> VecEnvObs:
         obs = self.venv.reset()
         self._last_obs = self.flattener.flatten_obs(obs, self.num_envs)
+        if self.check_finite:
+            self._check_finite(self._last_obs, self._zeros, when="reset")
         self._episode_true_return[:] = 0.0
         if self.recorder is not None:
             self.recorder.reset()
@@ -144,14 +146,15 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         self.total_steps += n
         return obs, rewards, dones, infos
 
-    def _check_finite(self, flat: np.ndarray, rewards: np.ndarray) -> None:
+    def _check_finite(self, flat: np.ndarray, rewards: np.ndarray, when: str | None = None) -> None:
+        at = when or f"step {self.total_steps // self.num_envs}"
         if not np.isfinite(rewards).all():
             i = int(np.flatnonzero(~np.isfinite(rewards))[0])
-            raise ValueError(f"env {i} returned a non-finite reward {rewards[i]} at step {self.total_steps // self.num_envs}")
+            raise ValueError(f"env {i} returned a non-finite reward {rewards[i]} at {at}")
         if not np.isfinite(flat).all():
             i = int(np.flatnonzero(~np.isfinite(flat).all(axis=1))[0])
             raise ValueError(
-                f"env {i} returned a non-finite observation at step {self.total_steps // self.num_envs}: {flat[i]}; "
+                f"env {i} returned a non-finite observation at {at}: {flat[i]}; "
                 "set check_finite=False to let such values through"
             )
 
@@ -177,12 +180,7 @@ class PreferenceRewardWrapper(VecEnvWrapper):
     @classmethod
     def load(cls, path: str | os.PathLike, venv: VecEnv | gym.Env | str) -> PreferenceRewardWrapper:
         """Rebuild a wrapper saved with :meth:`save` around ``venv``."""
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
-        except FileNotFoundError:
-            raise
-        except Exception as exc:
-            raise ValueError(f"{path} is not a readable sb3-sequel wrapper file (truncated or corrupted): {exc}") from exc
+        state = safe_torch_load(path, "wrapper file")
         if not isinstance(state, dict) or state.get("format") != "sb3_sequel.wrapper":
             raise ValueError(f"{path} is not an sb3-sequel wrapper file")
         model = None if state["reward_model"] is None else RewardModel.from_state(state["reward_model"])

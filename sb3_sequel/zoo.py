@@ -46,7 +46,7 @@ import gymnasium as gym
 import yaml
 
 from sb3_sequel.callback import AUGMENTATION_SWITCHES, PreferenceCallback
-from sb3_sequel.checkpoint import checkpoint_file, read_manifest
+from sb3_sequel.checkpoint import checkpoint_file, read_manifest, read_run
 from sb3_sequel.utils import atomic_write_bytes, atomic_write_json
 from sb3_sequel.version import __version__
 from sb3_sequel.wrapper import PreferenceRewardWrapper
@@ -447,13 +447,18 @@ def plan_resume(run_dir: str | os.PathLike) -> ResumePlan:
         raise ResumeError(f"{run_dir} holds no checkpoint: its PreferenceCallback had save_path None")
     preference_dir = os.path.join(run_dir, "preference") if save_path == "auto" else os.fspath(save_path)
     checkpoint = os.path.join(preference_dir, "checkpoint")
-    manifest = read_manifest(checkpoint, missing_ok=True)  # a corrupted one raises ValueError
+    manifest = read_manifest(checkpoint, missing_ok=True, verify=False)  # a corrupted one raises ValueError
     if manifest is None:
         raise ResumeError(
             f"{run_dir} holds no checkpoint (no {os.path.join(checkpoint, 'manifest.json')}): the callback writes one "
             "after each feedback session"
         )
-    agent = checkpoint_file(checkpoint, "agent")
+    try:  # every file the callback will restore, read and checked before RL Zoo writes anything
+        data = read_run(preference_dir)
+    except (OSError, ValueError) as exc:
+        raise ResumeError(f"cannot resume {run_dir}: {exc}") from None
+    manifest = data.manifest  # the callback says so when it falls back to the previous generation
+    agent = checkpoint_file(checkpoint, "agent", manifest)
     if agent is None:
         raise ResumeError(f"the checkpoint in {checkpoint} holds no agent")
     n_timesteps = (run_info(run_dir) or {}).get("n_timesteps")  # what RL Zoo resolved: -n, else the YAML's
@@ -495,8 +500,8 @@ def plan_resume(run_dir: str | os.PathLike) -> ResumePlan:
         n_timesteps=n_timesteps,
         preference_dir=preference_dir,
         agent=agent,
-        replay_buffer=checkpoint_file(checkpoint, "replay_buffer"),
-        vecnormalize=checkpoint_file(checkpoint, "vecnormalize"),
+        replay_buffer=checkpoint_file(checkpoint, "replay_buffer", manifest),
+        vecnormalize=checkpoint_file(checkpoint, "vecnormalize", manifest),
         done=int(manifest.get("num_timesteps", 0)),
         # the manifest is written last, after every step up to the checkpoint and before any later one
         checkpoint_time=os.path.getmtime(os.path.join(checkpoint, "manifest.json")),
