@@ -722,8 +722,8 @@ class PreferenceCallback(BaseCallback):
         """Write reward model, VAE, preference data and progress into the run directory.
 
         Writes nothing while a ``resume_from`` run is not restored (a failed resume leaves the run as it was), and
-        never replaces a file with an emptier one (fewer answers, fewer reward updates, an earlier progress): those
-        are kept and named in a warning.
+        never replaces the answers or the progress with fewer (another process's, say): those files are kept and
+        named in a warning. The reward model and VAE are this run's (they can be refitted from the answers).
         """
         folder = os.fspath(path) if path is not None else self.save_path
         if folder is None or self.reward_model is None or self.dataset is None:
@@ -732,13 +732,8 @@ class PreferenceCallback(BaseCallback):
             print(f"sb3-sequel: {self.resume_from} was not restored: nothing of it was written over", file=sys.stderr)
             return None
         os.makedirs(folder, exist_ok=True)
-        kept = []
-        model_path = os.path.join(folder, "reward_model.pt")
-        if _stored_updates(model_path) > self.reward_model.n_updates:
-            kept.append("reward_model.pt")
-        else:
-            self.reward_model.save(model_path)
-        kept += self._write_data(folder)
+        self.reward_model.save(os.path.join(folder, "reward_model.pt"))
+        kept = self._write_data(folder)
         if self.vae is not None:
             self.vae.save(os.path.join(folder, "vae.pt"))
         if kept:
@@ -899,14 +894,4 @@ def _stored_labels_used(path: str) -> int:
         with open(path) as f:
             return int(json.load(f).get("labels_used", 0))
     except (OSError, ValueError, TypeError, AttributeError):
-        return 0
-
-
-def _stored_updates(path: str) -> int:
-    """Updates of the reward model saved at ``path`` (0 when there is none or it cannot be read)."""
-    if not os.path.exists(path):
-        return 0
-    try:
-        return int(RewardModel.load(path).n_updates)
-    except (OSError, ValueError, KeyError, TypeError, RuntimeError):
         return 0

@@ -433,7 +433,7 @@ def plan_resume(run_dir: str | os.PathLike) -> ResumePlan:
     try:
         args, hyperparams = load_run_file(os.path.join(folder, "args.yml")), load_run_file(config_file)
     except yaml.YAMLError as exc:
-        raise ResumeError(f"cannot read the settings saved in {folder}: {exc}") from None
+        raise ResumeError(f"cannot read the settings saved in {folder}: {' '.join(str(exc).split())}") from None
     if not isinstance(args, dict) or not isinstance(hyperparams, dict) or not {"env", "algo"} <= set(args):
         raise ResumeError(f"{folder}/args.yml and config.yml are not the files RL Zoo writes")
     args, hyperparams = dict(args), dict(hyperparams)

@@ -150,3 +150,245 @@ def test_dead_subprocess_worker_stops_training_with_consistent_data(tmp_path):
         model.learn(2048, callback=cb)
     ds = PreferenceDataset.load(tmp_path / "preferences")
     assert len(ds) == _sessions(tmp_path)["labels_used"] > 0
+
+
+# ------------------------------------------------------------------------------------------- corruption suite
+# A real `sb3-sequel train` run, stopped before its end (its final agent removed, as a kill leaves it), with two
+# checkpoint generations (sessions at 256 and 768 steps); each case damages one part of it, then resumes.
+RUN_ARGS = ["--env", "Pendulum-v1", "--method", "sequel", "-n", "1024", "--no-progress", "--eval-freq", "-1",
+            "--max-feedback", "40", "--pref", "hidden_sizes:[16]", "eval_queries:20", "max_reward_steps:5",
+            "vae_max_steps:5", "vae_epochs:1", "feedback_freq:512", "queries_per_session:20", "min_segments:4",
+            "holdout_fraction:0.25", "teacher:mistake",
+            "--hyperparams", "normalize:True", "n_envs:1", "n_steps:256", "batch_size:64", "n_epochs:1", "policy_kwargs:dict(net_arch=[16])"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory):
+    import contextlib
+    import io
+
+    from sb3_sequel import cli
+
+    folder = tmp_path_factory.mktemp("stopped")
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert cli.main(["train", *RUN_ARGS, "-f", str(folder / "logs")]) == 0
+    run = folder / "logs" / "ppo" / "Pendulum-v1_1"
+    os.unlink(run / "Pendulum-v1.zip")
+    manifest = read_manifest(str(run / "preference" / "checkpoint"))
+    assert manifest["generation"] == 1 and manifest["previous"]["generation"] == 0
+    return run
+
+
+def _snapshot(folder):
+    out = {}
+    for root, _, files in os.walk(folder):
+        for name in files:
+            path = os.path.join(root, name)
+            with open(path, "rb") as f:
+                out[os.path.relpath(path, folder)] = f.read()
+    return out
+
+
+def _generation_files(run, key):
+    manifest = json.loads((run / "preference" / "checkpoint" / "manifest.json").read_text())
+    return [manifest["files"][key], manifest["previous"]["files"][key]]
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def _flip(path, n=64):
+    data = bytearray(path.read_bytes())
+    for i in range(n):
+        data[(i * 997 + 100) % len(data)] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _edit_json(path, change):
+    path.write_text(json.dumps(change(json.loads(path.read_text()))))
+
+
+def _newest(key, damage):
+    def apply(run):
+        damage(run / "preference" / "checkpoint" / _generation_files(run, key)[0])
+
+    return apply
+
+
+def _both(key, damage):
+    def apply(run):
+        for name in _generation_files(run, key):
+            damage(run / "preference" / "checkpoint" / name)
+
+    return apply
+
+
+def _nan_in_obs(run):
+    base = run / "preference" / "preferences.npz"
+    with np.load(base) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["seg0_obs"][3, 5, 0] = np.nan
+    np.savez(base, **arrays)
+
+
+def _manifest(change):
+    return lambda run: _edit_json(run / "preference" / "checkpoint" / "manifest.json", change)
+
+
+def _drop_files(m):
+    m.pop("files"), m["previous"].pop("files")
+    return m
+
+
+CASES = {
+    # the newest generation damaged: resume falls back to the previous one and says so
+    "state truncated": (_newest("state", _truncate), "using generation 0"),
+    "state deleted": (_newest("state", os.unlink), "using generation 0"),
+    "vae bytes flipped": (_newest("vae", _flip), "using generation 0"),
+    "agent truncated": (_newest("agent", _truncate), "using generation 0"),
+    "vecnormalize truncated": (_newest("vecnormalize", _truncate), "using generation 0"),
+    # both generations damaged, or a file outside the checkpoint: refused, naming the file
+    "state truncated twice": (_both("state", _truncate), "does not match its checksum"),
+    "vae flipped twice": (_both("vae", _flip), "does not match its checksum"),
+    "manifest truncated": (_truncate_manifest := lambda run: _truncate(run / "preference/checkpoint/manifest.json"),
+                           "manifest.json is corrupted"),
+    "manifest wrong version": (_manifest(lambda m: {**m, "version": 99}), "is not an sb3-sequel checkpoint of version 1"),
+    "manifest files missing": (_manifest(_drop_files), 'its "files" must map names to file names'),
+    "manifest files a list": (_manifest(lambda m: {**m, "files": [1], "previous": None}), 'its "files" must map names'),
+    "manifest names another folder": (
+        _manifest(lambda m: {**m, "files": {**m["files"], "state": "../progress.json"}, "previous": None}),
+        "which is not a file of the checkpoint folder"),
+    "checkpoint deleted": (lambda run: __import__("shutil").rmtree(run / "preference" / "checkpoint"), "holds no checkpoint"),
+    "preferences.npz truncated": (lambda run: _truncate(run / "preference/preferences.npz"),
+                                  "preferences.npz is not a readable preference array file"),
+    "preferences.json truncated": (lambda run: _truncate(run / "preference/preferences.json"),
+                                   "preferences.json is not valid JSON"),
+    "preferences.json wrong version": (lambda run: _edit_json(run / "preference/preferences.json",
+                                                              lambda m: {**m, "version": 99}), "format version"),
+    "preferences with NaN": (_nan_in_obs, "array 'seg0_obs' holds NaN or infinite values"),
+    "preferences.npz deleted": (lambda run: os.unlink(run / "preference/preferences.npz"), "preferences.npz are missing"),
+    "holdout.npz truncated": (lambda run: _truncate(run / "preference/holdout.npz"),
+                              "holdout.npz is not a readable preference array file"),
+    "progress.json truncated": (lambda run: _truncate(run / "preference/progress.json"), "progress.json is not valid JSON"),
+    "progress.json wrong types": (lambda run: _edit_json(run / "preference/progress.json", lambda m: [m]),
+                                  "progress.json is not an sb3-sequel progress file"),
+    "config.yml truncated": (lambda run: (run / "Pendulum-v1/config.yml").write_text("!!python/object:os.system\n: ["),
+                             "cannot read the settings saved in"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_a_damaged_run_is_refused_or_falls_back_and_no_other_file_changes(case, stopped_run, tmp_path, capsys):
+    import shutil
+
+    from sb3_sequel import cli
+
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    damage, expected = CASES[case]
+    damage(run)
+    before = _snapshot(run)
+    answers = len(PreferenceDataset.load(run / "preference" / "preferences")) if "preferences" not in case else None
+    code = cli.main(["train", "--resume", str(run), "--no-progress"])
+    captured = capsys.readouterr()
+    if expected.startswith("using generation"):  # fell back: the run continued from the previous generation
+        assert code == 0, captured.err[-2000:]
+        assert "is damaged" in captured.err and expected in captured.err
+        assert len(PreferenceDataset.load(run / "preference" / "preferences")) >= answers
+        return
+    assert code == 2
+    last = captured.err.strip().splitlines()[-1]
+    assert last.startswith("sb3-sequel: error: ") and expected in last, captured.err[-2000:]
+    assert "Traceback" not in captured.err
+    assert _snapshot(run) == before  # refused before anything was written: every file byte-identical
+
+
+def test_a_restore_that_fails_inside_training_writes_nothing(stopped_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    pref = run / "preference"
+    before = _snapshot(run)
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback.load(pref, segment_length=30, verbose=0)  # not the checkpoint's segments
+    with pytest.raises(ValueError, match="stores segments of shape"):
+        model.learn(512, callback=cb)
+    cb.on_training_end()  # what RL Zoo's `finally` does
+    cb.save()
+    assert cb.checkpoint() is None
+    assert _snapshot(run) == before
+
+
+class _Payload:
+    """Pickles to a call of os.mkdir(marker): what a shared file could hide."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.mkdir, (self.marker,))
+
+
+def _load_paths(run_pref):
+    from sb3_sequel import RewardModel
+    from sb3_sequel.checkpoint import read_state
+    from sb3_sequel.vae import SegmentVAE
+
+    def make_env():
+        return DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+
+    return {
+        "RewardModel.load": ("reward_model.pt", lambda p: RewardModel.load(p)),
+        "wrapper reward_model=path": ("reward_model.pt", lambda p: PreferenceRewardWrapper(make_env(), reward_model=str(p))),
+        "PreferenceRewardWrapper.load": ("wrapper.pt", lambda p: PreferenceRewardWrapper.load(p, make_env())),
+        "SegmentVAE.load": ("vae.pt", lambda p: SegmentVAE.load(p)),
+        "read_state": ("checkpoint/state", lambda p: read_state(str(run_pref / "checkpoint"))),
+        "PreferenceCallback.load": ("checkpoint/state", lambda p: PreferenceCallback.load(run_pref)),
+    }
+
+
+@pytest.mark.parametrize("path_name", ["RewardModel.load", "wrapper reward_model=path", "PreferenceRewardWrapper.load",
+                                       "SegmentVAE.load", "read_state", "PreferenceCallback.load"])  # fmt: skip
+def test_a_file_that_would_run_code_is_refused_on_every_load_path(path_name, stopped_run, tmp_path):
+    import hashlib
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(stopped_run, run)
+    pref = run / "preference"
+    marker = tmp_path / "payload-ran"
+    name, load = _load_paths(pref)[path_name]
+    payload = {"format": "sb3_sequel.reward_model", "config": _Payload(marker)}
+    if name == "checkpoint/state":  # the attacker also rewrites the manifest's checksums
+        manifest_path = pref / "checkpoint" / "manifest.json"
+        manifest = json.loads(manifest_path.read_text())
+        target = pref / "checkpoint" / manifest["files"]["state"]
+        torch.save(payload, target)
+        manifest["sha256"]["state"] = hashlib.sha256(target.read_bytes()).hexdigest()
+        manifest_path.write_text(json.dumps(manifest))
+    else:
+        target = pref / name
+        torch.save(payload, target)
+    with pytest.raises(ValueError, match="holds objects other than tensors and arrays .refused, nothing from it was run."):
+        load(target)
+    assert not marker.exists()
+
+
+def test_files_written_by_this_version_load_safely(stopped_run, tmp_path):
+    from sb3_sequel import RewardModel
+    from sb3_sequel.vae import SegmentVAE
+
+    pref = stopped_run / "preference"
+    model = RewardModel.load(pref / "reward_model.pt")
+    assert model.n_updates > 0
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), reward_model=model)
+    env.save(tmp_path / "wrapper.pt")
+    again = PreferenceRewardWrapper.load(tmp_path / "wrapper.pt", DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    assert again.reward_model.n_updates == model.n_updates
+    assert SegmentVAE.load(pref / "vae.pt").segment_length == 50  # the preference block's segments
+    assert PreferenceCallback.load(pref).resume_from == str(pref)
