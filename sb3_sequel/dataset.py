@@ -425,8 +425,8 @@ class PreferenceDataset:
                 first = int(np.flatnonzero(_row_invalid(arrays[key]))[0])
                 raise ValueError(
                     f"{base}.npz: array {key!r} holds NaN or infinite values ({int(bad.sum())} of {len(bad)} queries, "
-                    f"the first is query {first}); load it with drop_invalid=True (sb3-sequel dataset ... "
-                    "--drop-invalid) to leave those queries out"
+                    f"the first is query {first}); load it with drop_invalid=True (sb3-sequel reward-fit --drop-invalid) "
+                    "to leave those queries out"
                 )
             left_out = f"left out {int(bad.sum())} of {len(bad)} queries with NaN or infinite values"
             warnings.warn(f"{base}.npz: {left_out}", stacklevel=2)

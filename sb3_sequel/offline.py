@@ -245,6 +245,11 @@ def add_reward_fit_arguments(parser: argparse.ArgumentParser) -> None:
         "dataset", metavar="DATASET", help="preference dataset (path of preferences.npz/.json, suffix optional)"
     )
     parser.add_argument("--out", default="reward_model.pt", help="where to write the reward model (default: %(default)s)")
+    parser.add_argument(
+        "--drop-invalid",
+        action="store_true",
+        help="leave out queries whose segments hold NaN or infinite values (refused otherwise)",
+    )
     parser.add_argument("--report", default=None, help="where to write the JSON report (default: --out with suffix .json)")
     parser.add_argument("--epochs", type=float, default=50.0, help="passes over the training queries (default: %(default)s)")
     parser.add_argument(
@@ -283,7 +288,7 @@ def _error(command: str, exc: BaseException) -> int:
 def run_reward_fit(args: argparse.Namespace) -> int:
     """Run ``sb3-sequel reward-fit`` with parsed arguments; user errors print one line and return 2."""
     try:
-        dataset = PreferenceDataset.load(args.dataset)
+        dataset = PreferenceDataset.load(args.dataset, drop_invalid=args.drop_invalid)
         model, report = fit_reward_model(
             dataset,
             epochs=args.epochs,

@@ -7,6 +7,7 @@ its own shuffle of D_l) and, for every active unlabeled source, μ × ``batch_si
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Protocol
 
@@ -78,6 +79,14 @@ class Crop(Protocol):
     def __call__(self, batch: PairBatch) -> PairBatch: ...
 
 
+class NonFiniteTrainingError(ValueError):
+    """Reward training met NaN/inf (in the data or the loss); the model was restored to its last good state."""
+
+
+def _finite_batch(batch: PairBatch) -> bool:
+    return all(bool(torch.isfinite(t).all()) for t in (batch.f0, batch.f1, batch.labels) if t is not None)
+
+
 class RewardTrainer:
     """Runs the gradient steps of one session.
 
@@ -126,12 +135,27 @@ class RewardTrainer:
         steps = self.n_steps(n)
         history: list[dict[str, float]] = []
         window = max(1, math.ceil(n / batch_size))
-        for _ in range(steps):
+        # the last good model: a non-finite step puts it back (never leave NaN weights behind, silently or not)
+        good = copy.deepcopy((self.model.ensemble.state_dict(), self.model.optimizer.state_dict(), self.model.n_updates))
+        for step in range(steps):
             idx = self.model.member_indices(n, batch_size)
             lab = labeled.gather(idx)
             lab = crop(lab) if crop is not None else central_window(lab, self.crop_window, self.segment_length)
             unl = self._unlabeled(sources, self.mu * batch_size, crop)
-            history.append(self.model.train_step(lab, unl, self.lambda_u))
+            result = self.model.train_step(lab, unl, self.lambda_u)
+            weights_finite = all(bool(torch.isfinite(p).all()) for p in self.model.ensemble.parameters())
+            if not (math.isfinite(result.get("loss", 0.0)) and weights_finite):
+                self.model.ensemble.load_state_dict(good[0])
+                self.model.optimizer.load_state_dict(good[1])
+                self.model.n_updates = good[2]
+                self.model.publish()
+                where = "labeled" if not _finite_batch(lab) else "unlabeled" if unl is not None and not _finite_batch(unl) else None
+                cause = f"the {where} pairs hold NaN or infinite values" if where else "the loss or the weights diverged"
+                raise NonFiniteTrainingError(
+                    f"reward training gave a non-finite loss at step {step + 1} of this session ({cause}); the reward "
+                    "model was put back as it was before the session"
+                )
+            history.append(result)
             recent = history[-window:]
             if (
                 len(history) >= max(self.min_steps, window)
