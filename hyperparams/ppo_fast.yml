@@ -17,7 +17,7 @@ x-preference: &preference
   teacher: oracle
   selection: disagreement
   segment_length: 50
-  feedback_freq: 20000         # counts the steps of all 8 envs together
+  feedback_freq: 10000         # counts the steps of all 8 envs together; 1,000 labels by 2e5 steps
   queries_per_session: 50
   mu: 4
   lambda_u: 1.0

@@ -349,6 +349,106 @@ def test_clips_are_served_only_from_the_run_directory(server) -> None:
     assert client.request("GET", "/clips/session_0000/q0001_1.webp")[0] == 200
 
 
+def test_nul_bytes_and_symlink_loops_in_clip_paths_are_404(server) -> None:
+    port, store, session = server
+    os.symlink(session.path / "loop_b", session.path / "loop_a")
+    os.symlink(session.path / "loop_a", session.path / "loop_b")
+    os.symlink(session.path / "q0000_1.webp", session.path / "q0000_1.webp.self")
+    client = Client(port)
+    for path in ("/clips/session_0000/q0000_0.webp%00", "/clips/session_0000/%00", "/clips/session_0000/loop_a",
+                 "/clips/session_0000/loop_a/q0000_0.webp"):  # fmt: skip
+        status, data = client.request("GET", path)
+        assert status == 404 and json.loads(data) == {"detail": "no such clip"}, path
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        '{"session": NaN, "query": 0, "choice": "left"}',
+        '{"session": 0, "query": Infinity, "choice": "left"}',
+        '{"session": 0, "query": 1e400, "choice": "left"}',
+        '{"session": 0, "query": 0, "choice": "\\ud800"}',
+        '{"session": 0, "query": 0, "choice": "left", "\\udfff": 1}',
+    ],
+    ids=["NaN", "Infinity", "1e400", "lone surrogate value", "lone surrogate key"],
+)
+def test_non_finite_numbers_and_lone_surrogates_are_422_not_500(server, body) -> None:
+    port, store, session = server
+    status, data = Client(port).request("POST", "/api/answer", body)
+    assert status == 422
+    detail = json.loads(data)["detail"]  # valid JSON, valid UTF-8
+    assert detail and all(set(error) == {"loc", "msg", "type"} for error in detail)
+    assert answer_lines(session.path) == []
+
+
+def test_request_bodies_are_bounded_and_never_echoed(server) -> None:
+    port, store, session = server
+    client = Client(port)
+    huge = json.dumps({"session": 0, "query": 0, "choice": "x" * 10_000_000})
+    status, data = client.request("POST", "/api/answer", huge)
+    assert status == 413 and len(data) < 200 and b"xxxx" not in data
+    padded = json.dumps({"session": 0, "query": 0, "choice": "y" * 10_000})  # under the limit, still invalid
+    status, data = client.request("POST", "/api/answer", padded)
+    assert status == 422 and len(data) < 1000 and b"yyyy" not in data
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    conn.putrequest("POST", "/api/answer")
+    conn.putheader("X-Token", TOKEN)
+    conn.putheader("Transfer-Encoding", "chunked")
+    conn.endheaders()
+    conn.send(b"5\r\nhello\r\n0\r\n\r\n")
+    assert conn.getresponse().status == 411
+    conn.close()
+    assert answer_lines(session.path) == []
+
+
+def test_keep_alive_requests_are_answered_without_nagle_delay(server) -> None:
+    port, store, session = server
+    import socket
+
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    conn.connect()
+    assert conn.sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)  # our side: http.client sets it too
+    times = []
+    for _ in range(30):
+        start = time.perf_counter()
+        conn.request("GET", "/api/query", headers={"X-Token": TOKEN})
+        response = conn.getresponse()
+        response.read()
+        assert response.status == 200
+        times.append(time.perf_counter() - start)
+    conn.close()
+    # with Nagle's algorithm on the server side, every keep-alive answer waited ~40 ms for a delayed ACK
+    assert sorted(times)[len(times) // 2] < 0.02, sorted(times)
+
+
+def test_malformed_answer_lines_are_skipped_with_their_line_number(tmp_path: Path, queries) -> None:
+    seg0, seg1 = queries
+    store = LabelStore(tmp_path / "human")
+    session = store.create_session(seg0[:5], seg1[:5], env_id="SocialNav-v0")
+    store.close()
+    lines = [
+        '{"query": 0, "choice": "left", "label": 0.0, "time": 1.0}',
+        '{"query": 1, "choice": "right", "time": 2.0}',  # no label
+        '{"query": 2, "choice": "equal", "label": 0.5}',  # no time
+        '{"query": 3, "choice": "left", "label": 1.0, "time": 3.0}',  # label against the choice
+        "not json at all",
+        '{"query": 4, "choice": "skip", "label": null, "time": 4.0}',
+    ]
+    (session.path / "answers.jsonl").write_text("\n".join(lines) + "\n")
+    with pytest.warns(UserWarning) as caught:
+        store = LabelStore(tmp_path / "human", lock=False)
+    messages = sorted(str(w.message).rsplit("/", 1)[-1] for w in caught)
+    assert messages == [
+        "answers.jsonl:2: skipped a malformed answer (no 'label')",
+        "answers.jsonl:3: skipped a malformed answer ('time' must be a finite number, got None)",
+        "answers.jsonl:4: skipped a malformed answer ('label' 1.0 does not match the choice 'left')",
+        "answers.jsonl:5: skipped a line that is not JSON",
+    ]
+    labels = store.sessions[0].labels()  # training reads these: no KeyError
+    np.testing.assert_array_equal(labels, [0.0, np.nan, np.nan, np.nan, np.nan])
+    assert sorted(store.sessions[0].answers) == [0, 4] and store.sessions[0].pending() == [1, 2, 3]
+
+
 # ------------------------------------------------------------------------------------------------ teacher
 def test_timeout_drops_unanswered_queries(tmp_path: Path, queries) -> None:
     seg0, seg1 = queries

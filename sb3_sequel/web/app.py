@@ -14,6 +14,7 @@ from importlib import resources
 from typing import Any, Literal
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from pydantic import BaseModel, ConfigDict
 
@@ -21,6 +22,8 @@ from sb3_sequel.web.clips import ClipWorker
 from sb3_sequel.web.store import CLIP_RE, SESSION_RE, AnswerRejected, LabelStore
 
 MEDIA_TYPES = {"webp": "image/webp", "gif": "image/gif"}
+#: Largest request body accepted (an answer is ~50 bytes); larger ones get 413 without being read.
+MAX_BODY_BYTES = 16 * 1024
 _NO_STORE = {"Cache-Control": "no-store"}
 
 
@@ -40,6 +43,14 @@ def _token_of(request: Request) -> str:
     if not token and auth.lower().startswith("bearer "):
         token = auth[7:].strip()
     return token
+
+
+def _printable(value: Any, limit: int = 80) -> str | int:
+    """``value`` for an error message: ints as they are, anything else a short, valid UTF-8 string."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    text = str(value).encode("utf-8", errors="replace").decode("utf-8")
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def _page() -> str:
@@ -64,7 +75,24 @@ def create_app(store: LabelStore, clips: ClipWorker, token: str, task: str | Non
     async def check_token(request: Request, call_next: Any) -> Response:
         if not secrets.compare_digest(_token_of(request).encode(), expected):
             return JSONResponse({"detail": "missing or wrong access token"}, status_code=401, headers=_NO_STORE)
+        if request.method == "POST":
+            length = request.headers.get("content-length")
+            if length is None:
+                return JSONResponse({"detail": "a Content-Length header is required"}, status_code=411, headers=_NO_STORE)
+            if not length.isdigit() or int(length) > MAX_BODY_BYTES:
+                detail = f"the request body must be at most {MAX_BODY_BYTES} bytes"
+                return JSONResponse({"detail": detail}, status_code=413, headers=_NO_STORE)
         return await call_next(request)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_body(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # never echo the input back: it may be huge, hold NaN/Infinity (not JSON) or lone surrogates (not UTF-8)
+        errors = [
+            {"loc": [_printable(part) for part in error.get("loc", ())], "msg": _printable(error.get("msg", "")),
+             "type": _printable(error.get("type", ""))}
+            for error in exc.errors()[:10]
+        ]  # fmt: skip
+        return JSONResponse({"detail": errors}, status_code=422, headers=_NO_STORE)
 
     def session_task(meta: dict[str, Any]) -> str:
         return task if task is not None else str(meta.get("task") or "")
@@ -120,7 +148,10 @@ def create_app(store: LabelStore, clips: ClipWorker, token: str, task: str | Non
     def clip(path: str) -> Response:
         not_found = JSONResponse({"detail": "no such clip"}, status_code=404, headers=_NO_STORE)
         # Resolve first, then require exactly root/session_NNNN/qNNNN_S.<suffix>: no '..', links or absolute paths.
-        target = (store.root / path).resolve()
+        try:
+            target = (store.root / path).resolve()
+        except (ValueError, OSError, RuntimeError):  # a NUL byte in the path, a symlink loop
+            return not_found
         if target.parent.parent != store.root or not target.is_relative_to(store.root):
             return not_found
         session_match, clip_match = SESSION_RE.match(target.parent.name), CLIP_RE.match(target.name)
@@ -166,7 +197,10 @@ class LabelServer:
             raise ValueError(f"port must be in [0, 65535], got {port}")
         self.token = token
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self.sock = socket.socket(family, socket.SOCK_STREAM)
+        # IPPROTO_TCP explicitly: asyncio turns Nagle's algorithm off (TCP_NODELAY) on accepted connections only for
+        # sockets whose proto says TCP; with proto 0 every keep-alive answer waited ~40 ms for the client's ACK
+        self.sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
         self.sock.listen(128)  # connections made before uvicorn runs wait in the backlog instead of being refused

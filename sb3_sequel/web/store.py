@@ -30,6 +30,7 @@ import os
 import re
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,18 +110,55 @@ class Session:
         return self.path / f"q{query:04d}_{side}{suffix}"
 
 
+def _valid_answer(record: Any) -> str | None:
+    """Why a line of ``answers.jsonl`` is not an answer (None when it is one)."""
+    if not isinstance(record, dict):
+        return "not a JSON object"
+    if not isinstance(record.get("query"), int) or isinstance(record.get("query"), bool) or record["query"] < 0:
+        return f"'query' must be a non-negative integer, got {record.get('query')!r}"
+    choice = record.get("choice")
+    if choice not in CHOICES:
+        return f"'choice' must be one of {sorted(CHOICES)}, got {choice!r}"
+    if "label" not in record:
+        return "no 'label'"
+    expected = CHOICES[choice]
+    label = record["label"]
+    if not (label is None if math.isnan(expected) else isinstance(label, (int, float)) and label == expected):
+        return f"'label' {label!r} does not match the choice {choice!r}"
+    when = record.get("time")
+    if isinstance(when, bool) or not isinstance(when, (int, float)) or not math.isfinite(when):
+        return f"'time' must be a finite number, got {when!r}"
+    return None
+
+
 def _read_answers(path: Path) -> dict[int, dict[str, Any]]:
+    """The answers of ``answers.jsonl`` (the first answer to each query counts).
+
+    A line cut short by a killed process (the last one, without its newline) is ignored; any other line that is
+    not a whole, consistent answer is skipped with a warning that gives its line number, so that one bad line never
+    stops training nor counts as an answer.
+    """
     answers: dict[int, dict[str, Any]] = {}
     if not path.exists():
         return answers
     with open(path, "rb") as f:
-        for line in f.read().split(b"\n"):
-            try:
-                record = json.loads(line)
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                continue  # empty or torn line
-            if isinstance(record, dict) and isinstance(record.get("query"), int) and record.get("choice") in CHOICES:
-                answers.setdefault(record["query"], record)
+        lines = f.read().split(b"\n")
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        torn = number == len(lines)  # no newline after it: the write was cut
+        try:
+            record = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            if not torn:
+                warnings.warn(f"{path}:{number}: skipped a line that is not JSON", stacklevel=2)
+            continue
+        problem = _valid_answer(record)
+        if problem is not None:
+            if not torn:
+                warnings.warn(f"{path}:{number}: skipped a malformed answer ({problem})", stacklevel=2)
+            continue
+        answers.setdefault(record["query"], record)
     return answers
 
 
