@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import sys
@@ -165,11 +166,18 @@ class PreferenceCallback(BaseCallback):
     ) -> None:
         init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__", "teacher", "resume_from")}
         super().__init__(verbose)
+        check_range("seed", seed, 0, 2**63 - 8, integer=True)  # seed + 7 seeds a torch generator
+        if save_path is not None and not isinstance(save_path, (str, os.PathLike)):
+            raise ValueError(f"save_path must be a folder (str or path), 'auto' or None, got {save_path!r}")
         if teacher is None:
             teacher = ScriptedTeacher(seed=seed)
         elif isinstance(teacher, str):  # YAML files can only name a preset ...
             teacher = ScriptedTeacher(teacher, seed=seed)
         elif isinstance(teacher, dict):  # ... or give its arguments
+            allowed = [p for p in inspect.signature(ScriptedTeacher).parameters if p != "self"]
+            unknown = sorted(str(k) for k in teacher if k not in allowed)
+            if unknown:
+                raise ValueError(f"teacher has no setting {', '.join(map(repr, unknown))}; a dict may set: {', '.join(allowed)}")
             teacher = ScriptedTeacher(**{"seed": seed, **teacher})
         if not isinstance(teacher, Teacher):
             raise ValueError(
@@ -206,7 +214,7 @@ class PreferenceCallback(BaseCallback):
         tau = DEFAULT_TAU["sequel" if self.use_latent_interpolation else "surf"] if tau is None else tau
         check_range("tau", tau, 0.5, 1.0, high_inclusive=False)
         check_range("mu", mu, 1, None, integer=True)
-        check_range("lambda_u", lambda_u, 0.0, None)
+        check_range("lambda_u", lambda_u, 0.0, None, finite=True)
         check_range("delta", delta, 0.0, 0.5, low_inclusive=False, high_inclusive=False)
         check_range("crop_window", crop_window, 0, segment_length - 1, integer=True)
         if self.use_temporal_crop and crop_window == 0:
@@ -214,17 +222,16 @@ class PreferenceCallback(BaseCallback):
         check_range("unlabeled_ratio", unlabeled_ratio, 1, None, integer=True)
         check_range("synthesized_capacity", synthesized_capacity, 1, None, integer=True)
         check_range("n_members", n_members, 1, None, integer=True)
-        check_range("reward_lr", reward_lr, 0.0, None, low_inclusive=False)
+        check_range("reward_lr", reward_lr, 0.0, None, low_inclusive=False, finite=True)
         check_range("reward_batch_size", reward_batch_size, 1, None, integer=True)
-        check_range("reward_epochs", reward_epochs, 0.0, None, low_inclusive=False)
+        check_range("reward_epochs", reward_epochs, 0.0, None, low_inclusive=False, finite=True)
         check_range("max_reward_steps", max_reward_steps, 1, None, integer=True)
         check_range("vae_latent_dim", vae_latent_dim, 1, None, integer=True)
-        check_range("vae_beta", vae_beta, 0.0, None)
+        check_range("vae_beta", vae_beta, 0.0, None, finite=True)
         check_range("vae_epochs", vae_epochs, 1, None, integer=True)
         check_range("vae_max_steps", vae_max_steps, 1, None, integer=True)
         check_range("eval_queries", eval_queries, 0, None, integer=True)
         check_range("holdout_fraction", holdout_fraction, 0.0, 1.0, high_inclusive=False)
-        check_range("seed", seed, 0, None, integer=True)
         self.teacher = teacher
         self.max_feedback = int(max_feedback)
         self.queries_per_session = int(queries_per_session)
@@ -476,9 +483,21 @@ class PreferenceCallback(BaseCallback):
             judged, n_queries, self.selection, self.reward_model, self.rng, self.oversample, self.uniform_fraction
         )
         seg0, seg1 = pool[i0], pool[i1]
-        labels = np.asarray(self.teacher.label(seg0.window(w, l), seg1.window(w, l)), dtype=np.float64)
-        if labels.shape != (n_queries,):
-            raise ValueError(f"the teacher returned labels of shape {labels.shape} for {n_queries} queries")
+        answer = self.teacher.label(seg0.window(w, l), seg1.window(w, l))
+        try:
+            labels = np.asarray(answer, dtype=np.float64)
+        except (TypeError, ValueError):
+            labels = None
+        if labels is None or np.asarray(answer).dtype.kind not in "biuf" or labels.shape != (n_queries,):
+            raise ValueError(
+                f"the teacher {self.teacher.name} must return {n_queries} labels as numbers in {{0, 0.5, 1, NaN}}, "
+                f"got {np.asarray(answer, dtype=object).shape} values of type {np.asarray(answer).dtype}"
+            )
+        if not np.all(np.isnan(labels) | np.isin(labels, (0.0, 0.5, 1.0))):
+            raise ValueError(
+                f"the teacher {self.teacher.name} returned labels {np.unique(labels[~np.isnan(labels)])[:5]}; "
+                "allowed are 0 (left preferred), 1 (right), 0.5 (equal) and NaN (skipped)"
+            )
         self.labels_used += n_queries
         answered = np.flatnonzero(~np.isnan(labels))
         stats["labels_answered"] = float(len(answered))

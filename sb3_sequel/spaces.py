@@ -15,6 +15,8 @@ def _check_supported(space: spaces.Space, what: str) -> None:
                 f"{what} space {space} looks like an image: image inputs need a CNN encoder, which sb3-sequel does not "
                 "provide; use a state-based observation or flatten the image yourself with a gymnasium wrapper"
             )
+        if int(np.prod(space.shape)) == 0:
+            raise ValueError(f"{what} space {space} has no dimensions (shape {space.shape}): there is nothing to learn from")
         return
     if isinstance(space, (spaces.Discrete, spaces.MultiDiscrete)):
         return
@@ -52,11 +54,16 @@ def _flatten_batch(space: spaces.Space, x: Any, n: int) -> list[np.ndarray]:
         return [np.asarray(x, dtype=np.float32).reshape(n, -1)]
     if isinstance(space, spaces.Discrete):
         idx = np.asarray(x, dtype=np.int64).reshape(n) - int(space.start)
+        if n and (idx.min() < 0 or idx.max() >= space.n):
+            bad = int(idx[(idx < 0) | (idx >= space.n)][0] + space.start)
+            raise ValueError(f"value {bad} is outside {space} (allowed: {int(space.start)} to {int(space.start + space.n - 1)})")
         out = np.zeros((n, int(space.n)), dtype=np.float32)
         out[np.arange(n), idx] = 1.0
         return [out]
     if isinstance(space, spaces.MultiDiscrete):
         idx = np.asarray(x, dtype=np.int64).reshape(n, -1) - np.asarray(space.start, dtype=np.int64).reshape(-1)
+        if n and (idx.min() < 0 or (idx >= space.nvec.reshape(1, -1)).any()):
+            raise ValueError(f"a value outside {space} was given: {np.asarray(x).reshape(n, -1)[0].tolist()} ...")
         offsets = np.concatenate([[0], np.cumsum(space.nvec.reshape(-1))[:-1]])
         out = np.zeros((n, int(np.sum(space.nvec))), dtype=np.float32)
         out[np.arange(n)[:, None], idx + offsets] = 1.0

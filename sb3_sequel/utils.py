@@ -57,8 +57,10 @@ def check_range(
     low_inclusive: bool = True,
     high_inclusive: bool = True,
     integer: bool = False,
+    finite: bool = False,
 ) -> None:
-    """Raise ValueError naming ``name`` unless ``low <= value <= high`` (bounds optional, strictness selectable)."""
+    """Raise ValueError naming ``name`` unless ``low <= value <= high`` (bounds optional, strictness selectable);
+    ``finite`` refuses infinities too (an unbounded side admits them otherwise)."""
     kind = "an integer" if integer else "a number"
     if isinstance(value, (np.integer, np.floating)):
         value = value.item()
@@ -66,6 +68,8 @@ def check_range(
         raise ValueError(f"{name} must be {kind}, got {value!r}")
     if value != value:  # NaN
         raise ValueError(f"{name} must be {kind}, got NaN")
+    if finite and value in (float("inf"), float("-inf")):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
     bad = False
     if low is not None:
         bad |= value < low if low_inclusive else value <= low

@@ -67,6 +67,7 @@ class PreferenceRewardWrapper(VecEnvWrapper):
                 raise ValueError(f"venv {env_id!r} could not be made with gym.make: {exc}") from exc
         if isinstance(venv, gym.Env):
             env = venv
+            SpaceFlattener(env.observation_space, env.action_space)  # our error for a space we cannot learn from
             if record_render_states:
                 from sb3_sequel.render import with_render_state
 

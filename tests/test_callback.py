@@ -100,11 +100,52 @@ def test_segment_longer_than_the_episode_limit_is_refused():
         ({"temporal_crop": True, "crop_window": 0}, "crop_window"),
         ({"mu": 0}, "mu"),
         ({"holdout_fraction": 1.0}, "holdout_fraction"),
+        ({"seed": -1}, r"^seed must be in \[0, "),
+        ({"save_path": 123}, r"^save_path must be a folder \(str or path\), 'auto' or None, got 123"),
+        ({"teacher": {"bogus": 1}}, r"^teacher has no setting 'bogus'; a dict may set: preset, beta"),
+        ({"reward_lr": float("inf")}, r"^reward_lr must be a finite number, got inf"),
+        ({"lambda_u": float("inf")}, r"^lambda_u must be a finite number, got inf"),
+        ({"vae_beta": float("inf")}, r"^vae_beta must be a finite number, got inf"),
+        ({"reward_epochs": float("inf")}, r"^reward_epochs must be a finite number, got inf"),
+        ({"device": "cuda:7"}, r"^device 'cuda:7' is not usable"),
     ],
 )
 def test_bad_arguments_name_the_argument(kwargs, name):
     with pytest.raises(ValueError, match=name):
         PreferenceCallback(**kwargs)
+
+
+class _WordTeacher(ScriptedTeacher):
+    def label(self, seg0, seg1):
+        return ["left"] * len(seg0)
+
+
+class _TwoTeacher(ScriptedTeacher):
+    def label(self, seg0, seg1):
+        return np.full(len(seg0), 2.0)
+
+
+@pytest.mark.parametrize(("teacher", "message"), [
+    (_WordTeacher(), r"must return 10 labels as numbers in \{0, 0.5, 1, NaN\}, got \(10,\) values of type <U4"),
+    (_TwoTeacher(), r"returned labels \[2.\]; allowed are 0 \(left preferred\), 1 \(right\), 0.5 \(equal\) and NaN"),
+])  # fmt: skip
+def test_a_teacher_answering_something_else_than_labels_is_named(teacher, message, tmp_path):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(teacher, max_feedback=20, queries_per_session=10, save_path=tmp_path, **SMALL)
+    with pytest.raises(ValueError, match=message):
+        model.learn(256, callback=cb)
+    assert not os.path.exists(tmp_path / "preferences.npz")  # nothing was stored from it
+
+
+def test_a_fresh_run_refuses_a_save_path_that_holds_answers(tmp_path):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    model.learn(256, callback=PreferenceCallback(max_feedback=10, queries_per_session=10, save_path=tmp_path, **SMALL))
+    before = (tmp_path / "preferences.npz").read_bytes()
+    with pytest.raises(ValueError, match=r"already holds a preference run with 10 answers: continue it"):
+        model.learn(256, callback=PreferenceCallback(max_feedback=10, queries_per_session=10, save_path=tmp_path, **SMALL))
+    assert (tmp_path / "preferences.npz").read_bytes() == before
 
 
 def test_augmentation_switches():

@@ -443,3 +443,15 @@ if __name__ == "__main__":  # regenerate the committed fixture (only if it is lo
     DATA_DIR.mkdir(exist_ok=True)
     write_v1_fixture(FIXTURE)
     print(f"wrote {FIXTURE}.npz/.json", file=sys.stderr)
+
+
+def test_infinite_answer_times_are_refused_when_added():
+    from sb3_sequel.segments import Segments
+
+    n, length = 2, 4
+    seg = Segments(np.zeros((n, length, 3), np.float32), np.zeros((n, length, 2), np.float32),
+                   np.zeros((n, length), np.float32), np.ones((n, length), bool))  # fmt: skip
+    ds = PreferenceDataset(length, 3, 2)
+    with pytest.raises(ValueError, match=r"times must be finite unix times, got \[inf\]"):
+        ds.add(seg, seg, np.array([0.0, 1.0]), times=np.array([1.0, np.inf]))
+    assert len(ds) == 0

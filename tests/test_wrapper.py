@@ -163,6 +163,50 @@ def test_unsupported_spaces_are_refused_clearly():
         SpaceFlattener(gym.spaces.Box(0, 255, (32, 32, 3), np.uint8), gym.spaces.Discrete(2))
     with pytest.raises(ValueError, match="venv must be"):
         PreferenceRewardWrapper(42)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"has no dimensions \(shape \(0,\)\)"):
+        SpaceFlattener(gym.spaces.Box(0, 1, (0,)), gym.spaces.Discrete(2))
+
+
+class _SpaceEnv(gym.Env):
+    def __init__(self, observation_space):
+        self.observation_space, self.action_space = observation_space, gym.spaces.Discrete(3)
+
+    def reset(self, seed=None, options=None):
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+@pytest.mark.parametrize(
+    "space",
+    [gym.spaces.Text(5), gym.spaces.Graph(gym.spaces.Box(0, 1, (2,)), None), gym.spaces.Sequence(gym.spaces.Box(0, 1, (2,)))],
+    ids=["Text", "Graph", "Sequence"],
+)
+def test_spaces_sb3_cannot_stack_get_our_error_not_sb3s(space):
+    with pytest.raises(ValueError, match=rf"observation space .* \({type(space).__name__}\) is not supported; supported"):
+        PreferenceRewardWrapper(_SpaceEnv(space))
+
+
+def test_out_of_range_discrete_actions_are_named():
+    flattener = SpaceFlattener(gym.spaces.Box(0, 1, (2,)), gym.spaces.Discrete(3, start=1))
+    np.testing.assert_array_equal(flattener.flatten_actions(np.array([1, 3]), 2), [[1, 0, 0], [0, 0, 1]])
+    with pytest.raises(ValueError, match=r"value 4 is outside Discrete\(3, start=1\) \(allowed: 1 to 3\)"):
+        flattener.flatten_actions(np.array([1, 4]), 2)
+    with pytest.raises(ValueError, match=r"value 0 is outside"):
+        flattener.flatten_actions(np.array([0, 2]), 2)
+
+
+class _NaNResetEnv(_NaNEnv):
+    def reset(self, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        return np.full_like(obs, np.nan), info
+
+
+def test_a_non_finite_first_observation_is_caught_at_reset():
+    wrapper = PreferenceRewardWrapper(DummyVecEnv([lambda: _NaNResetEnv()]))
+    with pytest.raises(ValueError, match=r"env 0 returned a non-finite observation at reset"):
+        wrapper.reset()
 
 
 def test_render_states_are_recorded_into_segments_only_when_asked():
