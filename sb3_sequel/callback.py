@@ -177,7 +177,9 @@ class PreferenceCallback(BaseCallback):
             allowed = [p for p in inspect.signature(ScriptedTeacher).parameters if p != "self"]
             unknown = sorted(str(k) for k in teacher if k not in allowed)
             if unknown:
-                raise ValueError(f"teacher has no setting {', '.join(map(repr, unknown))}; a dict may set: {', '.join(allowed)}")
+                raise ValueError(
+                    f"teacher has no setting {', '.join(map(repr, unknown))}; a dict may set: {', '.join(allowed)}"
+                )
             teacher = ScriptedTeacher(**{"seed": seed, **teacher})
         if not isinstance(teacher, Teacher):
             raise ValueError(

@@ -56,7 +56,9 @@ def _flatten_batch(space: spaces.Space, x: Any, n: int) -> list[np.ndarray]:
         idx = np.asarray(x, dtype=np.int64).reshape(n) - int(space.start)
         if n and (idx.min() < 0 or idx.max() >= space.n):
             bad = int(idx[(idx < 0) | (idx >= space.n)][0] + space.start)
-            raise ValueError(f"value {bad} is outside {space} (allowed: {int(space.start)} to {int(space.start + space.n - 1)})")
+            raise ValueError(
+                f"value {bad} is outside {space} (allowed: {int(space.start)} to {int(space.start + space.n - 1)})"
+            )
         out = np.zeros((n, int(space.n)), dtype=np.float32)
         out[np.arange(n), idx] = 1.0
         return [out]

@@ -149,7 +149,13 @@ class RewardTrainer:
                 self.model.optimizer.load_state_dict(good[1])
                 self.model.n_updates = good[2]
                 self.model.publish()
-                where = "labeled" if not _finite_batch(lab) else "unlabeled" if unl is not None and not _finite_batch(unl) else None
+                where = (
+                    "labeled"
+                    if not _finite_batch(lab)
+                    else "unlabeled"
+                    if unl is not None and not _finite_batch(unl)
+                    else None
+                )
                 cause = f"the {where} pairs hold NaN or infinite values" if where else "the loss or the weights diverged"
                 raise NonFiniteTrainingError(
                     f"reward training gave a non-finite loss at step {step + 1} of this session ({cause}); the reward "

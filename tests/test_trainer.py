@@ -69,7 +69,9 @@ def _dataset_with_nan(path, n=12, length=10):
 
     def segments():
         obs = rng.normal(size=(n, length, 3)).astype(np.float32)
-        return Segments(obs, rng.normal(size=(n, length, 2)).astype(np.float32), obs[..., 0].copy(), np.ones((n, length), bool))
+        return Segments(
+            obs, rng.normal(size=(n, length, 2)).astype(np.float32), obs[..., 0].copy(), np.ones((n, length), bool)
+        )
 
     ds = PreferenceDataset(length, 3, 2)
     s0, s1 = segments(), segments()
