@@ -86,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
                 posts = _time(server.port, "POST", "/api/answer", answers, keep_alive, time.monotonic() + args.max_seconds)
                 for name, times in (("GET /api/query", gets), ("POST /api/answer", posts)):
                     ms = np.asarray(times) * 1000
-                    rows.append({"request": name, "connection": kind, "n": len(ms), "p50_ms": round(float(np.percentile(ms, 50)), 2),
+                    rows.append({"request": name, "connection": kind, "n": len(ms),
+                                 "p50_ms": round(float(np.percentile(ms, 50)), 2),
                                  "p99_ms": round(float(np.percentile(ms, 99)), 2),
                                  "requests_per_s": round(len(ms) / (ms.sum() / 1000), 1)})  # fmt: skip
         finally:

@@ -159,7 +159,8 @@ RUN_ARGS = ["--env", "Pendulum-v1", "--method", "sequel", "-n", "1024", "--no-pr
             "--max-feedback", "40", "--pref", "hidden_sizes:[16]", "eval_queries:20", "max_reward_steps:5",
             "vae_max_steps:5", "vae_epochs:1", "feedback_freq:512", "queries_per_session:20", "min_segments:4",
             "holdout_fraction:0.25", "teacher:mistake",
-            "--hyperparams", "normalize:True", "n_envs:1", "n_steps:256", "batch_size:64", "n_epochs:1", "policy_kwargs:dict(net_arch=[16])"]  # fmt: skip
+            "--hyperparams", "normalize:True", "n_envs:1", "n_steps:256", "batch_size:64", "n_epochs:1",
+            "policy_kwargs:dict(net_arch=[16])"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
