@@ -50,3 +50,12 @@ Hopper-v5:
     - sb3_sequel.PreferenceCallback:
         <<: *preference
         max_feedback: 1000
+
+HalfCheetah-v5:
+  <<: *ppo-fast
+  n_timesteps: !!float 3e5
+  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        max_feedback: 1000

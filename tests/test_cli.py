@@ -207,6 +207,35 @@ def test_any_registered_env_trains_with_rl_zoo_or_default_hyperparameters(env_id
     assert generated.is_file() and source in generated.read_text().splitlines()[0]
 
 
+def test_summarize_reads_final_and_best_return_from_the_monitor_files(tmp_path):
+    rows = [(float(r), 10, float(t)) for t, r in enumerate([0, 10, 20, 30, 40, 50, 5, 5])]
+    for rank, part in enumerate((rows[0::2], rows[1::2])):  # two envs' files interleave by time
+        lines = ['#{"t_start": 0.0, "env_id": "X"}', "r,l,t", *(f"{r},{l},{t}" for r, l, t in part)]
+        (tmp_path / f"{rank}.monitor.csv").write_text("\n".join(lines) + "\n")
+    (tmp_path / "run_info.json").write_text(json.dumps({"env": "X", "algo": "ppo", "seed": 0, "method": "true"}))
+    summary = plotting.summarize(tmp_path, last=2)
+    assert summary["episodes"] == 8
+    assert summary["final_return"] == 5.0  # the last two episodes
+    assert summary["best_return"] == 45.0  # episodes 4 and 5
+    assert summary["labels_used"] is None and summary["final_accuracy"] is None
+
+
+def test_train_ends_with_a_summary_a_person_can_read(tmp_path):
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert cli.main(["train", "--no-progress", "--env", "Hopper-v5", "--method", "sequel", "-n", "1024",
+                         "--max-feedback", "40", "-f", str(tmp_path), *TINY]) == 0  # fmt: skip
+    printed = out.getvalue()
+    run_dir = re.findall(r"^Run directory: (.+)$", printed, re.M)[-1]
+    summary = plotting.summarize(run_dir)
+    assert re.search(r"^sb3-sequel: finished in 0 min \d\d s$", printed, re.M)
+    assert "  labels used:     40 of 40, in 4 sessions\n" in printed
+    n = min(20, summary["episodes"])
+    assert f"  true return:     {summary['final_return']:.1f} (mean of the last {n} of {summary['episodes']} episodes" in printed
+    assert f"  reward accuracy: {100 * summary['final_accuracy']:.1f}% on fresh oracle-judged queries" in printed
+    assert "| rollout/" not in printed  # SB3's tables only with --verbose
+
+
 def test_rl_zoo_run_options_pass_through(tmp_path):
     tb = tmp_path / "tb"
     run_dir = train("--env", "Pendulum-v1", "--method", "true", "-n", "512", "-f", str(tmp_path / "logs"),
