@@ -12,7 +12,6 @@ The load is bounded in count (``--requests``) and time (``--max-seconds``) and s
 from __future__ import annotations
 
 import argparse
-import csv
 import http.client
 import json
 import os
@@ -21,6 +20,7 @@ import tempfile
 import time
 
 import numpy as np
+from tables import write_results
 
 from sb3_sequel.segments import Segments
 from sb3_sequel.web import ClipWorker, LabelServer, LabelStore, create_app
@@ -98,13 +98,7 @@ def main(argv: list[str] | None = None) -> int:
               for r in rows]  # fmt: skip
     print("\n".join(lines))
     if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, "server_load.csv"), "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        with open(os.path.join(args.out, "server_load.md"), "w") as f:
-            f.write("\n".join(lines) + "\n")
+        write_results(args.out, "server_load", rows, "\n".join(lines))
     return 0
 
 

@@ -45,6 +45,8 @@ METHODS = ("true", "pref", "surf", "sequel")
 TIERS = ("first", "quick", "full", "ablation", "socialnav")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MUJOCO = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
+#: envs of the ``first`` tier: the README's first command, and the two locomotion tasks it was chosen against
+FIRST_ENVS = ("InvertedPendulum-v5", "Hopper-v5", "HalfCheetah-v5")
 ALL_ENVS = (
     *MUJOCO,
     "Swimmer-v5",
@@ -86,9 +88,11 @@ def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
     elif tier == "first":
         # the README's first command (hyperparams/ppo_fast.yml) against true-reward PPO with the same settings
         conf = ["--conf-file", os.path.join(ROOT, "hyperparams", "ppo_fast.yml")]
-        for method in ("true", "sequel"):
-            for seed in range(3):
-                runs.append(dict(env="Hopper-v5", method=method, seed=seed, n=300_000, pref=[], extra=conf, tag=method))
+        for env in envs or FIRST_ENVS:
+            for method in ("true", "sequel"):
+                for seed in range(3):
+                    n = 150_000 if env == "InvertedPendulum-v5" else 300_000  # the YAML's n_timesteps
+                    runs.append(dict(env=env, method=method, seed=seed, n=n, pref=[], extra=conf, tag=method))
     elif tier == "full":
         for env in ALL_ENVS:
             for method in METHODS:
@@ -210,12 +214,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 2)), help="runs in parallel")
     parser.add_argument("--out", default=None, help="default: benchmarks/runs/<tier>")
     parser.add_argument("--only", nargs="*", default=None, help="only runs whose name contains one of these strings")
-    parser.add_argument("--envs", nargs="+", default=None, help="quick tier: these envs instead of the MuJoCo three")
+    parser.add_argument("--envs", nargs="+", default=None, help="quick and first tiers: these envs instead of the default")
     parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     args = parser.parse_args(argv)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "runs", args.tier)
-    if args.envs and args.tier != "quick":
-        parser.error("--envs applies to --tier quick only")
+    if args.envs and args.tier not in ("quick", "first"):
+        parser.error("--envs applies to --tier quick and first only")
     runs = tier_runs(args.tier, args.envs)
     if args.only:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]

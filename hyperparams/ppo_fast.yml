@@ -59,3 +59,14 @@ HalfCheetah-v5:
     - sb3_sequel.PreferenceCallback:
         <<: *preference
         max_feedback: 1000
+
+# The README's first command: balancing is learned within ~50k steps on the true reward, and the episode ends when
+# the pole falls, so what the scripted teacher prefers (staying up) has to be learned through the absorbing state.
+InvertedPendulum-v5:
+  <<: *ppo-fast
+  n_timesteps: !!float 1.5e5
+  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        max_feedback: 500

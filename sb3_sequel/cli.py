@@ -260,7 +260,10 @@ def _print_summary(run_dir: str, seconds: float) -> None:
     if summary["final_success"] is not None:
         print(f"  success rate:    {100 * summary['final_success']:.0f}% of the last episodes")
     if summary["final_accuracy"] is not None:
-        print(f"  reward accuracy: {100 * summary['final_accuracy']:.1f}% on fresh oracle-judged queries (last session)")
+        which = "last session" if summary["accuracy_session"] == summary["sessions"] else (
+            f"session {summary['accuracy_session']}; the fresh pairs of later sessions were all ties"
+        )  # fmt: skip
+        print(f"  reward accuracy: {100 * summary['final_accuracy']:.1f}% on fresh oracle-judged queries ({which})")
 
 
 def _print_run(run_dir: str, algo: str, env: str, log_folder: str, gym_packages: Sequence[str]) -> None:

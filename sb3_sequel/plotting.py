@@ -102,8 +102,9 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
     :param last: episodes averaged for the final return, and the window of the best running mean
     :return: ``episodes``, ``final_return`` (mean true return of the last ``last`` episodes), ``best_return`` (the
         highest mean over ``last`` consecutive episodes), ``final_success`` (where the Monitor records success),
-        ``labels_used``, ``max_feedback``, ``final_accuracy`` (the last session's accuracy on fresh oracle queries) and
-        ``sessions``; None where the run has no such record
+        ``labels_used``, ``max_feedback``, ``final_accuracy`` (the accuracy on fresh oracle queries of the last session
+        that had pairs of different returns), ``accuracy_session`` (that session, from 1) and ``sessions``; None where
+        the run has no such record
     """
     info = run_info(run_dir) or {}
     run = Run(os.fspath(run_dir), str(info.get("env")), str(info.get("algo")), str(info.get("method")), info.get("seed"), info)
@@ -119,10 +120,12 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
         out["final_success"] = float(successes[1][-min(last, len(successes[1])) :].mean())
     progress = run.progress() or {}
     accuracy = run.accuracy()[1]
+    measured = np.flatnonzero(np.isfinite(accuracy))  # NaN: every fresh pair was a tie (e.g. a solved task)
     out["labels_used"] = progress.get("labels_used")
     out["max_feedback"] = progress.get("max_feedback")
     out["sessions"] = progress.get("sessions")
-    out["final_accuracy"] = float(accuracy[-1]) if len(accuracy) else None
+    out["final_accuracy"] = float(accuracy[measured[-1]]) if len(measured) else None
+    out["accuracy_session"] = int(measured[-1]) + 1 if len(measured) else None
     return out
 
 
