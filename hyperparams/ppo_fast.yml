@@ -1,16 +1,18 @@
 # PPO settings for a first run on two CPU cores: vectorized envs and large minibatches, for throughput, and a
 # learning rate annealed to 0 so that the end of a short run is stable. The README's first command uses it:
 #
-#   sb3-sequel train --env Hopper-v5 --method sequel --conf-file hyperparams/ppo_fast.yml -n 300000
+#   sb3-sequel train --env InvertedPendulum-v5 --method sequel --conf-file hyperparams/ppo_fast.yml
+#   sb3-sequel train --env Hopper-v5 --method sequel --conf-file hyperparams/ppo_fast.yml     # the next step
 #
 # Why not RL Zoo's tuned Hopper settings (hyperparams/ppo.yml)? At 1e5-3e5 steps they collapse on the *true*
 # reward too (quick tier, Hopper-v5 `true` seed 1: final return 6 over 3,717 one-second episodes; a 3e5-step run with
-# 8 envs and log_std_init=-2 fell from ~1,000 to ~80 and back): a single env with 512-step rollouts, a near-zero
-# initial action noise (log_std_init -2) and a constant learning rate. These settings are SB3's PPO defaults (64x64
-# tanh policy and value nets, gamma 0.99, GAE 0.95, clip 0.2, 10 epochs) with 8 envs x 256 steps (the same 2,048
-# steps per update), minibatch 256 instead of 64 (4x fewer gradient steps; ~2,800 steps/s here against ~900 for
-# RL Zoo's settings) and lin_3e-4. Measured for both true-reward PPO and SEQUEL on seeds 0-2: benchmarks/first_run.py.
-# The preference settings are those of hyperparams/ppo.yml, for every method alike.
+# 8 envs and log_std_init=-2 fell from ~1,000 to ~80 and back): a single env with 512-step rollouts, a small initial
+# action noise (log_std_init -2) and a constant learning rate. These settings are SB3's PPO defaults (64x64 tanh
+# policy and value nets, log_std 0, gamma 0.99, GAE 0.95, clip 0.2, 10 epochs) with 8 envs x 256 steps (the same
+# 2,048 steps per update), minibatch 256 instead of 64 (4x fewer gradient steps; ~2,800 steps/s here against ~900
+# for RL Zoo's Hopper settings) and lin_3e-4. Measured for true-reward PPO and SEQUEL on seeds 0-2 by the `first`
+# tier (benchmarks/suite.py, benchmarks/first_run.py). The preference settings are those of hyperparams/ppo.yml
+# with a session every 10k steps, for every method alike.
 
 x-preference: &preference
   augmentation: sequel
