@@ -522,6 +522,9 @@ class PreferenceCallback(BaseCallback):
             stats["holdout_size"] = float(len(self.holdout))  # type: ignore[arg-type]
 
         sources: list[UnlabeledSource] = []
+        if self.use_latent_interpolation:  # what this session synthesized: nothing unless synthesis runs below
+            self.synthesized.last_stats = {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0}
+            stats["synthesis_skipped"] = 0.0
         if self.use_latent_interpolation and len(answered) and not vae_ready:
             stats["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
         if self.use_latent_interpolation and len(answered) and vae_ready:

@@ -256,3 +256,21 @@ def test_a_session_without_any_answer_warns():
     with pytest.warns(UserWarning, match="skipped all 10 queries of session 1"):
         model.learn(256, callback=cb)
     assert cb.labels_used == 10 and len(cb.dataset) == 0
+
+
+def test_a_session_that_skips_synthesis_logs_zero_synthesized_pairs_not_the_last_sessions(tmp_path):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(
+        augmentation="sequel", max_feedback=40, queries_per_session=20, feedback_freq=256, vae_max_error=1e9,
+        vae_max_steps=5, vae_epochs=1, tau=0.55, save_path=None, **SMALL,
+    )  # fmt: skip
+    model.learn(256, callback=cb)
+    first = cb.history[-1]
+    assert first["synthesized_pairs"] > 0 and first["synthesis_skipped"] == 0.0
+    cb.vae_max_error = 1e-12  # the VAE gate now refuses: the next session synthesizes nothing
+    model.learn(256, callback=cb, reset_num_timesteps=False)
+    second = cb.history[-1]
+    assert second["synthesis_skipped"] == 1.0
+    assert (second["synthesized_pairs"], second["synthesized_per_query"], second["zeta_reached"]) == (0.0, 0.0, 0.0)
+    assert second["D_u_size"] == first["D_u_size"]  # D_u keeps the earlier pairs, and says so
