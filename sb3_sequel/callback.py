@@ -31,6 +31,8 @@ from sb3_sequel.selection import SELECTION_METHODS, random_pairs, select_queries
 from sb3_sequel.teachers.base import Teacher
 from sb3_sequel.teachers.scripted import ScriptedTeacher
 from sb3_sequel.trainer import PairTensors, RewardTrainer, UnlabeledSource
+from sb3_sequel.true_reward import TRUE_REWARDS, FeatureReward, label_agreement, segment_returns
+from sb3_sequel.true_reward import for_env as true_reward_for
 from sb3_sequel.utils import atomic_write_json, check_choice, check_range, resolve_device
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
@@ -115,6 +117,10 @@ class PreferenceCallback(BaseCallback):
         ``./runs/preference-<time>``); None saves nothing
     :param seed: seed of the reward model, the VAE and the query draws
     :param device: torch device of the reward model and VAE
+    :param true_reward: a diagnostic, never seen by the learner: ``"auto"`` (the env's, where
+        :mod:`sb3_sequel.true_reward` knows it) or one of its env ids computes the true return of synthesized and
+        pseudo-labeled pairs from their features, and each session logs how often their labels agree with it
+        (``preference/synthesized_label_agreement``, ``preference/pseudo_label_agreement``); None: off
     :param verbose: 0 silent, 1 one line per session
     """
 
@@ -162,11 +168,16 @@ class PreferenceCallback(BaseCallback):
         resume_from: str | os.PathLike | None = None,
         seed: int = 0,
         device: str = "cpu",
+        true_reward: str | None = None,
         verbose: int = 1,
     ) -> None:
         init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__", "teacher", "resume_from")}
         super().__init__(verbose)
         check_range("seed", seed, 0, 2**63 - 8, integer=True)  # seed + 7 seeds a torch generator
+        if true_reward is not None:
+            check_choice("true_reward", true_reward, ["auto", *TRUE_REWARDS])
+        self.true_reward = true_reward
+        self._true_reward_fn: FeatureReward | None = None
         if save_path is not None and not isinstance(save_path, (str, os.PathLike)):
             raise ValueError(f"save_path must be a folder (str or path), 'auto' or None, got {save_path!r}")
         if teacher is None:
@@ -327,8 +338,16 @@ class PreferenceCallback(BaseCallback):
                 f"got {type(self.training_env).__name__}; wrap it with sb3_sequel.PreferenceRewardWrapper(env)"
             )
         self.wrapper = wrapper  # type: ignore[assignment]
-        self._check_episode_limit()
+        env_id = self._check_episode_limit()
         fl = wrapper.flattener  # type: ignore[attr-defined]
+        if self.true_reward is not None:
+            wanted = env_id if self.true_reward == "auto" else self.true_reward
+            self._true_reward_fn = true_reward_for(wanted, fl.obs_dim)
+            if self._true_reward_fn is None and self.true_reward != "auto":
+                raise ValueError(
+                    f"true_reward {self.true_reward!r} expects {TRUE_REWARDS[self.true_reward][1]}-dim observations, "
+                    f"this env has {fl.obs_dim}"
+                )
         if self.reward_model is None:
             if wrapper.reward_model is not None:  # type: ignore[attr-defined]
                 self.reward_model = wrapper.reward_model  # type: ignore[attr-defined]
@@ -386,7 +405,8 @@ class PreferenceCallback(BaseCallback):
             self._restore(self.resume_from)
         self._training_ended = False
 
-    def _check_episode_limit(self) -> None:
+    def _check_episode_limit(self) -> str | None:
+        """Refuse segments longer than an episode; returns the env id (None when the VecEnv cannot say)."""
         assert self.wrapper is not None
         try:
             spec = self.wrapper.venv.get_attr("spec", [0])[0]
@@ -398,6 +418,7 @@ class PreferenceCallback(BaseCallback):
                 f"segment_length + 2 * crop_window = {self.stored_length} is longer than the environment's episode limit "
                 f"({limit} steps for {spec.id}); choose segment_length <= {limit - 2 * self.crop_window}"
             )
+        return getattr(spec, "id", None)
 
     def _resolve_save_path(self) -> str | None:
         if self.save_path_arg is None:
@@ -542,13 +563,20 @@ class PreferenceCallback(BaseCallback):
             )
             self.synthesized.add(pairs)
             self.synthesized.last_stats = syn
+            if self._true_reward_fn is not None and len(pairs):
+                r0, r1 = (self._window_returns(f, m) for f, m in ((pairs.f0, pairs.m0), (pairs.f1, pairs.m1)))
+                agreement, _ = label_agreement(pairs.labels.numpy(), r0, r1)
+                stats["synthesized_label_agreement"] = agreement
         if self.use_latent_interpolation:
             sources.append(self.synthesized)
         if self.use_pseudo_labels:
             feats = pool.features()
-            sources.append(
-                PseudoLabeler(uniform_pool(feats, pool.mask, self.unlabeled_ratio * n_queries, self.rng), self.tau, l, w)
-            )
+            unlabeled = uniform_pool(feats, pool.mask, self.unlabeled_ratio * n_queries, self.rng)
+            true_labels = None
+            if self._true_reward_fn is not None:
+                r0, r1 = (self._window_returns(f, m) for f, m in ((unlabeled.f0, unlabeled.m0), (unlabeled.f1, unlabeled.m1)))
+                true_labels = np.where(r1 > r0, 1.0, np.where(r0 > r1, 0.0, np.nan))
+            sources.append(PseudoLabeler(unlabeled, self.tau, l, w, true_labels=true_labels))
 
         d0, d1 = self.dataset.segments(0), self.dataset.segments(1)
         labeled = PairTensors.from_numpy(d0.features(), d0.mask, d1.features(), d1.mask, self.dataset.labels)
@@ -631,6 +659,13 @@ class PreferenceCallback(BaseCallback):
                 f"{stats['session_seconds']:.1f}s"
             )
         return stats
+
+    def _window_returns(self, features: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
+        """True returns (diagnostic) over the central ``segment_length`` steps that the teacher judges."""
+        assert self._true_reward_fn is not None and self.wrapper is not None
+        w, l = self.crop_window, self.segment_length
+        f, m = features[:, w : w + l].numpy(), mask[:, w : w + l].numpy()
+        return segment_returns(self._true_reward_fn, f, m, self.wrapper.flattener.obs_dim)
 
     def _hold_out(self, seg0: Segments, seg1: Segments, labels: np.ndarray, answered: np.ndarray) -> np.ndarray:
         """Move a random ``holdout_fraction`` of the answered queries into the held-out set; returns the rest.

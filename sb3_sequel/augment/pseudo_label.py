@@ -22,17 +22,24 @@ class PseudoLabeler:
     :param tau: confidence threshold τ in [0.5, 1)
     :param segment_length: l
     :param crop_window: w (the central window is used for labeling)
+    :param true_labels: (pool size,) the labels the true reward gives each pool pair (1, 0, NaN for ties), for the
+        diagnostic ``pseudo_label_agreement`` only (see :mod:`sb3_sequel.true_reward`)
     """
 
     name = "pseudo_label"
 
-    def __init__(self, pool: PairTensors, tau: float, segment_length: int, crop_window: int) -> None:
+    def __init__(
+        self, pool: PairTensors, tau: float, segment_length: int, crop_window: int, true_labels: np.ndarray | None = None
+    ) -> None:
         self.pool = pool
         self.tau = tau
         self.segment_length = segment_length
         self.crop_window = crop_window
+        self.true_labels = None if true_labels is None else torch.as_tensor(np.asarray(true_labels, dtype=np.float32))
         self._accepted = 0.0
         self._seen = 0.0
+        self._agreed = 0.0
+        self._judged = 0.0
 
     def batch(self, model: RewardModel, batch_size: int) -> PairBatch | None:
         if len(self.pool) == 0:
@@ -44,11 +51,19 @@ class PseudoLabeler:
         labels, weights = pseudo_labels(p, self.tau)
         self._accepted += float(weights.sum())
         self._seen += float(weights.numel())
+        if self.true_labels is not None:
+            truth = self.true_labels[idx]
+            judged = (weights > 0) & ~torch.isnan(truth)
+            self._judged += float(judged.sum())
+            self._agreed += float((judged & (labels == truth)).sum())
         return PairBatch(raw.f0, raw.m0, raw.f1, raw.m1, labels, weights)
 
     def stats(self) -> dict[str, float]:
         rate = self._accepted / self._seen if self._seen else float("nan")
-        return {"pseudo_label_acceptance": rate, "unlabeled_pool_size": float(len(self.pool))}
+        out = {"pseudo_label_acceptance": rate, "unlabeled_pool_size": float(len(self.pool))}
+        if self.true_labels is not None:
+            out["pseudo_label_agreement"] = self._agreed / self._judged if self._judged else float("nan")
+        return out
 
 
 def pseudo_labels(p: torch.Tensor, tau: float) -> tuple[torch.Tensor, torch.Tensor]:
