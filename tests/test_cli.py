@@ -239,7 +239,8 @@ def test_train_ends_with_a_summary_a_person_can_read(tmp_path):
     assert re.search(r"^sb3-sequel: finished in 0 min \d\d s$", printed, re.M)
     assert "  labels used:     40 of 40, in 4 sessions\n" in printed
     n = min(20, summary["episodes"])
-    assert f"  true return:     {summary['final_return']:.1f} (mean of the last {n} of {summary['episodes']} episodes" in printed
+    expected = f"  true return:     {summary['final_return']:.1f} (mean of the last {n} of {summary['episodes']} episodes"
+    assert expected in printed
     assert f"  reward accuracy: {100 * summary['final_accuracy']:.1f}% on fresh oracle-judged queries" in printed
     assert "| rollout/" not in printed  # SB3's tables only with --verbose
 
