@@ -41,6 +41,9 @@ AUGMENTATIONS = ("none", "surf", "sequel")
 AUGMENTATION_SWITCHES = {"none": (False, False, False), "surf": (True, True, False), "sequel": (False, False, True)}
 #: τ defaults of the paper: SURF 0.99, SEQUEL 0.9.
 DEFAULT_TAU = {"none": 0.99, "surf": 0.99, "sequel": 0.9}
+#: One segment in this many (by serial) is never trained on by the VAE: its error there is logged as
+#: ``preference/vae_heldout_error`` (the error on D_σ's trained part is ``vae_reconstruction_error``).
+VAE_HELDOUT = 20
 
 
 class PreferenceCallback(BaseCallback):
@@ -94,10 +97,13 @@ class PreferenceCallback(BaseCallback):
     :param max_reward_steps: cap on reward gradient steps per session: it bounds the wall-clock cost of a session
         (one step of the default 3 × 3×256 ensemble on 128 pairs of 50 steps takes ~0.5 s on one CPU core, ~5× that
         with μ = 4 unlabeled pairs per labeled one)
-    :param vae_latent_dim: latent size of the segment VAE
+    :param vae_latent_dim: latent channels per 4 steps of the segment VAE (:class:`~sb3_sequel.vae.SegmentVAE`, its
+        time-local "conv" latent: 32 × ⌈L/4⌉ numbers per segment)
     :param vae_beta: β of the VAE loss (Eq. 5)
     :param vae_epochs: VAE fine-tuning epochs over D_σ per session
-    :param vae_max_steps: cap on VAE gradient steps per session (5× epochs and steps for the first fit)
+    :param vae_max_steps: cap on VAE gradient steps per session (3× epochs and steps for the first fit); with the
+        defaults a session's fit takes ~5 s on one CPU core (HalfCheetah, 50-step segments) and the held-out error
+        reaches ~0.2 within ~1,000 steps (``benchmarks/vae_quality.py``)
     :param vae_max_error: synthesize only while the VAE's reconstruction error on D_σ (MSE in normalized units,
         decoding the encoder mean; 1 is what predicting the mean segment gets) is at most this: a decoder that
         cannot reproduce segments yet would turn labeled queries into noise carrying confident labels
@@ -154,10 +160,10 @@ class PreferenceCallback(BaseCallback):
         reward_batch_size: int = 128,
         reward_epochs: float = 50.0,
         max_reward_steps: int = 100,
-        vae_latent_dim: int = 16,
+        vae_latent_dim: int = 32,
         vae_beta: float = 0.1,
-        vae_epochs: int = 10,
-        vae_max_steps: int = 100,
+        vae_epochs: int = 50,
+        vae_max_steps: int = 300,
         vae_max_error: float = 0.5,
         eval_queries: int = 1000,
         holdout_fraction: float = 0.0,
@@ -488,17 +494,25 @@ class PreferenceCallback(BaseCallback):
 
         vae_ready = False
         if self.vae is not None:
-            all_segments = self.buffer.all()
+            # every VAE_HELDOUT-th segment (by serial) is never trained on: the VAE's error on segments it has not seen
+            slots = self.buffer.indices()
+            held = self.buffer.serial[slots] % VAE_HELDOUT == 0
+            trained = self.buffer.get(slots[~held]) if (~held).sum() >= 2 else self.buffer.get(slots)
             # the first fit starts from scratch and gets a larger budget; later sessions fine-tune
             first = int(self.vae.n_updates) == 0
+            t_vae = time.perf_counter()
             fit = self.vae.fit(
-                all_segments.features(),
-                all_segments.mask,
-                epochs=self.vae_epochs * (5 if first else 1),
-                max_steps=self.vae_max_steps * (5 if first else 1),
+                trained.features(),
+                trained.mask,
+                epochs=self.vae_epochs * (3 if first else 1),
+                max_steps=self.vae_max_steps * (3 if first else 1),
             )
+            stats["vae_seconds"] = time.perf_counter() - t_vae
             stats.update({f"vae_{k}": float(v) for k, v in fit.items()})
-            stats["vae_reconstruction_error"] = self.vae.reconstruction_error(all_segments.features(), all_segments.mask)
+            stats["vae_reconstruction_error"] = self.vae.reconstruction_error(trained.features(), trained.mask)
+            if held.sum() >= 2:
+                unseen = self.buffer.get(slots[held])
+                stats["vae_heldout_error"] = self.vae.reconstruction_error(unseen.features(), unseen.mask)
             vae_ready = stats["vae_reconstruction_error"] <= self.vae_max_error
 
         n_queries = min(self.queries_per_session, self.labels_left)

@@ -94,7 +94,7 @@ def fit_reward_model(
     crop_window: int | None = None,
     unlabeled_ratio: int = 10,
     delta: float = 0.025,
-    vae_latent_dim: int = 16,
+    vae_latent_dim: int = 32,
     vae_epochs: int = 50,
     vae_max_error: float = 0.5,
     device: str = "cpu",

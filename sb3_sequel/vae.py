@@ -31,6 +31,8 @@ INFERENCE_CHUNK = 8192
 # Largest layer size accepted: beyond it torch's storage size computation overflows.
 MAX_SIZE = 2**31 - 1
 FORMAT_VERSION = 1
+#: "conv": a latent column per 4 steps (time-local, the default); "dense": one latent vector per segment
+ARCHITECTURES = ("conv", "dense")
 
 
 def _check_int(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
@@ -117,15 +119,19 @@ class SegmentVAE(nn.Module):
         self,
         feature_dim: int,
         segment_length: int,
-        latent_dim: int = 16,
+        latent_dim: int = 32,
         hidden_dim: int = 256,
         beta: float = 0.1,
-        lr: float = 1e-3,
+        lr: float = 3e-3,
         batch_size: int = 128,
         device: str | torch.device = "cpu",
         seed: int | None = None,
+        architecture: str = "conv",
     ) -> None:
         super().__init__()
+        if architecture not in ARCHITECTURES:
+            raise ValueError(f"architecture must be one of {list(ARCHITECTURES)}, got {architecture!r}")
+        self.architecture = architecture
         self.feature_dim = _check_int("feature_dim", feature_dim, 1, MAX_SIZE)
         self.segment_length = _check_int("segment_length", segment_length, 4, MAX_SIZE)
         self.latent_dim = _check_int("latent_dim", latent_dim, 1, MAX_SIZE)
@@ -145,6 +151,11 @@ class SegmentVAE(nn.Module):
         # Decoder start length: two ConvTranspose1d(k=4, s=2, p=1) map T -> 4T >= L, then crop to L.
         self._dec_steps = math.ceil(length / 4)
         self._channels = c
+        # "conv": the input is padded (as absorbing steps) to 4 * ceil(L / 4) steps, so that the latent has one column
+        # per 4 steps and the decoder gives back at least L
+        self._padded_length = 4 * self._dec_steps
+        #: size of z: latent_dim for "dense", latent_dim channels x ceil(L / 4) steps for "conv"
+        self.z_dim = self.latent_dim if architecture == "dense" else self.latent_dim * self._dec_steps
 
         # Layers are re-initialized from the private generator below; fork_rng keeps their default init from
         # advancing the global torch RNG, so building a VAE does not change the rest of a seeded run.
@@ -155,6 +166,24 @@ class SegmentVAE(nn.Module):
                 nn.Conv1d(c, c, kernel_size=4, stride=2, padding=1),
                 nn.SiLU(),
             )
+        if architecture == "conv":
+            with torch.random.fork_rng(devices=[]):
+                self.encoder_head = nn.Conv1d(c, 2 * self.latent_dim, kernel_size=1)
+                self.decoder_head = nn.Sequential(nn.Conv1d(self.latent_dim, c, kernel_size=1), nn.SiLU())
+                self.decoder_conv = nn.Sequential(
+                    nn.ConvTranspose1d(c, c, kernel_size=4, stride=2, padding=1),
+                    nn.SiLU(),
+                    nn.ConvTranspose1d(c, c, kernel_size=4, stride=2, padding=1),
+                    nn.SiLU(),
+                    nn.Conv1d(c, d + 1, kernel_size=3, padding=1),
+                )
+        else:
+            self._build_dense(d, c)
+        self._finish_init()
+
+    def _build_dense(self, d: int, c: int) -> None:
+        """The encoder and decoder heads of the "dense" architecture (one latent vector per segment)."""
+        with torch.random.fork_rng(devices=[]):
             self.encoder_fc = nn.Sequential(
                 nn.Linear(c * self._enc_steps, self.hidden_dim),
                 nn.SiLU(),
@@ -174,6 +203,8 @@ class SegmentVAE(nn.Module):
                 nn.Conv1d(c, d + 1, kernel_size=3, padding=1),
             )
 
+    def _finish_init(self) -> None:
+        d = self.feature_dim
         self.register_buffer("feature_mean", torch.zeros(d))
         self.register_buffer("feature_std", torch.ones(d))
         self.register_buffer("normalization_fitted", torch.zeros((), dtype=torch.bool))
@@ -214,6 +245,7 @@ class SegmentVAE(nn.Module):
             "batch_size": self.batch_size,
             "device": str(self.device),
             "seed": self.seed,
+            "architecture": self.architecture,
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -252,6 +284,7 @@ class SegmentVAE(nn.Module):
             raise ValueError(f"{path} has VAE format_version {version!r}, this code reads version {FORMAT_VERSION}")
         kwargs = dict(payload["init_kwargs"])
         kwargs["device"] = device
+        kwargs.setdefault("architecture", "dense")  # files of versions that had only the dense VAE
         vae = cls(**kwargs)
         vae.load_state_dict(payload["state_dict"])
         vae.optimizer.load_state_dict(payload["optimizer"])
@@ -314,12 +347,19 @@ class SegmentVAE(nn.Module):
 
     def _encode_normalized(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         inputs = torch.cat([x * mask.unsqueeze(-1), mask.unsqueeze(-1)], dim=-1).transpose(1, 2)  # (N, D+1, L)
+        if self.architecture == "conv":
+            inputs = F.pad(inputs, (0, self._padded_length - self.segment_length))  # padding: zero, mask 0 (absorbing)
+            mu, logvar = self.encoder_head(self.encoder_conv(inputs)).chunk(2, dim=1)  # (N, latent_dim, ceil(L/4))
+            return mu.flatten(1), logvar.flatten(1).clamp(LOGVAR_MIN, LOGVAR_MAX)
         hidden = self.encoder_conv(inputs).flatten(1)
         mu, logvar = self.encoder_fc(hidden).chunk(2, dim=-1)
         return mu, logvar.clamp(LOGVAR_MIN, LOGVAR_MAX)
 
     def _decode_normalized(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        hidden = self.decoder_fc(z).view(-1, self._channels, self._dec_steps)
+        if self.architecture == "conv":
+            hidden = self.decoder_head(z.view(-1, self.latent_dim, self._dec_steps))
+        else:
+            hidden = self.decoder_fc(z).view(-1, self._channels, self._dec_steps)
         out = self.decoder_conv(hidden)[:, :, : self.segment_length].transpose(1, 2)  # (N, L, D+1)
         return out[..., : self.feature_dim], out[..., self.feature_dim]
 
@@ -410,7 +450,7 @@ class SegmentVAE(nn.Module):
 
         :param features: (N, L, D) segments in original units, numpy or torch.
         :param mask: (N, L) step weights in [0, 1].
-        :return: ``mu`` and ``logvar``, each (N, latent_dim), on the VAE's device.
+        :return: ``mu`` and ``logvar``, each (N, z_dim), on the VAE's device.
         """
         features_t, mask_t = self._as_tensors(features, mask)
         x = self._normalize(features_t)
@@ -429,7 +469,7 @@ class SegmentVAE(nn.Module):
         :param features: (N, L, D) segments in original units.
         :param mask: (N, L) step weights in [0, 1].
         :param generator: source of ``eps``; defaults to the VAE's private generator.
-        :return: (N, latent_dim) latent samples.
+        :return: (N, z_dim) latent samples.
         """
         mu, logvar = self.encode(features, mask)
         return mu + self._noise(mu.shape, generator) * torch.exp(0.5 * logvar)
@@ -443,12 +483,12 @@ class SegmentVAE(nn.Module):
         an untrained extrapolation, like the zero-filled features of real padding they carry no information: weight
         steps by the returned mask wherever real padding would be weighted by its mask.
 
-        :param z: (N, latent_dim) latents, numpy or torch.
+        :param z: (N, z_dim) latents, numpy or torch.
         :return: ``features`` (N, L, D) and ``mask`` (N, L), the probability that each step is real, in [0, 1].
         """
         z_t = torch.as_tensor(z, dtype=torch.float32, device=self.device)
-        if z_t.ndim != 2 or z_t.shape[1] != self.latent_dim:
-            raise ValueError(f"z must have shape (N, latent_dim={self.latent_dim}), got {tuple(z_t.shape)}")
+        if z_t.ndim != 2 or z_t.shape[1] != self.z_dim:
+            raise ValueError(f"z must have shape (N, z_dim={self.z_dim}), got {tuple(z_t.shape)}")
         features_out, masks_out = [], []
         for start in range(0, max(z_t.shape[0], 1), INFERENCE_CHUNK):
             x_hat, mask_logit = self._decode_normalized(z_t[start : start + INFERENCE_CHUNK])

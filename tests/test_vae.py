@@ -182,7 +182,7 @@ def test_encode_accepts_numpy_and_torch(data: dict[str, np.ndarray]) -> None:
     vae = small_vae()
     mu_np, logvar_np = vae.encode(features, mask)
     mu_t, logvar_t = vae.encode(torch.as_tensor(features), torch.as_tensor(mask, dtype=torch.float32))
-    assert mu_np.shape == (20, vae.latent_dim) and logvar_np.shape == (20, vae.latent_dim)
+    assert mu_np.shape == (20, vae.z_dim) and logvar_np.shape == (20, vae.z_dim)
     torch.testing.assert_close(mu_np, mu_t)
     torch.testing.assert_close(logvar_np, logvar_t)
     assert not mu_np.requires_grad
@@ -238,7 +238,7 @@ def test_seeded_training_is_deterministic(data: dict[str, np.ndarray]) -> None:
     b.fit(features, mask, epochs=2)
     assert_same_params(params(a), params(b))
     c = small_vae(seed=4)
-    assert not torch.equal(c.encoder_fc[0].weight, small_vae(seed=3).encoder_fc[0].weight)
+    assert not torch.equal(c.encoder_conv[0].weight, small_vae(seed=3).encoder_conv[0].weight)
     # Building, training and sampling use only the private generator: the global torch RNG is untouched.
     global_state = torch.get_rng_state()
     d = small_vae(seed=5)
@@ -289,7 +289,7 @@ def test_bad_fit_arguments(data: dict[str, np.ndarray]) -> None:
     with pytest.raises(ValueError, match="max_steps"):
         vae.fit(features, mask, max_steps=0)
     with pytest.raises(ValueError, match="z"):
-        vae.decode(torch.zeros(3, vae.latent_dim + 1))
+        vae.decode(torch.zeros(3, vae.z_dim + 1))
     assert int(vae.n_updates) == 0
 
 
@@ -309,3 +309,42 @@ def test_encode_decode_speed(data: dict[str, np.ndarray]) -> None:
         timings.append(time.perf_counter() - start)
     print(f"\nencode+decode of 2000 segments of {SEGMENT_LENGTH}x{FEATURE_DIM}: {min(timings) * 1e3:.0f} ms (1 thread)")
     assert decoded.shape == (2000, SEGMENT_LENGTH, FEATURE_DIM) and decoded_mask.shape == (2000, SEGMENT_LENGTH)
+
+
+def test_the_default_vae_reconstructs_segments_it_was_not_trained_on():
+    """Real HalfCheetah segments (random policy): the time-local latent generalizes, the dense one memorizes.
+
+    Measured (seed 0, 300 steps): conv 0.175 train / 0.199 held-out; dense 0.69 / 0.93 (1.0: the mean segment).
+    """
+    import gymnasium as gym
+
+    env = gym.make("HalfCheetah-v5")
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    rows = []
+    for _ in range(20_000):
+        action = env.action_space.sample()
+        next_obs, _, terminated, truncated, _ = env.step(action)
+        rows.append(np.concatenate([obs, action]))
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    features = np.asarray(rows, np.float32).reshape(400, 50, -1)
+    mask = np.ones((400, 50), np.float32)
+    errors = {}
+    for architecture, kwargs in (("conv", {}), ("dense", {"latent_dim": 16, "lr": 1e-3})):
+        vae = SegmentVAE(features.shape[-1], 50, seed=0, architecture=architecture, **kwargs)
+        vae.fit(features[:320], mask[:320], epochs=1000, max_steps=300)
+        errors[architecture] = vae.reconstruction_error(features[320:], mask[320:])
+    assert errors["conv"] <= 0.3
+    assert errors["dense"] >= 0.6
+
+
+def test_a_vae_file_of_the_dense_only_version_still_loads(tmp_path):
+    vae = SegmentVAE(FEATURE_DIM, SEGMENT_LENGTH, seed=0, architecture="dense", latent_dim=4, hidden_dim=32)
+    vae.save(tmp_path / "vae.pt")
+    payload = torch.load(tmp_path / "vae.pt", weights_only=True)
+    del payload["init_kwargs"]["architecture"]  # what the earlier version wrote
+    torch.save(payload, tmp_path / "old.pt")
+    old = SegmentVAE.load(tmp_path / "old.pt")
+    assert old.architecture == "dense" and old.z_dim == 4
+    with pytest.raises(ValueError, match=r"architecture must be one of \['conv', 'dense'\], got 'mlp'"):
+        SegmentVAE(FEATURE_DIM, SEGMENT_LENGTH, architecture="mlp")
