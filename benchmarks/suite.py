@@ -2,6 +2,8 @@
 
 Tiers (the same script, sized for the machine):
 
+- ``vae``: SEQUEL on seven envs at the paper's schedule for 10 sessions (2e5 steps, one seed), for
+  ``benchmarks/vae_quality.py``.
 - ``first``: the README's first command (Hopper-v5, SEQUEL, ``hyperparams/ppo_fast.yml``, 3e5 steps) and true-reward
   PPO with the same settings, seeds 0-2; ``benchmarks/first_run.py`` checks the README's claims on them.
 
@@ -42,9 +44,11 @@ import time
 from typing import Any
 
 METHODS = ("true", "pref", "surf", "sequel")
-TIERS = ("first", "quick", "full", "ablation", "socialnav")
+TIERS = ("first", "quick", "vae", "full", "ablation", "socialnav")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MUJOCO = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
+#: envs of the ``vae`` tier (the SEQUEL issue's targets, then the others reported)
+VAE_ENVS = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "SocialNav-v0", "Swimmer-v5", "Reacher-v5", "MetaWorld-reach-v3")
 #: envs of the ``first`` tier: the README's first command, and the two locomotion tasks it was chosen against
 FIRST_ENVS = ("InvertedPendulum-v5", "Hopper-v5", "HalfCheetah-v5")
 ALL_ENVS = (
@@ -93,6 +97,13 @@ def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
                 for seed in range(3):
                     n = 150_000 if env == "InvertedPendulum-v5" else 300_000  # the YAML's n_timesteps
                     runs.append(dict(env=env, method=method, seed=seed, n=n, pref=[], extra=conf, tag=method))
+    elif tier == "vae":
+        # the segment VAE on real segments of a learning policy, at the paper's schedule (a session every 20k steps,
+        # 50 queries): benchmarks/vae_quality.py reads its held-out error at sessions 1, 3 and 10
+        for env in envs or VAE_ENVS:
+            pref = ["eval_queries:100"]
+            runs.append(dict(env=env, method="sequel", seed=0, n=200_000, pref=pref, extra=["--max-feedback", "500"],
+                             tag="vae"))  # fmt: skip
     elif tier == "full":
         for env in ALL_ENVS:
             for method in METHODS:
@@ -218,8 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     args = parser.parse_args(argv)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "runs", args.tier)
-    if args.envs and args.tier not in ("quick", "first"):
-        parser.error("--envs applies to --tier quick and first only")
+    if args.envs and args.tier not in ("quick", "first", "vae"):
+        parser.error("--envs applies to --tier quick, first and vae only")
     runs = tier_runs(args.tier, args.envs)
     if args.only:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]

@@ -44,6 +44,8 @@ DEFAULT_TAU = {"none": 0.99, "surf": 0.99, "sequel": 0.9}
 #: One segment in this many (by serial) is never trained on by the VAE: its error there is logged as
 #: ``preference/vae_heldout_error`` (the error on D_σ's trained part is ``vae_reconstruction_error``).
 VAE_HELDOUT = 20
+#: ``synthesis_judge`` values: see the class docstring.
+SYNTHESIS_JUDGES = ("trained", "paper")
 
 
 class PreferenceCallback(BaseCallback):
@@ -127,6 +129,11 @@ class PreferenceCallback(BaseCallback):
         :mod:`sb3_sequel.true_reward` knows it) or one of its env ids computes the true return of synthesized and
         pseudo-labeled pairs from their features, and each session logs how often their labels agree with it
         (``preference/synthesized_label_agreement``, ``preference/pseudo_label_agreement``); None: off
+    :param synthesis_judge: which reward model's confidence stops SEQUEL's interpolation (Algorithm 1, line 22):
+        ``"trained"`` (default) the model after this session's training, so that it has fitted the labels it judges;
+        the pairs join D_u for the following sessions. ``"paper"``: Algorithm 1's order, the model before it saw the
+        new labels; the queries were picked where that model is least sure (disagreement), so its confidence in the
+        label is below τ at the first ζ step and each query gives one pair
     :param verbose: 0 silent, 1 one line per session
     """
 
@@ -175,6 +182,7 @@ class PreferenceCallback(BaseCallback):
         seed: int = 0,
         device: str = "cpu",
         true_reward: str | None = None,
+        synthesis_judge: str = "trained",
         verbose: int = 1,
     ) -> None:
         init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__", "teacher", "resume_from")}
@@ -184,6 +192,8 @@ class PreferenceCallback(BaseCallback):
             check_choice("true_reward", true_reward, ["auto", *TRUE_REWARDS])
         self.true_reward = true_reward
         self._true_reward_fn: FeatureReward | None = None
+        check_choice("synthesis_judge", synthesis_judge, SYNTHESIS_JUDGES)
+        self.synthesis_judge = synthesis_judge
         if save_path is not None and not isinstance(save_path, (str, os.PathLike)):
             raise ValueError(f"save_path must be a folder (str or path), 'auto' or None, got {save_path!r}")
         if teacher is None:
@@ -562,25 +572,12 @@ class PreferenceCallback(BaseCallback):
             stats["synthesis_skipped"] = 0.0
         if self.use_latent_interpolation and len(answered) and not vae_ready:
             stats["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
+        queries = None  # the session's labeled queries to interpolate, once the reward model that judges them is ready
         if self.use_latent_interpolation and len(answered) and vae_ready:
-            pairs, syn = synthesize(
-                self.vae,
-                self.reward_model,
-                new0.features(),
-                new0.mask,
-                new1.features(),
-                new1.mask,
-                new_labels,
-                self.tau,
-                self.delta,
-                generator=self.torch_generator,
-            )
-            self.synthesized.add(pairs)
-            self.synthesized.last_stats = syn
-            if self._true_reward_fn is not None and len(pairs):
-                r0, r1 = (self._window_returns(f, m) for f, m in ((pairs.f0, pairs.m0), (pairs.f1, pairs.m1)))
-                agreement, _ = label_agreement(pairs.labels.numpy(), r0, r1)
-                stats["synthesized_label_agreement"] = agreement
+            queries = (new0, new1, new_labels)
+            if self.synthesis_judge == "paper":  # Algorithm 1's order: judged by the model before it saw the labels
+                stats.update(self._synthesize(*queries))
+                queries = None
         if self.use_latent_interpolation:
             sources.append(self.synthesized)
         if self.use_pseudo_labels:
@@ -600,13 +597,41 @@ class PreferenceCallback(BaseCallback):
         self.last_session_serial = self.buffer.total_added - 1
         self._save_dataset()  # the answers are on disk before any training starts
         if self.background_training and self.reward_model.n_updates > 0:
-            self._start_background(labeled, sources, stats, t0)
+            self._start_background(labeled, sources, stats, t0, queries)
             return stats
-        stats.update(self.trainer.train(labeled, sources, self.crop))
+        stats.update(self._train(labeled, sources, queries))
         return self._finish_session(stats, sources, t0)
 
+    def _train(self, labeled: PairTensors, sources: list[UnlabeledSource], queries: tuple | None) -> dict[str, float]:
+        """Eq. 4 on D_l and D_u; then (``synthesis_judge="trained"``) the session's queries are interpolated, judged by
+        the model that has just fitted their labels, and join D_u for the next sessions."""
+        out = self.trainer.train(labeled, sources, self.crop)
+        if queries is not None:
+            out.update(self._synthesize(*queries))
+        return out
+
+    def _synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:
+        """Algorithm 1, lines 13-23, for labeled queries: the pairs go into D_u; returns what to log."""
+        assert self.vae is not None and self.reward_model is not None
+        pairs, syn = synthesize(
+            self.vae, self.reward_model, seg0.features(), seg0.mask, seg1.features(), seg1.mask, labels, self.tau,
+            self.delta, generator=self.torch_generator,
+        )  # fmt: skip
+        self.synthesized.add(pairs)
+        self.synthesized.last_stats = syn
+        out: dict[str, float] = {}
+        if self._true_reward_fn is not None and len(pairs):
+            r0, r1 = (self._window_returns(f, m) for f, m in ((pairs.f0, pairs.m0), (pairs.f1, pairs.m1)))
+            out["synthesized_label_agreement"] = label_agreement(pairs.labels.numpy(), r0, r1)[0]
+        return out
+
     def _start_background(
-        self, labeled: PairTensors, sources: list[UnlabeledSource], stats: dict[str, float], t0: float
+        self,
+        labeled: PairTensors,
+        sources: list[UnlabeledSource],
+        stats: dict[str, float],
+        t0: float,
+        queries: tuple | None = None,
     ) -> None:
         """Train on the second core while the agent keeps collecting with the published reward."""
         assert self.reward_model is not None
@@ -615,7 +640,7 @@ class PreferenceCallback(BaseCallback):
 
         def work() -> None:
             try:
-                result["stats"] = self.trainer.train(labeled, sources, self.crop)
+                result["stats"] = self._train(labeled, sources, queries)
             except BaseException as exc:  # re-raised in the main thread at the join
                 result["error"] = exc
 

@@ -235,3 +235,42 @@ def test_surf_and_sequel_train_on_a_known_reward_and_report_heldout_accuracy(aug
         assert cb.use_temporal_crop and cb.dataset.segments(0).length == 25 + 2 * 5
     else:
         assert last["D_u_size"] > 0 and 0.025 <= last["zeta_reached"] < 0.5 and last["synthesized_per_query"] >= 1
+
+
+def _half_cheetah_segments(n=300, length=20, seed=0):
+    import gymnasium as gym
+
+    env = gym.make("HalfCheetah-v5")
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    rows, rewards = [], []
+    for _ in range(n * length):
+        action = env.action_space.sample()
+        next_obs, r, terminated, truncated, _ = env.step(action)
+        rows.append(np.concatenate([obs, action]))
+        rewards.append(r)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    return np.asarray(rows, np.float32).reshape(n, length, -1), np.asarray(rewards, np.float32).reshape(n, length)
+
+
+def test_a_real_vae_and_a_model_that_fitted_the_labels_walk_more_than_one_zeta_step():
+    """With a real VAE on real segments: the model that has fitted a query's label is confident along the line
+    between its segments, so synthesis stores several ζ steps; an untrained model (p ≈ 0.5) stops at the first."""
+    from sb3_sequel.vae import SegmentVAE
+
+    features, rewards = _half_cheetah_segments()
+    mask = np.ones(features.shape[:2], np.float32)
+    vae = SegmentVAE(features.shape[-1], features.shape[1], seed=0)
+    vae.fit(features, mask, epochs=1000, max_steps=300)
+    rng = np.random.default_rng(0)
+    i, j = rng.integers(0, len(features), 200), rng.integers(0, len(features), 200)
+    labels = (rewards[j].sum(1) > rewards[i].sum(1)).astype(np.float32)
+    untrained = RewardModel(17, 6, hidden_sizes=[64, 64], seed=0)
+    trained = RewardModel(17, 6, hidden_sizes=[64, 64], seed=0)
+    pairs = PairTensors.from_numpy(features[i], mask[i], features[j], mask[j], labels)
+    RewardTrainer(trained, segment_length=20, epochs=200, max_steps=400, target_accuracy=1.01).train(pairs, [])
+    args = (features[i], mask[i], features[j], mask[j], labels, 0.9, 0.025)
+    _, before = synthesize(vae, untrained, *args, generator=torch.Generator().manual_seed(0))
+    _, after = synthesize(vae, trained, *args, generator=torch.Generator().manual_seed(0))
+    assert before["synthesized_per_query"] == 1.0 and before["zeta_reached"] == 0.025
+    assert after["synthesized_per_query"] >= 2.0 and after["zeta_reached"] >= 0.05
