@@ -7,8 +7,8 @@ The ``vae`` tier runs SEQUEL at the paper's schedule (a session every 20k steps,
 env. Every session the callback fine-tunes the VAE on D_σ except one segment in 20 (by serial), which it never
 trains on; it logs the normalized reconstruction MSE (1.0: predicting the mean segment) on that held-out part
 (``vae_heldout_error``), on the trained part (``vae_reconstruction_error``) and the seconds the fit took. This
-script prints them for sessions 1, 3 and 10 (target: held-out ≤ 0.2 by session 3), with the pairs synthesized per
-labeled query, and writes ``vae_quality.csv`` / ``vae_quality.md``.
+script prints them for sessions 1, 3 and 10 (target: held-out ≤ 0.2 by session 3) and writes ``vae_quality.csv`` /
+``vae_quality.md``. Fit seconds are wall time with two runs sharing the two cores.
 """
 
 from __future__ import annotations
@@ -38,19 +38,17 @@ def main(argv: list[str] | None = None) -> int:
             row[f"heldout_s{k}"] = _round(h.get("vae_heldout_error"))
             row[f"train_s{k}"] = _round(h.get("vae_reconstruction_error"))
             row[f"fit_seconds_s{k}"] = _round(h.get("vae_seconds"), 1)
-            row[f"synthesized_per_query_s{k}"] = _round(h.get("synthesized_per_query"), 2)
         rows.append(row)
     if not rows:
         print("no runs found", file=sys.stderr)
         return 1
     header = "| env | sessions | " + " | ".join(f"held-out / train, session {k}" for k in SESSIONS)
-    header += " | " + " | ".join(f"fit s, session {k}" for k in SESSIONS) + " | synthesized per query, session 3 / 10 |"
-    lines = [header, "|" + "---|" * (2 + 2 * len(SESSIONS) + 1)]
+    header += " | " + " | ".join(f"fit s, session {k}" for k in SESSIONS) + " |"
+    lines = [header, "|" + "---|" * (2 + 2 * len(SESSIONS))]
     for r in rows:
         errors = " | ".join(f"{_fmt(r[f'heldout_s{k}'])} / {_fmt(r[f'train_s{k}'])}" for k in SESSIONS)
         seconds = " | ".join(_fmt(r[f"fit_seconds_s{k}"]) for k in SESSIONS)
-        synth = f"{_fmt(r['synthesized_per_query_s3'])} / {_fmt(r['synthesized_per_query_s10'])}"
-        lines.append(f"| {r['env']} | {r['sessions']} | {errors} | {seconds} | {synth} |")
+        lines.append(f"| {r['env']} | {r['sessions']} | {errors} | {seconds} |")
     text = "\n".join(lines)
     print(text)
     if args.out:
