@@ -119,13 +119,14 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
     if successes is not None and len(successes[1]):
         out["final_success"] = float(successes[1][-min(last, len(successes[1])) :].mean())
     progress = run.progress() or {}
-    accuracy = run.accuracy()[1]
-    measured = np.flatnonzero(np.isfinite(accuracy))  # NaN: every fresh pair was a tie (e.g. a solved task)
+    # NaN or absent: no model yet (session 1), or every fresh pair was a tie (e.g. a solved task)
+    measured = [(k, float(h["eval_accuracy"])) for k, h in enumerate(progress.get("history", []), start=1)
+                if isinstance(h.get("eval_accuracy"), (int, float)) and math.isfinite(h["eval_accuracy"])]  # fmt: skip
     out["labels_used"] = progress.get("labels_used")
     out["max_feedback"] = progress.get("max_feedback")
     out["sessions"] = progress.get("sessions")
-    out["final_accuracy"] = float(accuracy[measured[-1]]) if len(measured) else None
-    out["accuracy_session"] = int(measured[-1]) + 1 if len(measured) else None
+    out["final_accuracy"] = measured[-1][1] if measured else None
+    out["accuracy_session"] = measured[-1][0] if measured else None
     return out
 
 

@@ -218,14 +218,16 @@ def test_summarize_reads_final_and_best_return_from_the_monitor_files(tmp_path):
     assert summary["final_return"] == 5.0  # the last two episodes
     assert summary["best_return"] == 45.0  # episodes 4 and 5
     assert summary["labels_used"] is None and summary["final_accuracy"] is None
-    history = [{"timesteps": t, "eval_accuracy": a} for t, a in ((10, float("nan")), (20, 0.9), (30, float("nan")))]
+    history = [{"timesteps": 5}] + [
+        {"timesteps": t, "eval_accuracy": a} for t, a in ((10, 0.8), (20, 0.9), (30, float("nan")))
+    ]
     (tmp_path / "preference").mkdir()
     (tmp_path / "preference" / "progress.json").write_text(
-        json.dumps({"labels_used": 30, "max_feedback": 50, "sessions": 3, "history": history})
+        json.dumps({"labels_used": 30, "max_feedback": 50, "sessions": 4, "history": history})
     )
     summary = plotting.summarize(tmp_path)
-    # the last session whose fresh pairs were not all ties
-    assert (summary["final_accuracy"], summary["accuracy_session"], summary["labels_used"]) == (0.9, 2, 30)
+    # the last session whose fresh pairs were not all ties; session 1 had no model to measure
+    assert (summary["final_accuracy"], summary["accuracy_session"], summary["labels_used"]) == (0.9, 3, 30)
 
 
 def test_train_ends_with_a_summary_a_person_can_read(tmp_path):
