@@ -131,9 +131,10 @@ class PreferenceCallback(BaseCallback):
         (``preference/synthesized_label_agreement``, ``preference/pseudo_label_agreement``); None: off
     :param synthesis_judge: which reward model's confidence stops SEQUEL's interpolation (Algorithm 1, line 22):
         ``"trained"`` (default) the model after this session's training, so that it has fitted the labels it judges;
-        the pairs join D_u for the following sessions. ``"paper"``: Algorithm 1's order, the model before it saw the
-        new labels; the queries were picked where that model is least sure (disagreement), so its confidence in the
-        label is below τ at the first ζ step and each query gives one pair
+        the pairs join D_u for the following sessions, and the VAE is fine-tuned after the reward training too, on
+        the background thread from the second session on (off the agent's critical path). ``"paper"``: Algorithm 1's
+        order, the model before it saw the new labels; the queries were picked where that model is least sure
+        (disagreement), so its confidence in the label is below τ at the first ζ step and each query gives one pair
     :param verbose: 0 silent, 1 one line per session
     """
 
@@ -502,27 +503,10 @@ class PreferenceCallback(BaseCallback):
         self.teacher.set_margin(float(np.mean(judged.returns())))
         self.teacher.set_progress(self.labels_used, self.max_feedback)
 
+        vae_data = self._vae_data() if self.vae is not None else None
         vae_ready = False
-        if self.vae is not None:
-            # every VAE_HELDOUT-th segment (by serial) is never trained on: the VAE's error on segments it has not seen
-            slots = self.buffer.indices()
-            held = self.buffer.serial[slots] % VAE_HELDOUT == 0
-            trained = self.buffer.get(slots[~held]) if (~held).sum() >= 2 else self.buffer.get(slots)
-            # the first fit starts from scratch and gets a larger budget; later sessions fine-tune
-            first = int(self.vae.n_updates) == 0
-            t_vae = time.perf_counter()
-            fit = self.vae.fit(
-                trained.features(),
-                trained.mask,
-                epochs=self.vae_epochs * (3 if first else 1),
-                max_steps=self.vae_max_steps * (3 if first else 1),
-            )
-            stats["vae_seconds"] = time.perf_counter() - t_vae
-            stats.update({f"vae_{k}": float(v) for k, v in fit.items()})
-            stats["vae_reconstruction_error"] = self.vae.reconstruction_error(trained.features(), trained.mask)
-            if held.sum() >= 2:
-                unseen = self.buffer.get(slots[held])
-                stats["vae_heldout_error"] = self.vae.reconstruction_error(unseen.features(), unseen.mask)
+        if vae_data is not None and self.synthesis_judge == "paper":  # Algorithm 1, line 8, before the queries
+            stats.update(self._fit_vae(*vae_data))
             vae_ready = stats["vae_reconstruction_error"] <= self.vae_max_error
 
         n_queries = min(self.queries_per_session, self.labels_left)
@@ -570,14 +554,14 @@ class PreferenceCallback(BaseCallback):
         if self.use_latent_interpolation:  # what this session synthesized: nothing unless synthesis runs below
             self.synthesized.last_stats = {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0}
             stats["synthesis_skipped"] = 0.0
-        if self.use_latent_interpolation and len(answered) and not vae_ready:
-            stats["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
-        queries = None  # the session's labeled queries to interpolate, once the reward model that judges them is ready
-        if self.use_latent_interpolation and len(answered) and vae_ready:
-            queries = (new0, new1, new_labels)
-            if self.synthesis_judge == "paper":  # Algorithm 1's order: judged by the model before it saw the labels
-                stats.update(self._synthesize(*queries))
-                queries = None
+        later = None  # "trained": VAE fit and synthesis after the reward training (in the background from session 2)
+        if self.use_latent_interpolation and self.synthesis_judge == "paper" and len(answered):
+            if vae_ready:  # Algorithm 1's order: judged by the model before it saw the labels
+                stats.update(self._synthesize(new0, new1, new_labels))
+            else:
+                stats["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
+        elif vae_data is not None:
+            later = (vae_data, (new0, new1, new_labels) if len(answered) else None)
         if self.use_latent_interpolation:
             sources.append(self.synthesized)
         if self.use_pseudo_labels:
@@ -597,17 +581,50 @@ class PreferenceCallback(BaseCallback):
         self.last_session_serial = self.buffer.total_added - 1
         self._save_dataset()  # the answers are on disk before any training starts
         if self.background_training and self.reward_model.n_updates > 0:
-            self._start_background(labeled, sources, stats, t0, queries)
+            self._start_background(labeled, sources, stats, t0, later)
             return stats
-        stats.update(self._train(labeled, sources, queries))
+        stats.update(self._train(labeled, sources, later))
         return self._finish_session(stats, sources, t0)
 
-    def _train(self, labeled: PairTensors, sources: list[UnlabeledSource], queries: tuple | None) -> dict[str, float]:
-        """Eq. 4 on D_l and D_u; then (``synthesis_judge="trained"``) the session's queries are interpolated, judged by
-        the model that has just fitted their labels, and join D_u for the next sessions."""
+    def _train(self, labeled: PairTensors, sources: list[UnlabeledSource], later: tuple | None) -> dict[str, float]:
+        """Eq. 4 on D_l and D_u; then (``synthesis_judge="trained"``) the VAE is fine-tuned and the session's queries
+        are interpolated, judged by the model that has just fitted their labels, and join D_u for the next sessions.
+        From the second session on all of it runs on the background thread, off the agent's critical path."""
         out = self.trainer.train(labeled, sources, self.crop)
-        if queries is not None:
-            out.update(self._synthesize(*queries))
+        if later is not None:
+            vae_data, queries = later
+            out.update(self._fit_vae(*vae_data))
+            if queries is not None:
+                if out["vae_reconstruction_error"] <= self.vae_max_error:
+                    out.update(self._synthesize(*queries))
+                else:
+                    out["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
+        return out
+
+    def _vae_data(self) -> tuple[Segments, Segments | None]:
+        """D_σ for the VAE: the segments it trains on, and every VAE_HELDOUT-th one (by serial), never trained on."""
+        assert self.buffer is not None
+        slots = self.buffer.indices()
+        held = self.buffer.serial[slots] % VAE_HELDOUT == 0
+        if (~held).sum() < 2 or held.sum() < 2:
+            return self.buffer.get(slots[~held] if (~held).sum() >= 2 else slots), None
+        return self.buffer.get(slots[~held]), self.buffer.get(slots[held])
+
+    def _fit_vae(self, trained: Segments, unseen: Segments | None) -> dict[str, float]:
+        """Algorithm 1, line 8: fine-tune the VAE (the first fit starts from scratch and gets a larger budget)."""
+        assert self.vae is not None
+        first = int(self.vae.n_updates) == 0
+        start = time.perf_counter()
+        fit = self.vae.fit(
+            trained.features(),
+            trained.mask,
+            epochs=self.vae_epochs * (3 if first else 1),
+            max_steps=self.vae_max_steps * (3 if first else 1),
+        )
+        out = {"vae_seconds": time.perf_counter() - start, **{f"vae_{k}": float(v) for k, v in fit.items()}}
+        out["vae_reconstruction_error"] = self.vae.reconstruction_error(trained.features(), trained.mask)
+        if unseen is not None:
+            out["vae_heldout_error"] = self.vae.reconstruction_error(unseen.features(), unseen.mask)
         return out
 
     def _synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:
@@ -631,7 +648,7 @@ class PreferenceCallback(BaseCallback):
         sources: list[UnlabeledSource],
         stats: dict[str, float],
         t0: float,
-        queries: tuple | None = None,
+        later: tuple | None = None,
     ) -> None:
         """Train on the second core while the agent keeps collecting with the published reward."""
         assert self.reward_model is not None
@@ -640,7 +657,7 @@ class PreferenceCallback(BaseCallback):
 
         def work() -> None:
             try:
-                result["stats"] = self._train(labeled, sources, queries)
+                result["stats"] = self._train(labeled, sources, later)
             except BaseException as exc:  # re-raised in the main thread at the join
                 result["error"] = exc
 

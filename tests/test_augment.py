@@ -272,5 +272,5 @@ def test_a_real_vae_and_a_model_that_fitted_the_labels_walk_more_than_one_zeta_s
     args = (features[i], mask[i], features[j], mask[j], labels, 0.9, 0.025)
     _, before = synthesize(vae, untrained, *args, generator=torch.Generator().manual_seed(0))
     _, after = synthesize(vae, trained, *args, generator=torch.Generator().manual_seed(0))
-    assert before["synthesized_per_query"] == 1.0 and before["zeta_reached"] == 0.025
+    assert before["synthesized_per_query"] == 1.0 and before["zeta_reached"] == pytest.approx(0.025)
     assert after["synthesized_per_query"] >= 2.0 and after["zeta_reached"] >= 0.05

@@ -274,3 +274,21 @@ def test_a_session_that_skips_synthesis_logs_zero_synthesized_pairs_not_the_last
     assert second["synthesis_skipped"] == 1.0
     assert (second["synthesized_pairs"], second["synthesized_per_query"], second["zeta_reached"]) == (0.0, 0.0, 0.0)
     assert second["D_u_size"] == first["D_u_size"]  # D_u keeps the earlier pairs, and says so
+
+
+@pytest.mark.parametrize("judge", ["paper", "trained"])
+def test_both_synthesis_judges_fit_the_vae_and_fill_d_u(judge, tmp_path):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(
+        augmentation="sequel", synthesis_judge=judge, max_feedback=40, queries_per_session=20, feedback_freq=256,
+        vae_max_error=1e9, vae_max_steps=5, vae_epochs=1, save_path=None, **SMALL,
+    )  # fmt: skip
+    model.learn(512, callback=cb)
+    first, second = cb.history
+    assert first["vae_seconds"] > 0 and second["vae_seconds"] > 0
+    assert first["synthesized_pairs"] > 0 and second["D_u_size"] == first["synthesized_pairs"] + second["synthesized_pairs"]
+    if judge == "paper":  # judged by the untrained model of session 1: p = 0.5 < tau at the first step
+        assert first["synthesized_per_query"] == 1.0 and first["zeta_reached"] == pytest.approx(0.025)
+    with pytest.raises(ValueError, match=r"synthesis_judge must be one of \['trained', 'paper'\]"):
+        PreferenceCallback(synthesis_judge="later")
