@@ -51,6 +51,17 @@ def _check_float(name: str, value: Any, minimum: float, strict: bool) -> float:
     return float(value)
 
 
+def _upsampler(c: int, d: int) -> nn.Sequential:
+    """The decoder's last layers, shared by both architectures: time upsampled 4x, then D features + 1 mask logit."""
+    return nn.Sequential(
+        nn.ConvTranspose1d(c, c, kernel_size=4, stride=2, padding=1),
+        nn.SiLU(),
+        nn.ConvTranspose1d(c, c, kernel_size=4, stride=2, padding=1),
+        nn.SiLU(),
+        nn.Conv1d(c, d + 1, kernel_size=3, padding=1),
+    )
+
+
 class SegmentVAE(nn.Module):
     """
     Variational autoencoder over fixed-length trajectory segments (SEQUEL, Eq. 5), with its own Adam optimizer.
@@ -63,11 +74,20 @@ class SegmentVAE(nn.Module):
 
     - input: per step the normalized features times the mask, plus the mask itself as a channel, i.e. ``D + 1``
       channels over ``L`` time steps (padding steps are all-zero, so their zero-filled features carry no weight);
-    - encoder: ``Conv1d(D+1, c, 4, stride 2)`` -> ``Conv1d(c, c, 4, stride 2)`` (time downsampled 4x) -> flatten ->
-      ``Linear(hidden_dim)`` -> ``Linear(2 * latent_dim)`` giving ``mu`` and ``logvar``;
-    - decoder: ``Linear(hidden_dim)`` -> ``Linear(c * ceil(L/4))`` -> two ``ConvTranspose1d(c, c, 4, stride 2)`` ->
-      ``Conv1d(c, D+1, 3)``, cropped to ``L`` steps: ``D`` feature means (normalized units) and one mask logit per step.
-      SiLU activations everywhere (smooth, so decoded segments vary smoothly along latent interpolations).
+    - encoder: ``Conv1d(D+1, c, 4, stride 2)`` -> ``Conv1d(c, c, 4, stride 2)`` (time downsampled 4x), then
+      ``"conv"`` (default): the input padded (as absorbing steps) to ``4 * ceil(L/4)`` steps and ``Conv1d(c,
+      2 * latent_dim, 1)``, so ``mu`` and ``logvar`` hold ``latent_dim`` channels for each group of 4 steps
+      (``z_dim = latent_dim * ceil(L/4)``); ``"dense"``: flatten -> ``Linear(hidden_dim)`` ->
+      ``Linear(2 * latent_dim)`` (``z_dim = latent_dim``);
+    - decoder: ``"conv"``: ``Conv1d(latent_dim, c, 1)``; ``"dense"``: ``Linear(hidden_dim)`` ->
+      ``Linear(c * ceil(L/4))``; then two ``ConvTranspose1d(c, c, 4, stride 2)`` -> ``Conv1d(c, D+1, 3)``, cropped to
+      ``L`` steps: ``D`` feature means (normalized units) and one mask logit per step. SiLU activations everywhere
+      (smooth, so decoded segments vary smoothly along latent interpolations).
+
+    Why the time-local latent: with one vector per segment, the fully connected layers memorize D_σ (on real
+    HalfCheetah segments the dense VAE's error on segments it was not trained on *rose* while its training error
+    fell); a latent column per 4 steps is decoded by the same convolution everywhere, so what it learns about local
+    dynamics transfers to unseen segments, and interpolating two latents blends the two segments step by step.
 
     A 1-D convolution over time shares weights across steps and sees local dynamics, which an MLP over the flattened
     segment would have to learn once per step; the strided layers keep the cost low (about 1 MFLOP per segment to
@@ -92,10 +112,9 @@ class SegmentVAE(nn.Module):
 
     :param feature_dim: size D of one step's feature vector (flattened obs + action), >= 1.
     :param segment_length: number of steps L per segment, >= 4 (the encoder downsamples time by 4).
-    :param latent_dim: size of z, >= 1. Default 16: a segment of 50 steps of low-dimensional MuJoCo state is a smooth
-        curve driven by a few factors (initial state, policy behaviour, time of termination); 16 dimensions capture
-        them while keeping the latent space small enough to be well covered by the prior, which is what makes the
-        straight-line interpolations of Eq. 6-7 stay on the data manifold.
+    :param latent_dim: latent channels per 4 steps (``"conv"``) or the size of z (``"dense"``), >= 1. Default 32
+        (conv): 32 x 13 numbers for a 50-step segment of ~15-25 features per step, a 2-3x compression per step; with
+        16 channels the held-out error stayed ~0.26 after 1,000 fitting steps on HalfCheetah, with 32 it reached 0.17.
     :param hidden_dim: width of the fully connected layers (the convolutions use ``hidden_dim // 4`` channels), >= 4.
     :param beta: weight of the KL term, >= 0. Default 0.1: with unit-variance Gaussian NLL, ``beta`` equals the
         decoder variance assumed in normalized units, i.e. a noise std of ~0.32 feature stds. ``beta = 1`` (the plain
@@ -108,6 +127,8 @@ class SegmentVAE(nn.Module):
     :param device: torch device (``"auto"`` picks CUDA when available, as in SB3).
     :param seed: seed of the private generator (weight init, shuffling, reparameterization noise), or None for a
         non-deterministic seed.
+    :param architecture: ``"conv"`` (time-local latent, the default) or ``"dense"`` (one latent vector per segment,
+        the only one of earlier versions: their files load as such).
     """
 
     feature_mean: torch.Tensor
@@ -170,13 +191,7 @@ class SegmentVAE(nn.Module):
             with torch.random.fork_rng(devices=[]):
                 self.encoder_head = nn.Conv1d(c, 2 * self.latent_dim, kernel_size=1)
                 self.decoder_head = nn.Sequential(nn.Conv1d(self.latent_dim, c, kernel_size=1), nn.SiLU())
-                self.decoder_conv = nn.Sequential(
-                    nn.ConvTranspose1d(c, c, kernel_size=4, stride=2, padding=1),
-                    nn.SiLU(),
-                    nn.ConvTranspose1d(c, c, kernel_size=4, stride=2, padding=1),
-                    nn.SiLU(),
-                    nn.Conv1d(c, d + 1, kernel_size=3, padding=1),
-                )
+                self.decoder_conv = _upsampler(c, d)
         else:
             self._build_dense(d, c)
         self._finish_init()
@@ -195,13 +210,7 @@ class SegmentVAE(nn.Module):
                 nn.Linear(self.hidden_dim, c * self._dec_steps),
                 nn.SiLU(),
             )
-            self.decoder_conv = nn.Sequential(
-                nn.ConvTranspose1d(c, c, kernel_size=4, stride=2, padding=1),
-                nn.SiLU(),
-                nn.ConvTranspose1d(c, c, kernel_size=4, stride=2, padding=1),
-                nn.SiLU(),
-                nn.Conv1d(c, d + 1, kernel_size=3, padding=1),
-            )
+            self.decoder_conv = _upsampler(c, d)
 
     def _finish_init(self) -> None:
         d = self.feature_dim
