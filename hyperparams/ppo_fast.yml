@@ -62,6 +62,15 @@ HalfCheetah-v5:
         <<: *preference
         max_feedback: 1000
 
+Walker2d-v5:
+  <<: *ppo-fast
+  n_timesteps: !!float 3e5
+  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        max_feedback: 1000
+
 # The README's first command: balancing is learned within ~50k steps on the true reward, and the episode ends when
 # the pole falls, so what the scripted teacher prefers (staying up) has to be learned through the absorbing state.
 InvertedPendulum-v5:

@@ -1,0 +1,149 @@
+"""The SEQUEL comparison, reported the rliable way: IQM with stratified-bootstrap intervals and P(X > Y).
+
+    python benchmarks/suite.py --tier sequel --jobs 2           # resumable: finished runs are skipped
+    python benchmarks/compare.py benchmarks/runs/sequel --out benchmarks/results/sequel
+
+Per env and arm (true / pref / surf / sequel / sequel_nosynth): the seeds, the interquartile mean (IQM) of the
+normalized final return ((return − random policy) / (true-reward PPO − random), final = mean of the last 20
+episodes) with a 95% stratified-bootstrap interval (seeds resampled within each env, 2,000 resamples), the labels
+spent when the seed-mean curve first reached 80% of the reference, the last reward accuracy on fresh queries, and
+the label agreement of synthesized / pseudo-labeled pairs (``true_reward="auto"``); then the probability of
+improvement P(SEQUEL > X) (Agarwal et al. 2021: the chance that a run of SEQUEL beats a run of X, ties counted
+half) with its bootstrap interval. The statistics follow "Deep RL at the edge of the statistical precipice"; they are
+computed here because rliable 1.2 does not import with pandas 3 (its dependency ``arch`` fails).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+from analyze import random_return
+from tables import write_results
+
+from sb3_sequel.plotting import Run, find_runs, summarize
+
+ARMS = ("true", "pref", "surf", "sequel", "sequel_nosynth")
+N_BOOT = 2000
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% (a fractional weight at the cut points, as rliable's trim)."""
+    x = np.sort(np.asarray(values, dtype=np.float64).ravel())
+    n = len(x)
+    if n == 0:
+        return float("nan")
+    lo, hi = 0.25 * n, 0.75 * n
+    weights = np.clip(np.minimum(np.arange(1, n + 1), hi) - np.maximum(np.arange(n), lo), 0, 1)
+    return float((weights * x).sum() / weights.sum())
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
+    """P(X > Y) over all pairs of runs, ties counted half."""
+    x, y = np.asarray(x, dtype=np.float64)[:, None], np.asarray(y, dtype=np.float64)[None, :]
+    return float(((x > y) + 0.5 * (x == y)).mean())
+
+
+def stratified_bootstrap(samples: dict[str, np.ndarray], statistic, rng: np.random.Generator, n: int = N_BOOT):
+    """95% interval of ``statistic(resampled)`` where each env's seeds are resampled with replacement."""
+    values = []
+    for _ in range(n):
+        values.append(statistic({env: v[rng.integers(0, len(v), len(v))] for env, v in samples.items()}))
+    return tuple(float(q) for q in np.percentile(values, [2.5, 97.5]))
+
+
+def labels_to(run_dirs: list[str], target: float) -> int | None:
+    """Labels spent when the seed-mean true return (at the sessions' timesteps) first reached ``target``."""
+    curves = []
+    for path in run_dirs:
+        run = Run(path, "", "", "", None)
+        steps, returns = run.returns(smooth=20)
+        history = (run.progress() or {}).get("history", [])
+        if not len(steps) or not history:
+            return None
+        curves.append([(h["labels_used"], float(np.interp(h["timesteps"], steps, returns))) for h in history])
+    for k in range(min(len(c) for c in curves)):
+        if np.mean([c[k][1] for c in curves]) >= target:
+            return int(curves[0][k][0])
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("suite", help="the sequel tier's output folder (benchmarks/runs/sequel)")
+    parser.add_argument("--out", default=None, help="folder for sequel.csv and sequel.md")
+    args = parser.parse_args(argv)
+    logs = os.path.join(args.suite, "logs")
+    runs: dict[tuple[str, str], dict[int, str]] = {}
+    for run in find_runs([logs]):
+        env, tag = os.path.relpath(run.path, logs).split(os.sep)[:2]
+        runs.setdefault((env, tag), {})[int(run.seed)] = run.path
+    rng = np.random.default_rng(0)
+    rows, lines = [], []
+    for env in sorted({env for env, _ in runs}):
+        reference = runs.get((env, "true"), {})
+        if not reference:
+            continue
+        rnd = random_return(env)
+        ref = float(np.mean([summarize(p)["final_return"] for p in reference.values()]))
+        normalized: dict[str, np.ndarray] = {}
+        for tag in ARMS:
+            paths = runs.get((env, tag), {})
+            if not paths:
+                continue
+            summaries = [summarize(paths[s]) for s in sorted(paths)]
+            scores = np.array([(s["final_return"] - rnd) / (ref - rnd) for s in summaries])
+            normalized[tag] = scores
+            low, high = stratified_bootstrap({"seeds": scores}, lambda d: iqm(d["seeds"]), rng)
+            agreement = {}
+            for key in ("synthesized_label_agreement", "pseudo_label_agreement"):
+                vals = []
+                for p in paths.values():
+                    hist = (Run(p, env, "", tag, None).progress() or {}).get("history", [])
+                    vals += [h[key] for h in hist if key in h and np.isfinite(h[key])]
+                agreement[key] = round(float(np.mean(vals)), 3) if vals else None
+            accuracy = [s["final_accuracy"] for s in summaries if s["final_accuracy"] is not None]
+            rows.append({
+                "env": env, "arm": tag, "seeds": len(scores), "iqm_normalized": round(iqm(scores), 3),
+                "ci95_low": round(low, 3), "ci95_high": round(high, 3),
+                "final_return_mean": round(float(np.mean([s["final_return"] for s in summaries])), 1),
+                "labels_to_80": None if tag == "true" else labels_to(list(paths.values()), rnd + 0.8 * (ref - rnd)),
+                "reward_accuracy": round(float(np.mean(accuracy)), 3) if accuracy else None,
+                **agreement,
+            })  # fmt: skip
+        if "sequel" in normalized:
+            for other in ("pref", "surf", "sequel_nosynth"):
+                if other in normalized:
+                    x, y = normalized["sequel"], normalized[other]
+                    p = probability_of_improvement(x, y)
+                    low, high = stratified_bootstrap(
+                        {"x": x, "y": y}, lambda d: probability_of_improvement(d["x"], d["y"]), rng
+                    )
+                    lines.append(f"- {env}: P(SEQUEL > {other}) = {p:.2f} [{low:.2f}, {high:.2f}] "
+                                 f"({len(x)} and {len(y)} seeds)")  # fmt: skip
+    if not rows:
+        print("no env has a true-reward reference yet", file=sys.stderr)
+        return 1
+    table = [
+        "| env | arm | seeds | IQM normalized return [95% CI] | final true return (mean) | labels to 80% | reward accuracy "
+        "| synthesized-label agreement | pseudo-label agreement |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        cells = [r["env"], r["arm"], str(r["seeds"]), f"{r['iqm_normalized']:.2f} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]",
+                 f"{r['final_return_mean']}", "" if r["arm"] == "true" else str(r["labels_to_80"] or "not reached"),
+                 "" if r["reward_accuracy"] is None else f"{100 * r['reward_accuracy']:.1f}%",
+                 "" if r["synthesized_label_agreement"] is None else f"{100 * r['synthesized_label_agreement']:.1f}%",
+                 "" if r["pseudo_label_agreement"] is None else f"{100 * r['pseudo_label_agreement']:.1f}%"]  # fmt: skip
+        table.append("| " + " | ".join(cells) + " |")
+    text = "\n".join([*table, "", *lines])
+    print(text)
+    if args.out:
+        write_results(args.out, "sequel", rows, text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
