@@ -30,14 +30,11 @@ N_BOOT = 2000
 
 
 def iqm(values: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50% (a fractional weight at the cut points, as rliable's trim)."""
-    x = np.sort(np.asarray(values, dtype=np.float64).ravel())
-    n = len(x)
-    if n == 0:
-        return float("nan")
-    lo, hi = 0.25 * n, 0.75 * n
-    weights = np.clip(np.minimum(np.arange(1, n + 1), hi) - np.maximum(np.arange(n), lo), 0, 1)
-    return float((weights * x).sum() / weights.sum())
+    """Interquartile mean: the mean after cutting 25% of the runs at each end (scipy's trim_mean, as rliable)."""
+    from scipy.stats import trim_mean
+
+    x = np.asarray(values, dtype=np.float64).ravel()
+    return float(trim_mean(x, 0.25)) if len(x) else float("nan")
 
 
 def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
