@@ -76,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[tuple[str, str], dict[int, str]] = {}
     for run in find_runs([logs]):
         env, tag = os.path.relpath(run.path, logs).split(os.sep)[:2]
+        if not os.path.isfile(os.path.join(run.path, f"{run.env}.zip")):
+            continue  # a run that was stopped before its end (RL Zoo saves the final agent last)
         runs.setdefault((env, tag), {})[int(run.seed)] = run.path
     rng = np.random.default_rng(0)
     rows, lines = [], []
