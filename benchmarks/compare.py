@@ -138,9 +138,7 @@ def main(argv: list[str] | None = None) -> int:
                  "" if r["pseudo_label_agreement"] is None else f"{100 * r['pseudo_label_agreement']:.1f}%"]  # fmt: skip
         table.append("| " + " | ".join(cells) + " |")
     text = "\n".join([*table, "", *lines])
-    print(text)
-    if args.out:
-        write_results(args.out, "sequel", rows, text)
+    write_results(args.out, "sequel", rows, text)
     return 0
 
 

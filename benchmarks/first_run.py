@@ -86,9 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     ok = all(verdicts.values()) if args.env is None else verdicts.get(args.env, False)
     text = "\n".join(lines)
-    print(text)
-    if args.out:
-        write_results(args.out, "first_run", rows, text)
+    write_results(args.out, "first_run", rows, text)
     return 0 if ok else 1
 
 

@@ -40,9 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         cells = " | ".join("–" if r[k] is None else str(r[k]) for k in KEYS)
         lines.append(f"| {r['judge']} | {r['session']} | {r['timesteps']} | {cells} |")
     text = "\n".join(lines)
-    print(text)
-    if args.out:
-        write_results(args.out, "judge", rows, text)
+    write_results(args.out, "judge", rows, text)
     return 0
 
 

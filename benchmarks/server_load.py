@@ -96,9 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["| request | connection | n | p50 ms | p99 ms | requests/s |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['request']} | {r['connection']} | {r['n']} | {r['p50_ms']} | {r['p99_ms']} | {r['requests_per_s']} |"
               for r in rows]  # fmt: skip
-    print("\n".join(lines))
-    if args.out:
-        write_results(args.out, "server_load", rows, "\n".join(lines))
+    write_results(args.out, "server_load", rows, "\n".join(lines))
     return 0
 
 

@@ -7,8 +7,11 @@ import os
 from typing import Any
 
 
-def write_results(out: str, name: str, rows: list[dict[str, Any]], text: str) -> None:
-    """Write ``<out>/<name>.csv`` from ``rows`` and ``<out>/<name>.md`` holding ``text``."""
+def write_results(out: str | None, name: str, rows: list[dict[str, Any]], text: str) -> None:
+    """Print ``text``; with ``out``, write ``<out>/<name>.csv`` from ``rows`` and ``<out>/<name>.md`` holding ``text``."""
+    print(text)
+    if out is None:
+        return
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, f"{name}.csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))

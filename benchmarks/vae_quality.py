@@ -50,9 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         seconds = " | ".join(_fmt(r[f"fit_seconds_s{k}"]) for k in SESSIONS)
         lines.append(f"| {r['env']} | {r['sessions']} | {errors} | {seconds} |")
     text = "\n".join(lines)
-    print(text)
-    if args.out:
-        write_results(args.out, "vae_quality", rows, text)
+    write_results(args.out, "vae_quality", rows, text)
     return 0
 
 
