@@ -72,8 +72,8 @@ def write_checkpoint(
     under ``"previous"``; files of older generations are deleted only after the manifest was renamed into place.
     """
     os.makedirs(folder, exist_ok=True)
-    try:
-        previous = read_manifest(folder, missing_ok=True)
+    try:  # not re-hashed here (a replay buffer can be large): reading it back (resume) checks the checksums
+        previous = read_manifest(folder, missing_ok=True, verify=False)
     except ValueError:  # a damaged checkpoint: start a new generation next to it, keep nothing of it
         previous = None
     generation = 0 if previous is None else int(previous["generation"]) + 1
