@@ -812,7 +812,7 @@ class PreferenceCallback(BaseCallback):
                 continue
             data.save(base)
         progress_path = os.path.join(folder, "progress.json")
-        if _stored_labels_used(progress_path) > self.labels_used:
+        if _stored_count(progress_path, "labels_used") > self.labels_used:
             kept.append("progress.json")
         else:
             self._save_progress(folder)
@@ -995,18 +995,15 @@ class PreferenceCallback(BaseCallback):
 
 
 # ------------------------------------------------------------------------------------------ what is on disk
-def _stored_queries(base: str) -> int:
-    """Queries of the dataset at ``base`` as its JSON half says (0 when there is none or it cannot be read)."""
-    try:
-        with open(base + ".json") as f:
-            return int(json.load(f).get("n_queries", 0))
-    except (OSError, ValueError, TypeError, AttributeError):
-        return 0
-
-
-def _stored_labels_used(path: str) -> int:
+def _stored_count(path: str, key: str) -> int:
+    """The integer ``key`` of the JSON file at ``path`` (0 when there is none or it cannot be read)."""
     try:
         with open(path) as f:
-            return int(json.load(f).get("labels_used", 0))
+            return int(json.load(f).get(key, 0))
     except (OSError, ValueError, TypeError, AttributeError):
         return 0
+
+
+def _stored_queries(base: str) -> int:
+    """Queries of the dataset at ``base`` as its JSON half says."""
+    return _stored_count(base + ".json", "n_queries")
