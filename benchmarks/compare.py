@@ -3,6 +3,9 @@
     python benchmarks/suite.py --tier sequel --jobs 2           # resumable: finished runs are skipped
     python benchmarks/compare.py benchmarks/runs/sequel --out benchmarks/results/sequel
 
+An env found in ``--out``'s existing table but not among the runs keeps its rows (its seeds were run in an earlier
+sitting); an env found in both is replaced by the new runs.
+
 Per env and arm (true / pref / surf / sequel / sequel_nosynth): the seeds, the interquartile mean (IQM) of the
 normalized final return ((return − random policy) / (true-reward PPO − random), final = mean of the last 20
 episodes) with a 95% stratified-bootstrap interval (seeds resampled within each env, 2,000 resamples), the labels
@@ -67,10 +70,32 @@ def labels_to(run_dirs: list[str], target: float) -> int | None:
     return None
 
 
+def keep_other_envs(out: str, rows: list[dict], table: list[str], lines: list[str]) -> tuple[list[dict], list[str], list[str]]:
+    """Add the rows and lines of ``<out>/sequel.{csv,md}`` whose env this suite did not run: one env's seeds may be
+    run in one sitting and another's later (the run folders need not be kept); an env run again replaces its rows."""
+    import csv
+
+    envs = {r["env"] for r in rows}
+    path = os.path.join(out, "sequel.csv")
+    if not os.path.isfile(path):
+        return rows, table, lines
+    with open(path, newline="") as f:
+        old = [r for r in csv.DictReader(f) if r["env"] not in envs]
+    kept_envs = {r["env"] for r in old}
+    with open(os.path.join(out, "sequel.md")) as f:
+        md = f.read().splitlines()
+    old_table = [ln for ln in md if any(ln.startswith(f"| {e} |") for e in kept_envs)]
+    old_lines = [ln for ln in md if any(ln.startswith(f"- {e}:") for e in kept_envs)]
+    parsed = [{k: (v if v != "" else None) for k, v in r.items()} for r in old]
+    return parsed + rows, table[:2] + old_table + table[2:], old_lines + lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("suite", help="the sequel tier's output folder (benchmarks/runs/sequel)")
     parser.add_argument("--out", default=None, help="folder for sequel.csv and sequel.md")
+    parser.add_argument("--replace", action="store_true",
+                        help="drop the envs of an existing sequel.csv that this suite did not run (default: kept)")
     args = parser.parse_args(argv)
     logs = os.path.join(args.suite, "logs")
     runs: dict[tuple[str, str], dict[int, str]] = {}
@@ -137,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
                  "" if r["synthesized_label_agreement"] is None else f"{100 * r['synthesized_label_agreement']:.1f}%",
                  "" if r["pseudo_label_agreement"] is None else f"{100 * r['pseudo_label_agreement']:.1f}%"]  # fmt: skip
         table.append("| " + " | ".join(cells) + " |")
+    if args.out and not args.replace:
+        rows, table, lines = keep_other_envs(args.out, rows, table, lines)
     text = "\n".join([*table, "", *lines])
     write_results(args.out, "sequel", rows, text)
     return 0

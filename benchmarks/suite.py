@@ -7,6 +7,9 @@ Tiers (the same script, sized for the machine):
 - ``sequel``: the SEQUEL comparison: HalfCheetah-v5 and Walker2d-v5 × true / pref / SURF / SEQUEL / SEQUEL without
   synthesis (VAE fitted, gate closed) × 5 seeds, 3e5 steps, the paper's schedule, ``hyperparams/ppo_fast.yml``;
   runs in seed order, so an interrupted suite has whole seeds; ``benchmarks/compare.py`` reports it.
+- ``agreement``: SEQUEL and SURF on HalfCheetah-v5 and Hopper-v5 with the ``sequel`` tier's commands, seeds 0-2,
+  for the per-session synthesis / pseudo-label table of ``benchmarks/agreement.py`` (Walker2d-v5 comes from the
+  ``sequel`` tier itself).
 - ``first``: the README's first command (Hopper-v5, SEQUEL, ``hyperparams/ppo_fast.yml``, 3e5 steps) and true-reward
   PPO with the same settings, seeds 0-2; ``benchmarks/first_run.py`` checks the README's claims on them.
 
@@ -47,7 +50,7 @@ import time
 from typing import Any
 
 METHODS = ("true", "pref", "surf", "sequel")
-TIERS = ("first", "quick", "vae", "sequel", "full", "ablation", "socialnav")
+TIERS = ("first", "quick", "vae", "sequel", "agreement", "full", "ablation", "socialnav")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MUJOCO = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 #: envs of the ``vae`` tier (the SEQUEL issue's targets, then the others reported)
@@ -114,6 +117,15 @@ def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
                 for tag, (method, pref) in variants.items():
                     extra = conf if method == "true" else [*conf, "--max-feedback", "1000"]
                     runs.append(dict(env=env, method=method, seed=seed, n=300_000, pref=pref, extra=extra, tag=tag))
+    elif tier == "agreement":
+        # per-session synthesis and pseudo-label statistics (benchmarks/agreement.py) on the envs the sequel tier does
+        # not run: SEQUEL and SURF with exactly the sequel tier's commands, seeds 0-2
+        conf = ["--conf-file", os.path.join(ROOT, "hyperparams", "ppo_fast.yml"), "--max-feedback", "1000"]
+        schedule = ["feedback_freq:20000", "queries_per_session:50", "true_reward:auto"]
+        for seed in range(3):
+            for env in envs or ("HalfCheetah-v5", "Hopper-v5"):
+                for method in ("sequel", "surf"):
+                    runs.append(dict(env=env, method=method, seed=seed, n=300_000, pref=schedule, extra=conf, tag=method))
     elif tier == "vae":
         # the segment VAE on real segments of a learning policy, at the paper's schedule (a session every 20k steps,
         # 50 queries): benchmarks/vae_quality.py reads its held-out error at sessions 1, 3 and 10
@@ -246,15 +258,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     args = parser.parse_args(argv)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "runs", args.tier)
-    if args.envs and args.tier not in ("quick", "first", "vae", "sequel"):
-        parser.error("--envs applies to --tier quick, first, vae and sequel only")
+    if args.envs and args.tier not in ("quick", "first", "vae", "sequel", "agreement"):
+        parser.error("--envs applies to --tier quick, first, vae, sequel and agreement only")
     runs = tier_runs(args.tier, args.envs)
     if args.only:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
     todo = [r for r in runs if not os.path.exists(os.path.join(out, "status", run_name(r) + ".json"))]
     # the slowest runs first, so that the last ones to finish are short
     todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
-    if args.tier == "sequel":  # whole seeds first: an interrupted suite still compares every arm on the same seeds
+    if args.tier in ("sequel", "agreement"):  # whole seeds first: an interrupted suite still compares every arm on the same seeds
         todo.sort(key=lambda r: r["seed"])
     # SocialNav: the mistake teacher's runs, then the reference, then the other teachers
     rank = {"mistake": 0, "true": 1, **{t: 2 + k for k, t in enumerate(SOCIALNAV_TEACHERS[1:])}}

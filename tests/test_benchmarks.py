@@ -30,3 +30,40 @@ def test_stratified_bootstrap_resamples_within_each_group():
     assert 1.0 <= low < 2.0 < high <= 3.0  # only b varies, within its own values
     constant = stratified_bootstrap({"a": np.full(4, 5.0)}, lambda d: d["a"].mean(), rng, n=50)
     assert constant == pytest.approx((5.0, 5.0))
+
+
+def test_agreement_groups_sessions_and_weights_agreement_by_pairs_added():
+    from agreement import group_stats
+
+    history = [
+        {"synthesized_pairs": 50.0, "synthesized_per_query": 1.0, "zeta_reached": 0.025, "synthesis_skipped": 0.0,
+         "synthesized_label_agreement": 0.5},
+        {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0, "synthesis_skipped": 1.0},
+        {"synthesized_pairs": 100.0, "synthesized_per_query": 2.0, "zeta_reached": 0.05, "synthesis_skipped": 0.0,
+         "synthesized_label_agreement": 0.9},
+        {"synthesized_pairs": 300.0, "synthesized_per_query": 6.0, "zeta_reached": 0.15, "synthesis_skipped": 0.0,
+         "synthesized_label_agreement": 0.98},
+    ]  # fmt: skip
+    early = group_stats([history], 1, 2)
+    assert early["sessions"] == 2 and early["synthesized_per_query"] == 0.5 and early["synthesis_skipped"] == 0.5
+    assert early["synthesized_label_agreement"] == 0.5  # the skipped session adds no pair and no weight
+    late = group_stats([history, history[:3]], 3, None)
+    assert late["sessions"] == 3
+    assert late["synthesized_per_query"] == pytest.approx((2 + 6 + 2) / 3, abs=1e-3)
+    # weighted by pairs: (100·0.9 + 300·0.98 + 100·0.9) / 500
+    assert late["synthesized_label_agreement"] == pytest.approx(0.948, abs=1e-3)
+    assert late["pseudo_label_acceptance"] is None
+
+
+def test_compare_keeps_the_rows_of_envs_run_in_an_earlier_sitting(tmp_path):
+    from compare import keep_other_envs
+
+    (tmp_path / "sequel.csv").write_text("env,arm,seeds,iqm_normalized\nA-v0,pref,5,0.8\nB-v0,pref,5,0.1\n")
+    (tmp_path / "sequel.md").write_text("| env | arm |\n|---|---|\n| A-v0 | pref |\n| B-v0 | pref |\n\n"
+                                        "- A-v0: P(SEQUEL > pref) = 0.6\n- B-v0: P(SEQUEL > pref) = 0.1\n")
+    rows = [{"env": "B-v0", "arm": "pref", "seeds": 5, "iqm_normalized": 0.9}]
+    table = ["| env | arm |", "|---|---|", "| B-v0 | pref |"]
+    rows, table, lines = keep_other_envs(str(tmp_path), rows, table, ["- B-v0: P(SEQUEL > pref) = 0.7"])
+    assert [(r["env"], str(r["iqm_normalized"])) for r in rows] == [("A-v0", "0.8"), ("B-v0", "0.9")]
+    assert table == ["| env | arm |", "|---|---|", "| A-v0 | pref |", "| B-v0 | pref |"]
+    assert lines == ["- A-v0: P(SEQUEL > pref) = 0.6", "- B-v0: P(SEQUEL > pref) = 0.7"]
