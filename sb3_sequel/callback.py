@@ -412,8 +412,9 @@ class PreferenceCallback(BaseCallback):
             )
         self.save_path = self._resolve_save_path()
         if self.resume_from is None and self.save_path is not None and not self._resumed:
+            # answers on disk that this callback does not hold (a learn() called again holds its own)
             held = _stored_queries(os.path.join(self.save_path, "preferences"))
-            if held:
+            if held > len(self.dataset):
                 raise ValueError(
                     f"save_path {self.save_path!r} already holds a preference run with {held} answers: continue it "
                     "with PreferenceCallback.load(save_path) (or resume_from=save_path), or choose another save_path"

@@ -130,8 +130,8 @@ def _resolve_entry(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     from sb3_sequel import hyperparams
 
     if args.conf_file is not None:
-        entry = _load_entry(args.conf_file, args.env)
-        print(f"sb3-sequel: hyperparameters: {args.conf_file} [{args.env}]")
+        entry, key = _load_entry(args.conf_file, args.env)
+        print(f"sb3-sequel: hyperparameters: {args.conf_file} [{key}]")
         return args.conf_file, entry
     ours = our_conf_file(args.algo)
     try:
@@ -151,7 +151,8 @@ def _resolve_entry(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     return hyperparams.write_entry(os.path.join(args.log_folder, "hyperparams", name), args.env, entry, source), entry
 
 
-def _load_entry(conf_file: str, env_id: str) -> dict[str, Any]:
+def _load_entry(conf_file: str, env_id: str) -> tuple[dict[str, Any], str]:
+    """The entry of ``env_id`` in ``conf_file``, else its ``default`` entry (as RL Zoo's), and the key used."""
     import yaml
 
     try:
@@ -164,9 +165,9 @@ def _load_entry(conf_file: str, env_id: str) -> dict[str, Any]:
     if not isinstance(entries, dict):
         raise CLIError(f"{conf_file} must map env ids to settings")
     if env_id in entries:
-        return dict(entries[env_id])
+        return dict(entries[env_id]), env_id
     if "default" in entries:
-        return dict(entries["default"])
+        return dict(entries["default"]), "default"
     envs = sorted(k for k in entries if not str(k).startswith("x-"))
     close = difflib.get_close_matches(env_id, envs, n=1)
     hint = f" (did you mean {close[0]}?)" if close else ""

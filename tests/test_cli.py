@@ -359,3 +359,23 @@ def test_variant_lines_are_named_after_their_method():
     assert plotting._line_label("surf_tau0.9") == "SURF (tau0.9)"
     assert plotting._line_label("sequel:sac") == "SEQUEL (SAC)"
     assert plotting._line_label("custom_thing") == "custom_thing"
+
+
+def test_a_conf_file_default_entry_is_used_for_an_env_it_does_not_list(tmp_path):
+    conf = tmp_path / "mine.yml"
+    conf.write_text(
+        "default:\n  policy: MlpPolicy\n  n_timesteps: 512\n  n_steps: 256\n  batch_size: 64\n  n_epochs: 1\n"
+        "  gamma: 0.9\n  policy_kwargs: 'dict(net_arch=[16])'\n  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper\n"
+        "  callback:\n    - sb3_sequel.PreferenceCallback:\n        feedback_freq: 256\n        queries_per_session: 7\n"
+        "        hidden_sizes: [16]\n        eval_queries: 0\n        min_segments: 4\n"
+    )
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert cli.main(["train", "--no-progress", "--env", "CartPole-v1", "--method", "pref", "--conf-file",
+                         str(conf), "-f", str(tmp_path / "logs")]) == 0  # fmt: skip
+    assert f"sb3-sequel: hyperparameters: {conf} [default]" in out.getvalue()
+    run_dir = re.findall(r"^Run directory: (.+)$", out.getvalue(), re.M)[-1]
+    config = dict(zoo.load_run_file(os.path.join(run_dir, "CartPole-v1", "config.yml")))
+    assert config["gamma"] == 0.9 and config["n_epochs"] == 1
+    progress = json.loads((Path(run_dir) / "preference" / "progress.json").read_text())
+    assert progress["labels_used"] == 14  # two sessions of the default entry's 7 queries in 512 steps

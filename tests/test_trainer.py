@@ -94,3 +94,52 @@ def test_reward_fit_refuses_a_dataset_with_nan_and_drops_it_on_request(tmp_path,
     model = RewardModel.load(out)
     assert all(torch.isfinite(p).all() for p in model.ensemble.parameters()) and model.n_updates > 0
     assert len(PreferenceDataset.load(tmp_path / "prefs", drop_invalid=True)) == 11
+
+
+def _by_feature(feature, n=64, length=10, seed=0):
+    """Pairs whose label says: more of ``feature`` is better (the other features are noise)."""
+    rng = np.random.default_rng(seed)
+    f0 = rng.normal(size=(n, length, 5)).astype(np.float32)
+    f1 = rng.normal(size=(n, length, 5)).astype(np.float32)
+    labels = (f1[..., feature].sum(1) > f0[..., feature].sum(1)).astype(np.float32)
+    mask = np.ones((n, length), dtype=np.float32)
+    return PairTensors.from_numpy(f0, mask, f1, mask.copy(), labels)
+
+
+def _feature_effect(model, feature):
+    """Predicted reward of +1 minus -1 on ``feature`` (all else 0), ensemble mean."""
+    obs = np.zeros((2, 3), np.float32)
+    act = np.zeros((2, 2), np.float32)
+    (obs if feature < 3 else act)[:, feature % 3] = [1.0, -1.0]
+    r = model.predict_reward(obs, act)
+    return float(r[0] - r[1])
+
+
+class _FixedSource:
+    """An unlabeled source serving fixed pairs (what D_u is to the trainer)."""
+
+    def __init__(self, pairs):
+        self.pairs = pairs
+
+    def batch(self, model, size):
+        return self.pairs.gather(model.member_indices(len(self.pairs), size))
+
+
+@pytest.mark.parametrize("lambda_u", [0.0, 1.0])
+def test_the_unlabeled_loss_trains_the_model_with_weight_lambda_u(lambda_u):
+    # D_l: equal-preference answers only, which carry no direction; D_u says feature 1 is better. With λ = 1 the
+    # model learns feature 1 from D_u alone; with λ = 0, D_u must not move it (its loss is still reported)
+    labeled = _by_feature(0)
+    labeled.labels.fill_(0.5)
+    model = RewardModel(3, 2, hidden_sizes=[32], seed=0, batch_size=32, lr=3e-3)
+    trainer = RewardTrainer(model, segment_length=10, max_steps=60, min_steps=60, target_accuracy=2.0, mu=1,
+                            lambda_u=lambda_u)  # fmt: skip
+    out = trainer.train(labeled, [_FixedSource(_by_feature(1))])
+    effect = _feature_effect(model, 1)
+    # the reported loss is Eq. 4 averaged over members: L_l + λ·L_u
+    assert out["loss"] == pytest.approx(out["loss_labeled"] + lambda_u * out["loss_unlabeled"], rel=0.02)
+    # measured on seeds 0-4 of this setup: λ = 1 gives 0.38-0.55, λ = 0 gives |effect| ≤ 0.02
+    if lambda_u:
+        assert effect > 0.25, effect
+    else:
+        assert abs(effect) < 0.1, effect

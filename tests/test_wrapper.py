@@ -224,3 +224,26 @@ def test_render_states_are_recorded_into_segments_only_when_asked():
     assert plain.recorder.buffer.states is None
     with pytest.raises(ValueError, match="record_render_states"):
         PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Hopper-v5")]), record_render_states=True)
+
+
+def test_a_time_limit_is_recorded_as_truncation_and_a_fall_as_termination():
+    # Pendulum never terminates: every episode ends at its 30-step limit, so with 20-step segments the last 10 steps
+    # of each episode are a partial window that must be dropped, never padded as if the pendulum had stopped
+    limit = DummyVecEnv([lambda: gym.make("Pendulum-v1", max_episode_steps=30) for _ in range(2)])
+    wrapper = PreferenceRewardWrapper(limit)
+    buf = SegmentBuffer(100, 20, wrapper.flattener.obs_dim, wrapper.flattener.act_dim)
+    wrapper.recorder = SegmentRecorder(2, buf)
+    _rollout(wrapper, 90)  # 3 episodes per env: one full window each, the 10-step rests dropped
+    segs = buf.all()
+    assert len(segs) == 6 and segs.mask.all()
+    # CartPole under random actions falls within ~20 steps: those windows end in absorbing padding
+    fall = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("CartPole-v1")]))
+    fall_buf = SegmentBuffer(100, 50, fall.flattener.obs_dim, fall.flattener.act_dim)
+    fall.recorder = SegmentRecorder(1, fall_buf)
+    _rollout(fall, 200)
+    fallen = fall_buf.all()
+    padded = fallen.mask[(~fallen.mask).any(axis=1)]
+    assert len(padded) >= 5
+    # a terminated window: its real steps, then absorbing steps to the end (never a real step after padding)
+    ends = padded.sum(axis=1)
+    np.testing.assert_array_equal(padded, np.arange(50)[None, :] < ends[:, None])
