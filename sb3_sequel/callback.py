@@ -965,6 +965,7 @@ class PreferenceCallback(BaseCallback):
         self.next_session_at = int(latest["next_session_at"])
         self.last_session_serial = int(latest.get("last_session_serial", -1))
         self.history = list(progress["history"])
+        self._count_unrecorded_sessions()
         if self.reward_model.n_updates > 0:
             self.wrapper.set_reward_model(self.reward_model)
         if self.model.num_timesteps < progress["num_timesteps"]:
@@ -972,6 +973,25 @@ class PreferenceCallback(BaseCallback):
             self.model.num_timesteps = int(progress["num_timesteps"])
         self._resumed = True
         self._restore_pending = False
+
+    def _count_unrecorded_sessions(self) -> None:
+        """Count the sessions whose answers reached the disk but whose progress did not (a kill between the two
+        writes): the budget and the schedule include them, so their queries are never asked again.
+
+        Each stored answer carries its 0-based session and the timestep it was asked at; a session asks
+        ``min(queries_per_session, labels left)`` queries (its skipped ones are not stored, but were asked).
+        """
+        parts = [d.arrays() for d in (self.dataset, self.holdout) if d is not None and len(d)]
+        if not parts:
+            return
+        sessions = np.concatenate([a["sessions"] for a in parts])
+        timesteps = np.concatenate([a["timesteps"] for a in parts])
+        for session in range(self.n_sessions, int(sessions.max()) + 1):
+            self.labels_used += min(self.queries_per_session, self.labels_left)
+            self.n_sessions = session + 1
+            asked_at = timesteps[sessions == session]
+            if len(asked_at):
+                self.next_session_at = max(self.next_session_at, int(asked_at.max()) + self.feedback_freq)
 
     @classmethod
     def load(

@@ -77,6 +77,8 @@ def write_checkpoint(
     except ValueError:  # a damaged checkpoint: start a new generation next to it, keep nothing of it
         previous = None
     generation = 0 if previous is None else int(previous["generation"]) + 1
+    for stale in glob.glob(os.path.join(folder, ".tmp-*")):  # left by a process killed inside an earlier write
+        os.unlink(stale)
     files: dict[str, str] = {}
     buf = io.BytesIO()
     torch.save(state, buf)
