@@ -94,8 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("suite", help="the sequel tier's output folder (benchmarks/runs/sequel)")
     parser.add_argument("--out", default=None, help="folder for sequel.csv and sequel.md")
-    parser.add_argument("--replace", action="store_true",
-                        help="drop the envs of an existing sequel.csv that this suite did not run (default: kept)")
+    parser.add_argument(
+        "--replace",
+        action="store_true",
+        help="drop the envs of an existing sequel.csv that this suite did not run (default: kept)",
+    )
     args = parser.parse_args(argv)
     logs = os.path.join(args.suite, "logs")
     runs: dict[tuple[str, str], dict[int, str]] = {}

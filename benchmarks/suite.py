@@ -266,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     todo = [r for r in runs if not os.path.exists(os.path.join(out, "status", run_name(r) + ".json"))]
     # the slowest runs first, so that the last ones to finish are short
     todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
-    if args.tier in ("sequel", "agreement"):  # whole seeds first: an interrupted suite still compares every arm on the same seeds
+    # whole seeds first: an interrupted suite still compares every arm on the same seeds
+    if args.tier in ("sequel", "agreement"):
         todo.sort(key=lambda r: r["seed"])
     # SocialNav: the mistake teacher's runs, then the reference, then the other teachers
     rank = {"mistake": 0, "true": 1, **{t: 2 + k for k, t in enumerate(SOCIALNAV_TEACHERS[1:])}}

@@ -33,7 +33,7 @@ from sb3_sequel.teachers.scripted import ScriptedTeacher
 from sb3_sequel.trainer import PairTensors, RewardTrainer, UnlabeledSource
 from sb3_sequel.true_reward import TRUE_REWARDS, FeatureReward, label_agreement, segment_returns
 from sb3_sequel.true_reward import for_env as true_reward_for
-from sb3_sequel.utils import atomic_write_json, check_choice, check_range, resolve_device
+from sb3_sequel.utils import atomic_write_json, check_bool, check_choice, check_range, resolve_device
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
 AUGMENTATIONS = ("none", "surf", "sequel")
@@ -236,8 +236,7 @@ class PreferenceCallback(BaseCallback):
             ("temporal_crop", temporal_crop),
             ("latent_interpolation", latent_interpolation),
         ):
-            if value is not None and not isinstance(value, bool):
-                raise ValueError(f"{name} must be True, False or None, got {value!r}")
+            check_bool(name, value, allow_none=True)
         self.use_pseudo_labels = use_pl if pseudo_labels is None else pseudo_labels
         self.use_temporal_crop = use_crop if temporal_crop is None else temporal_crop
         self.use_latent_interpolation = use_interp if latent_interpolation is None else latent_interpolation
@@ -300,6 +299,8 @@ class PreferenceCallback(BaseCallback):
         self.vae_max_error = float(vae_max_error)
         self.eval_queries = int(eval_queries)
         self.holdout_fraction = float(holdout_fraction)
+        check_bool("relabel_buffer", relabel_buffer)
+        check_bool("background_training", background_training)
         self.relabel_buffer = bool(relabel_buffer)
         self.background_training = bool(background_training)
         if background_lag is not None:

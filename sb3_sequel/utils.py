@@ -48,6 +48,15 @@ def check_choice(name: str, value: Any, allowed: Iterable[Any]) -> None:
         raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
 
 
+def check_bool(name: str, value: Any, allow_none: bool = False) -> None:
+    """Raise ValueError naming ``name`` unless ``value`` is True or False (or None with ``allow_none``): a string such
+    as ``"false"`` from a YAML file must not switch a flag on by being truthy."""
+    if isinstance(value, (bool, np.bool_)) or (allow_none and value is None):
+        return
+    allowed = "True, False or None" if allow_none else "True or False"
+    raise ValueError(f"{name} must be {allowed}, got {value!r}")
+
+
 def check_range(
     name: str,
     value: Any,

@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 from sb3_sequel.reward_model import RewardModel
 from sb3_sequel.segments import SegmentRecorder
 from sb3_sequel.spaces import SpaceFlattener
-from sb3_sequel.utils import atomic_write_bytes, safe_torch_load
+from sb3_sequel.utils import atomic_write_bytes, check_bool, safe_torch_load
 
 
 class EnvWorkerDiedError(RuntimeError):
@@ -59,6 +59,9 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         check_finite: bool = True,
         record_render_states: bool = False,
     ) -> None:
+        for name, flag in (("training", training), ("check_finite", check_finite),
+                           ("record_render_states", record_render_states)):  # fmt: skip
+            check_bool(name, flag)
         if isinstance(venv, str):
             env_id = venv
             try:

@@ -200,13 +200,19 @@ def test_synthesized_pool_is_a_bounded_fifo():
 
 
 @pytest.mark.parametrize("augmentation", ["surf", "sequel"])
-def test_surf_and_sequel_train_on_a_known_reward_and_report_heldout_accuracy(augmentation):
+def test_surf_and_sequel_train_on_a_known_reward_and_report_heldout_accuracy(augmentation, monkeypatch):
     """Pendulum's true reward is a known function of (s, a); both methods must learn it from 120 labels."""
     import gymnasium as gym
     from stable_baselines3 import PPO
 
+    import sb3_sequel.augment.pseudo_label as pseudo_label
     from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper
+    from sb3_sequel.selection import random_pairs
 
+    drawn = []  # per PseudoLabeler (SURF makes one per session): P[σ1 ≻ σ0] of every unlabeled batch it labeled
+    init, labels_of = pseudo_label.PseudoLabeler.__init__, pseudo_label.pseudo_labels
+    monkeypatch.setattr(pseudo_label.PseudoLabeler, "__init__", lambda self, *a, **k: drawn.append([]) or init(self, *a, **k))
+    monkeypatch.setattr(pseudo_label, "pseudo_labels", lambda p, tau: drawn[-1].append(p.clone()) or labels_of(p, tau))
     env = PreferenceRewardWrapper(gym.make("Pendulum-v1"))
     model = PPO("MlpPolicy", env, n_steps=512, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
     cb = PreferenceCallback(
@@ -228,10 +234,26 @@ def test_surf_and_sequel_train_on_a_known_reward_and_report_heldout_accuracy(aug
     model.learn(4096, callback=cb)
     accuracies = [h["eval_accuracy"] for h in cb.history if "eval_accuracy" in h]
     assert len(accuracies) == 3  # measured at the start of sessions 2-4 on fresh, never-trained-on segments
-    assert accuracies[-1] > 0.7, accuracies  # chance is 0.5
+    # Their values are not a learning test: 300 pairs of the last 1000 steps' segments, judged while the policy moves.
+    # Over seeds 0-4 the last one spans 0.38-0.85 (SURF), 0.45-0.85 (SEQUEL) and 0.35-0.84 without augmentation.
+    # What the final model learned, on 5000 pairs of all the run's segments judged by Pendulum's own reward (the 120
+    # labeled pairs are 2% of them): seeds 0-4 give 0.81-0.91 (SURF), 0.80-0.92 (SEQUEL), 0.79-0.91 (none), mean 0.85
+    # and std 0.046 over the 15 runs; chance is 0.5 and 0.7 lies 3.3 std below the mean. Neither augmentation beats
+    # none by more than that noise on this budget, so no ordering is asserted.
+    segments = cb.buffer.get(cb.buffer.indices()).window(cb.crop_window, cb.segment_length)
+    i, j = random_pairs(len(segments), 5000, np.random.default_rng(1))
+    r0, r1 = segments.rewards[i].sum(1, dtype=np.float64), segments.rewards[j].sum(1, dtype=np.float64)
+    true_labels = np.where(r1 > r0, 1.0, np.where(r0 > r1, 0.0, 0.5))
+    learned = cb.reward_model.accuracy(segments[i], segments[j], true_labels)
+    assert learned > 0.7, learned
     last = cb.history[-1]
     if augmentation == "surf":
-        assert 0.0 <= last["pseudo_label_acceptance"] <= 1.0 and last["unlabeled_pool_size"] == 300
+        # the acceptance is the share of drawn pairs the model was τ-confident about during the last session
+        p = torch.cat([batch.flatten() for batch in drawn[-1]])
+        assert len(drawn) == 4 and len(drawn[-1]) == last["reward_steps"] and cb.tau == 0.99
+        assert last["pseudo_label_acceptance"] == pytest.approx(float((torch.maximum(p, 1 - p) >= 0.99).double().mean()))
+        assert 0.0 < last["pseudo_label_acceptance"] < 0.5  # seeds 0-4: 0.03-0.26
+        assert last["unlabeled_pool_size"] == 300
         assert cb.use_temporal_crop and cb.dataset.segments(0).length == 25 + 2 * 5
     else:
         assert last["D_u_size"] > 0 and 0.025 <= last["zeta_reached"] < 0.5 and last["synthesized_per_query"] >= 1
@@ -274,3 +296,14 @@ def test_a_real_vae_and_a_model_that_fitted_the_labels_walk_more_than_one_zeta_s
     _, after = synthesize(vae, trained, *args, generator=torch.Generator().manual_seed(0))
     assert before["synthesized_per_query"] == 1.0 and before["zeta_reached"] == pytest.approx(0.025)
     assert after["synthesized_per_query"] >= 2.0 and after["zeta_reached"] >= 0.05
+    # the stored pairs are the interpolations themselves: with τ = 0 every ζ step of one query is kept, in ζ order, and
+    # the decoded segments approach each other as ζ → 0.5 (Eq. 6-7); none of them is the labeled pair again
+    for q in range(3):
+        sl = slice(q, q + 1)
+        walked, stats = synthesize(vae, trained, features[i][sl], mask[i][sl], features[j][sl], mask[j][sl],
+                                   labels[sl], 0.0, 0.025, generator=torch.Generator().manual_seed(0))  # fmt: skip
+        assert len(walked) == 19 and stats["zeta_reached"] == pytest.approx(0.475)
+        assert (walked.labels.numpy() == labels[q]).all()
+        gap = (walked.f0 - walked.f1).pow(2).mean(dim=(1, 2)).numpy()
+        assert gap[-1] < 0.1 * gap[0], gap
+        assert (np.diff(gap[::3]) < 0).all(), gap

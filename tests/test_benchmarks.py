@@ -59,8 +59,10 @@ def test_compare_keeps_the_rows_of_envs_run_in_an_earlier_sitting(tmp_path):
     from compare import keep_other_envs
 
     (tmp_path / "sequel.csv").write_text("env,arm,seeds,iqm_normalized\nA-v0,pref,5,0.8\nB-v0,pref,5,0.1\n")
-    (tmp_path / "sequel.md").write_text("| env | arm |\n|---|---|\n| A-v0 | pref |\n| B-v0 | pref |\n\n"
-                                        "- A-v0: P(SEQUEL > pref) = 0.6\n- B-v0: P(SEQUEL > pref) = 0.1\n")
+    (tmp_path / "sequel.md").write_text(
+        "| env | arm |\n|---|---|\n| A-v0 | pref |\n| B-v0 | pref |\n\n"
+        "- A-v0: P(SEQUEL > pref) = 0.6\n- B-v0: P(SEQUEL > pref) = 0.1\n"
+    )
     rows = [{"env": "B-v0", "arm": "pref", "seeds": 5, "iqm_normalized": 0.9}]
     table = ["| env | arm |", "|---|---|", "| B-v0 | pref |"]
     rows, table, lines = keep_other_envs(str(tmp_path), rows, table, ["- B-v0: P(SEQUEL > pref) = 0.7"])

@@ -20,6 +20,24 @@ def test_schedule_budget_and_run_directory(tmp_path):
     cb = PreferenceCallback(
         ScriptedTeacher(), max_feedback=50, queries_per_session=20, feedback_freq=500, save_path=tmp_path, **SMALL
     )
+    by_hand = []  # the accuracy of each evaluation, from the ensemble's own step rewards and the true returns
+    oracle_label = cb.oracle.label
+
+    def label_and_judge(seg0, seg1):
+        import torch
+
+        def member_returns(seg):  # (M, N): Σ_t r̂_m(s_t, a_t); Pendulum never terminates, every step is real
+            x = torch.from_numpy(seg.features().reshape(-1, seg.features().shape[-1]))
+            with torch.no_grad():
+                return cb.reward_model.ensemble(x).reshape(-1, *seg.mask.shape).sum(-1).double()
+
+        r0, r1 = seg0.returns().astype(np.float64), seg1.returns().astype(np.float64)
+        p1 = torch.sigmoid(member_returns(seg1) - member_returns(seg0)).mean(0).numpy()
+        decided = r0 != r1
+        by_hand.append(float(np.mean((p1 > 0.5)[decided] == (r1 > r0)[decided])))
+        return oracle_label(seg0, seg1)
+
+    cb.oracle.label = label_and_judge
     model.learn(2048, callback=cb)
     # sessions at 256 (first rollout end), then ≥ 500 steps later: 768, 1280; the last one only gets the 10 labels left
     assert [h["timesteps"] for h in cb.history] == [256, 768, 1280]
@@ -33,7 +51,9 @@ def test_schedule_budget_and_run_directory(tmp_path):
     rm = RewardModel.load(tmp_path / "reward_model.pt")
     obs, act = np.random.randn(4, 3).astype(np.float32), np.random.randn(4, 1).astype(np.float32)
     np.testing.assert_array_equal(rm.predict_reward(obs, act), cb.reward_model.predict_reward(obs, act))
-    assert "eval_accuracy" in cb.history[1] and 0.0 <= cb.history[1]["eval_accuracy"] <= 1.0
+    # sessions 2 and 3 measured the model that the sessions before them trained, on fresh pairs (session 1 had none)
+    assert "eval_accuracy" not in cb.history[0] and len(by_hand) == 2
+    assert [h["eval_accuracy"] for h in cb.history[1:]] == pytest.approx(by_hand, abs=1e-9)
     # RL Zoo calls on_training_end twice: the second call is a no-op
     cb.on_training_end()
 
@@ -105,6 +125,7 @@ def test_segment_longer_than_the_episode_limit_is_refused():
         ({"teacher": {"bogus": 1}}, r"^teacher has no setting 'bogus'; a dict may set: preset, beta"),
         ({"reward_lr": float("inf")}, r"^reward_lr must be a finite number, got inf"),
         ({"lambda_u": float("inf")}, r"^lambda_u must be a finite number, got inf"),
+        ({"lambda_u": -0.5}, r"^lambda_u must be in \[0.0, inf\), got -0.5"),
         ({"vae_beta": float("inf")}, r"^vae_beta must be a finite number, got inf"),
         ({"reward_epochs": float("inf")}, r"^reward_epochs must be a finite number, got inf"),
         ({"device": "cuda:7"}, r"^device 'cuda:7' is not usable"),
@@ -146,6 +167,15 @@ def test_a_fresh_run_refuses_a_save_path_that_holds_answers(tmp_path):
     with pytest.raises(ValueError, match=r"already holds a preference run with 10 answers: continue it"):
         model.learn(256, callback=PreferenceCallback(max_feedback=10, queries_per_session=10, save_path=tmp_path, **SMALL))
     assert (tmp_path / "preferences.npz").read_bytes() == before
+
+
+def test_learn_called_again_with_the_same_callback_continues_its_run(tmp_path):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(max_feedback=20, queries_per_session=10, feedback_freq=256, save_path=tmp_path, **SMALL)
+    model.learn(256, callback=cb)
+    model.learn(256, callback=cb, reset_num_timesteps=False)  # its own answers on disk are no stranger's
+    assert cb.labels_used == 20 and len(PreferenceDataset.load(tmp_path / "preferences")) == 20
 
 
 def test_augmentation_switches():
@@ -230,17 +260,19 @@ def test_sac_learns_from_preferences_on_pendulum_with_relabelling():
     )
     model.learn(8000, callback=cb)
     # relabelled when the session's reward model took over (in the background: background_lag steps later)
-    assert cb.history[-1]["relabelled_transitions"] == cb.history[-1]["published_at"]
-    # after relabelling, the buffer holds exactly the current model's rewards
+    relabelled = int(cb.history[-1]["relabelled_transitions"])
+    assert relabelled == cb.history[-1]["published_at"]
     rb = model.replay_buffer
-    n = rb.pos
-    acts = model.policy.unscale_action(rb.actions[:n, 0])
-    np.testing.assert_allclose(
-        rb.rewards[:n, 0][-100:],
-        cb.reward_model.predict_reward(rb.observations[:n, 0][-100:], acts[-100:]),
-        rtol=1e-5,
-        atol=1e-6,
-    )
+    # the relabelled region is the buffer's head; the steps after the switch were paid by the wrapper itself
+    assert not rb.full and 0 < relabelled < rb.pos
+    obs, stored = rb.observations[:relabelled, 0], rb.rewards[:relabelled, 0]
+    # SAC stores actions scaled to [-1, 1]; the reward model was trained on the env's torques in [-2, 2]
+    env_actions = model.policy.unscale_action(rb.actions[:relabelled, 0])
+    assert np.abs(env_actions).max() > 1.5
+    # every relabelled reward is the final model's reward of the stored (observation, env action)
+    np.testing.assert_allclose(stored, cb.reward_model.predict_reward(obs, env_actions), rtol=1e-5, atol=1e-6)
+    # (the scaled actions would give other rewards: the check above can tell a missing unscale)
+    assert np.abs(cb.reward_model.predict_reward(obs, rb.actions[:relabelled, 0]) - stored).max() > 1e-3
     mean, _ = evaluate_policy(model, Monitor(gym.make("Pendulum-v1")), n_eval_episodes=10)
     assert mean > -700, mean
 
@@ -258,12 +290,13 @@ def test_a_session_without_any_answer_warns():
     assert cb.labels_used == 10 and len(cb.dataset) == 0
 
 
-def test_a_session_that_skips_synthesis_logs_zero_synthesized_pairs_not_the_last_sessions(tmp_path):
+@pytest.mark.parametrize("judge", ["trained", "paper"])
+def test_the_vae_gate_skips_synthesis_and_logs_zero_pairs_not_the_last_sessions(judge, tmp_path):
     env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
     cb = PreferenceCallback(
-        augmentation="sequel", max_feedback=40, queries_per_session=20, feedback_freq=256, vae_max_error=1e9,
-        vae_max_steps=5, vae_epochs=1, tau=0.55, save_path=None, **SMALL,
+        augmentation="sequel", synthesis_judge=judge, max_feedback=40, queries_per_session=20, feedback_freq=256,
+        vae_max_error=1e9, vae_max_steps=5, vae_epochs=1, tau=0.55, save_path=None, **SMALL,
     )  # fmt: skip
     model.learn(256, callback=cb)
     first = cb.history[-1]
@@ -271,7 +304,7 @@ def test_a_session_that_skips_synthesis_logs_zero_synthesized_pairs_not_the_last
     cb.vae_max_error = 1e-12  # the VAE gate now refuses: the next session synthesizes nothing
     model.learn(256, callback=cb, reset_num_timesteps=False)
     second = cb.history[-1]
-    assert second["synthesis_skipped"] == 1.0
+    assert second["vae_reconstruction_error"] > cb.vae_max_error and second["synthesis_skipped"] == 1.0
     assert (second["synthesized_pairs"], second["synthesized_per_query"], second["zeta_reached"]) == (0.0, 0.0, 0.0)
     assert second["D_u_size"] == first["D_u_size"]  # D_u keeps the earlier pairs, and says so
 

@@ -288,7 +288,11 @@ def test_plot_reads_method_and_seed_back_from_rl_zoo_files(runs, tmp_path):
     steps, returns = found.returns()
     assert steps[-1] <= 1024 and len(steps) == len(returns) > 0
     times, accuracy = found.accuracy()
-    assert list(times) == [512, 768, 1024] and np.all((accuracy >= 0) & (accuracy <= 1))
+    # exactly what the sessions logged (sessions 2-4; session 1 had no model to measure), read from the copy's files
+    logged = json.loads((copy / "preference" / "progress.json").read_text())["history"]
+    assert [h["timesteps"] for h in logged] == [256, 512, 768, 1024] and "eval_accuracy" not in logged[0]
+    assert list(times) == [512, 768, 1024]
+    np.testing.assert_array_equal(accuracy, [h["eval_accuracy"] for h in logged[1:]])
 
 
 # ---------------------------------------------------------------------- label, latent, reward-fit, dataset
@@ -304,7 +308,8 @@ def test_latent_draws_the_figure_of_a_sequel_run(runs, tmp_path, capsys):
     run_dir = runs[("sequel", 0)]  # the RL Zoo run directory: latent reads its preference/ folder
     assert cli.main(["latent", run_dir, "--out", str(out), "--pairs", "2", "--max-points", "30", "--perplexity", "5"]) == 0
     assert f"wrote {out}" in capsys.readouterr().out
-    assert Image.open(out).size[0] > 0
+    # plot_latent's figure is (5 + 4.2 × pairs) × 4.6 inches, saved at 120 dpi: the t-SNE panel and one per pair
+    assert Image.open(out).size == (round((5.0 + 4.2 * 2) * 120), round(4.6 * 120))
 
 
 def test_reward_fit_and_dataset_info_on_the_dataset_a_run_wrote(runs, tmp_path, capsys):

@@ -107,7 +107,14 @@ def start_teacher(run_dir: Path, seg0: Segments, seg1: Segments, **kwargs) -> tu
     """A HumanTeacher whose label() runs on a thread (as the callback would block on it), once it serves."""
     teacher = HumanTeacher(run_dir, env_id="SocialNav-v0", token=TOKEN, verbose=False, **kwargs)
     out: dict = {}
-    thread = threading.Thread(target=lambda: out.setdefault("labels", teacher.label(seg0, seg1)), daemon=True)
+
+    def label() -> None:
+        try:
+            out["labels"] = teacher.label(seg0, seg1)
+        except BaseException as exc:  # kept for the test to assert on: a thread's exception fails nothing by itself
+            out["error"] = exc
+
+    thread = threading.Thread(target=label, daemon=True)
     thread.start()
     deadline = time.monotonic() + 30
     while teacher.store is None or not teacher.store.serving:
@@ -159,6 +166,8 @@ def test_browser_answers_by_click_and_keyboard(tmp_path: Path, queries) -> None:
         thread.join(timeout=30)
     finally:
         teacher.close()
+    assert not thread.is_alive(), "label() did not return once every query was answered"
+    assert "error" not in out, out.get("error")
     expected = np.array([label for _, _, label in script])
     np.testing.assert_array_equal(out["labels"], expected)
     lines = answer_lines(session_dir)
@@ -457,6 +466,8 @@ def test_timeout_drops_unanswered_queries(tmp_path: Path, queries) -> None:
         client = Client(teacher.server.port)
         assert client.answer(0, 1, "right") == 200
         thread.join(timeout=30)
+        assert not thread.is_alive(), "label() did not return after its timeout"
+        assert "error" not in out, out.get("error")
         np.testing.assert_array_equal(out["labels"], [np.nan, 1.0, np.nan])
         closed = json.loads((tmp_path / "human" / "session_0000" / "closed.json").read_text())
         assert closed["reason"] == "timeout"
@@ -481,6 +492,8 @@ def test_restarted_run_resumes_the_open_session(tmp_path: Path, queries) -> None
         thread.join(timeout=30)
     finally:
         teacher.close()
+    assert not thread.is_alive(), "label() did not return once every query was answered"
+    assert "error" not in out, out.get("error")
     np.testing.assert_array_equal(out["labels"], [1.0, 0.0, 0.5])
     assert sorted(p.name for p in (tmp_path / "human").glob("session_*")) == ["session_0000"]
 
@@ -516,29 +529,41 @@ def test_preference_callback_trains_on_human_answers(tmp_path: Path) -> None:
     )
     choices = iter(["left", "right", "skip", "left"])
     done = threading.Event()
+    sent: list[tuple[int, int, str, int]] = []  # (session, query, choice, HTTP status) of every answer posted
+    errors: list[BaseException] = []  # what went wrong on the answering thread, asserted below on the test's own
 
     def answer_everything() -> None:
-        while not done.is_set():
-            if teacher.server is None:
-                time.sleep(0.05)
-                continue
-            client = Client(teacher.server.port)
-            try:
-                status, q = client.json("GET", "/api/query")
-            except OSError:  # the server is between sessions or already closed
-                time.sleep(0.05)
-                continue
-            if q["done"]:
-                time.sleep(0.05)
-                continue
-            assert client.answer(q["session"], q["query"], next(choices)) == 200
+        try:
+            while not done.is_set():
+                server = teacher.server
+                if server is None:
+                    time.sleep(0.05)
+                    continue
+                client = Client(server.port)
+                try:
+                    status, q = client.json("GET", "/api/query")
+                except OSError:  # the server is between sessions or already closed
+                    time.sleep(0.05)
+                    continue
+                if q["done"]:
+                    time.sleep(0.05)
+                    continue
+                choice = next(choices)  # a fifth query served would raise StopIteration here
+                sent.append((q["session"], q["query"], choice, client.answer(q["session"], q["query"], choice)))
+        except BaseException as exc:
+            errors.append(exc)
 
-    threading.Thread(target=answer_everything, daemon=True).start()
+    answerer = threading.Thread(target=answer_everything, daemon=True)
+    answerer.start()
     try:
         PPO("MlpPolicy", venv, n_steps=64, batch_size=32, n_epochs=1, seed=0).learn(200, callback=callback)
     finally:
         done.set()
         teacher.close()
+        answerer.join(timeout=30)
+    assert not answerer.is_alive(), "the answering thread did not stop"
+    assert errors == [], errors
+    assert sent == [(0, 0, "left", 200), (0, 1, "right", 200), (1, 0, "skip", 200), (1, 1, "left", 200)]
     assert callback.labels_used == 4 and callback.n_sessions == 2
     np.testing.assert_array_equal(callback.dataset.labels, [0.0, 1.0, 0.0])  # the skipped query never entered D_l
     assert callback.dataset.segments(0).states is not None  # render states travel into the preference data

@@ -169,11 +169,24 @@ def test_held_out_labels_never_reach_the_model():
     assert ra["train_accuracy"] == rb["train_accuracy"]
 
 
-def test_fit_with_surf():
+def test_fit_with_surf(monkeypatch):
+    import torch
+
+    import sb3_sequel.augment.pseudo_label as pseudo_label
+
+    seen = []  # every P[σ1 ≻ σ0] the model gave the unlabeled pairs it drew, with the threshold it was held to
+    labels_of = pseudo_label.pseudo_labels
+    monkeypatch.setattr(pseudo_label, "pseudo_labels", lambda p, tau: seen.append((p.clone(), tau)) or labels_of(p, tau))
     ds = pendulum_dataset(60)
-    _, report = fit_reward_model(ds, augmentation="surf", **{**SMALL_FIT, "epochs": 4})
+    # τ = 0.9 and 30 epochs (23 steps): 13% of the drawn pairs are confident; after 4 epochs (3 steps) none are, and at
+    # the default τ = 0.99 only 0.3% are (measured), which would compare next to nothing
+    _, report = fit_reward_model(ds, augmentation="surf", tau=0.9, **SMALL_FIT)
     stats = report["augmentation_stats"]
-    assert report["augmentation"] == "surf" and 0.0 <= stats["pseudo_label_acceptance"] <= 1.0
+    assert report["augmentation"] == "surf" and len(seen) == report["gradient_steps"] == 23
+    assert all(tau == 0.9 and p.shape == (3, 4 * 64) for p, tau in seen)  # each member draws μ·B = 4 × 64 pairs
+    confident = sum(int((torch.maximum(p, 1 - p) >= 0.9).sum()) for p, _ in seen)
+    assert stats["pseudo_label_acceptance"] == pytest.approx(confident / (23 * 3 * 4 * 64), abs=1e-12)
+    assert 0.05 < stats["pseudo_label_acceptance"] < 0.3  # seeds 0-4 of data and model: 0.13-0.17
     assert stats["temporal_crop"] == 1.0 and stats["unlabeled_pool_size"] == 10 * report["n_train"]
 
 

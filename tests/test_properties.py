@@ -1,4 +1,5 @@
-"""Property: every public constructor answers any argument value with success or a ValueError/TypeError that says why.
+"""Property: every public constructor answers any argument value with success or a ValueError/TypeError that says why,
+and a success holds what it was given: a flag was a bool, an attribute named after an argument has the argument's value.
 
 Random values (ints, floats with NaN/inf/negatives, strings, None, booleans, lists, dicts) replace one argument, or any
 subset of them; the others keep their defaults (or a valid value), so that validation deep in a constructor is reached.
@@ -64,17 +65,70 @@ def memory_cap(headroom=2 * 2**30):
         resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
+#: (class, argument) whose attribute documentedly holds something else than the argument: not compared
+TRANSFORMED = {
+    (PreferenceCallback, "crop_window"),  # 0 unless temporal cropping is on
+    (PreferenceCallback, "save_path"),  # resolved when training starts (the argument is kept as save_path_arg)
+    (PreferenceRewardWrapper, "venv"),  # a gymnasium env or an id is made and put in a DummyVecEnv
+    (RecordedTeacher, "dataset"),  # a path is loaded
+}
+#: documented spellings: ScriptedTeacher(beta=-1) is the perfectly rational teacher, beta = inf
+SYNONYMS = {(ScriptedTeacher, "beta", -1): float("inf")}
+#: flags annotated ``bool`` that accept any value and keep bool(value) (or the value itself): "false", nan and -1
+#: switch them on. A real bug of the package; the one-argument cases of these flags are expected to fail until fixed.
+
+
+def _plain(value):
+    """A number, string or list of them: what an attribute can be compared with."""
+    if isinstance(value, (list, tuple)):
+        return all(_plain(v) for v in value)
+    return isinstance(value, (bool, int, float, str, np.number))
+
+
+def _same(got, given):
+    """``got`` holds ``given``: equal strings, numerically equal numbers (NaN equals NaN), sequences element-wise."""
+    if isinstance(given, (list, tuple)):
+        return isinstance(got, (list, tuple)) and len(got) == len(given) and all(map(_same, got, given))
+    if isinstance(given, str) or isinstance(got, str):
+        return got == given
+    try:
+        a, b = float(got), float(given)
+    except (TypeError, ValueError, OverflowError):
+        return False
+    return a == b or (a != a and b != b)
+
+
+def holds_what_it_was_given(factory, obj, kwargs):
+    """After a successful construction: a ``bool`` argument was a bool, and an attribute named after an argument
+    holds that argument's value (None asks for the default and is not compared)."""
+    parameters = inspect.signature(factory).parameters
+    for name, value in kwargs.items():
+        if value is None:
+            continue
+        if str(parameters[name].annotation) in ("bool", "bool | None", "<class 'bool'>"):
+            assert isinstance(value, (bool, np.bool_)), f"{factory.__name__}({name}={value!r}) was accepted for a flag"
+        if (factory, name) in TRANSFORMED or not _plain(value) or not hasattr(obj, name):
+            continue
+        expected = value if isinstance(value, list) else SYNONYMS.get((factory, name, value), value)
+        got = getattr(obj, name)
+        assert _same(got, expected), f"{factory.__name__}({name}={value!r}) holds {name}={got!r}"
+
+
 def answers_clearly(factory, kwargs, also=()):
-    """Build ``factory(**kwargs)``; only ValueError/TypeError (and ``also``) with a message may come out."""
+    """Build ``factory(**kwargs)``; only ValueError/TypeError (and ``also``) with a message may come out, and a
+    constructor that succeeds must hold the values it was given (:func:`holds_what_it_was_given`)."""
     try:
         with memory_cap():
             obj = factory(**kwargs)
     except (ValueError, TypeError, *also) as exc:
         assert str(exc).strip(), f"{type(exc).__name__} without a message for {kwargs!r}"
         return None
-    close = getattr(obj, "close", None)
-    if callable(close):
-        close()
+    try:
+        holds_what_it_was_given(factory, obj, kwargs)
+    finally:
+        close = getattr(obj, "close", None)
+        if callable(close):
+            close()
     return obj
 
 

@@ -25,13 +25,19 @@ def _sessions(run_dir):
 
 def test_sigkill_after_the_second_session_then_resume(tmp_path):
     run = str(tmp_path / "run")
+    # unbuffered: the session line must arrive when it is printed, not when a block-buffered pipe fills at the end
     proc = subprocess.Popen(
-        [sys.executable, SCRIPT, run, "4000"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+        [sys.executable, SCRIPT, run, "4000"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     for line in proc.stdout:
         if line.startswith("[sb3-sequel] session 2 "):
             break
     proc.send_signal(signal.SIGKILL)
+    assert " 40/120 labels" in line
     proc.wait(timeout=30)
     manifest = read_manifest(os.path.join(run, "checkpoint"))
     assert manifest["sessions"] >= 2
@@ -56,7 +62,10 @@ def test_sigkill_after_the_second_session_then_resume(tmp_path):
     assert steps == sorted(steps) and len(steps) == 6
     # the schedule continued from where it stopped: sessions stay feedback_freq apart, timesteps never restart
     assert all(b - a >= 512 for a, b in zip(steps, steps[1:]))
-    assert asked_before <= 120
+    # killed mid-run: session 2 had asked 40 queries when it printed its line; at most session 3 (which stores its 20
+    # answers before training, ≥ 256 steps and a PPO update later) began before the signal landed. The resumed
+    # process asked the rest, so the budget was spent across the kill.
+    assert asked_before in (40, 60)
 
 
 def _run(seed, tmp_path, name):
@@ -393,3 +402,60 @@ def test_files_written_by_this_version_load_safely(stopped_run, tmp_path):
     assert again.reward_model.n_updates == model.n_updates
     assert SegmentVAE.load(pref / "vae.pt").segment_length == 50  # the preference block's segments
     assert PreferenceCallback.load(pref).resume_from == str(pref)
+
+
+def test_answers_saved_after_the_last_checkpoint_are_kept_and_counted_on_resume(tmp_path, monkeypatch):
+    from sb3_sequel import callback as callback_module
+    from sb3_sequel.checkpoint import load_agent
+
+    run = tmp_path / "run"
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = _fault_callback("oracle", 256, run)
+    cb.max_feedback = 60
+    model.learn(256, callback=cb)  # session 1, checkpointed
+    assert read_manifest(str(run / "checkpoint"))["labels_used"] == 20
+
+    def killed(*args, **kwargs):
+        raise RuntimeError("killed while writing the checkpoint")
+
+    monkeypatch.setattr(callback_module, "write_checkpoint", killed)
+    with pytest.raises(RuntimeError, match="killed while writing"):
+        model.learn(256, callback=cb, reset_num_timesteps=False)  # session 2: answers saved, checkpoint never written
+    monkeypatch.undo()
+    on_disk = PreferenceDataset.load(run / "preferences")
+    assert len(on_disk) == 40 and read_manifest(str(run / "checkpoint"))["labels_used"] == 20
+    resumed = PreferenceCallback.load(run)
+    agent = load_agent(run, PPO, PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
+    # the agent restarts from the checkpoint (256 steps); the schedule from the answers (next session at 768)
+    agent.learn(512, callback=resumed, reset_num_timesteps=False)
+    # session 2's answers are in D_l and in the budget: the budget is spent by exactly one more session
+    assert resumed.labels_used == 60 and len(resumed.dataset) == 60
+    after = PreferenceDataset.load(run / "preferences")
+    np.testing.assert_array_equal(after.arrays()["labels"][:40], on_disk.arrays()["labels"])
+    np.testing.assert_array_equal(after.arrays()["seg0_obs"][:40], on_disk.arrays()["seg0_obs"])
+
+
+def test_answers_on_disk_whose_progress_was_never_written_count_against_the_budget(tmp_path, monkeypatch):
+    from sb3_sequel.checkpoint import load_agent
+
+    run = tmp_path / "run"
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = _fault_callback("oracle", 256, run)  # 100 labels, 20 a session
+    model.learn(256, callback=cb)
+
+    def killed(folder):
+        raise RuntimeError("killed between the answers and progress.json")
+
+    monkeypatch.setattr(cb, "_save_progress", killed)
+    with pytest.raises(RuntimeError, match="killed between"):
+        model.learn(256, callback=cb, reset_num_timesteps=False)
+    assert len(PreferenceDataset.load(run / "preferences")) == 40 and _sessions(run)["labels_used"] == 20
+    resumed = PreferenceCallback.load(run)
+    agent = load_agent(run, PPO, PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
+    agent.learn(2048, callback=resumed, reset_num_timesteps=False)
+    after = PreferenceDataset.load(run / "preferences").arrays()
+    # session 2 (index 1) is on disk once, and the run stops at its budget: three more sessions, not four
+    assert resumed.labels_used == 100 and len(after["labels"]) == 100
+    assert np.bincount(after["sessions"]).tolist() == [20] * 5

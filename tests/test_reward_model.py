@@ -61,6 +61,22 @@ def test_training_learns_a_known_reward_and_members_use_their_own_batches():
         model.train_step(PairBatch(f0[i], m0[i], f1[i], m1[i], yt[i]))
     t0, t1, ty = _toy_pairs(500, np.random.default_rng(1))
     assert model.accuracy(t0, t1, ty) > 0.85  # chance is 0.5; 300 labels of a 2-d linear reward
+    # Checked against the true reward r(x) = x·w, w = (1, 0), not through the model's own logits: the learned step
+    # reward must rise with r (seeds 0-5 give a Pearson correlation of 0.95-0.97) and ignore x[1] (|corr| < 0.06).
+    x = np.random.default_rng(2).normal(size=(2000, 2)).astype(np.float32)
+    learned = model.predict_reward(x, np.zeros((2000, 1), np.float32))
+    assert np.corrcoef(learned, x @ np.array([1.0, 0.0], np.float32))[0, 1] > 0.9
+    assert abs(np.corrcoef(learned, x[:, 1])[0, 1]) < 0.2
+    # P[σ1 ≻ σ0] is sigmoid(Σ r̂(σ1) − Σ r̂(σ0)) of each member's own step rewards (all steps real: no absorbing term)
+    with torch.no_grad():
+        step0 = model.ensemble(torch.from_numpy(t0.features().reshape(-1, 3))).reshape(3, 500, 10).sum(-1).double()
+        step1 = model.ensemble(torch.from_numpy(t1.features().reshape(-1, 3))).reshape(3, 500, 10).sum(-1).double()
+    by_hand = (1.0 / (1.0 + torch.exp(step0 - step1))).numpy()
+    probs = model.preference_probs(t0.features(), t0.mask, t1.features(), t1.mask)
+    np.testing.assert_allclose(probs, by_hand, rtol=1e-4, atol=1e-6)
+    # the segment with the higher true return gets P > 0.5 (seeds 0-5: mean P 0.80-0.82 where σ1 is better)
+    true_better = t1.returns() > t0.returns()
+    assert probs.mean(0)[true_better].mean() > 0.7 and probs.mean(0)[~true_better].mean() < 0.3
 
 
 def test_save_load_round_trip_is_exact(tmp_path):

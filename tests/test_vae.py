@@ -108,12 +108,31 @@ def test_reconstruction_error_drops(trained: dict, data: dict[str, np.ndarray]) 
     assert trained["stats"]["mse"] == pytest.approx(after, rel=0.3)
 
 
-def test_fit_statistics(trained: dict) -> None:
+def gaussian_kl(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu, exp(logvar)) || N(0, I)) per segment, by torch.distributions (not the VAE's own formula)."""
+    q = torch.distributions.Normal(mu.double(), torch.exp(0.5 * logvar.double()))
+    prior = torch.distributions.Normal(torch.zeros_like(q.loc), torch.ones_like(q.scale))
+    return torch.distributions.kl_divergence(q, prior).sum(1)
+
+
+def test_fit_statistics(trained: dict, data: dict[str, np.ndarray]) -> None:
     stats = trained["stats"]
     assert set(stats) >= {"recon", "kl", "loss"}
     assert all(np.isfinite(v) for v in stats.values())
-    assert stats["kl"] > 0.0  # the posterior carries information about the segment
     assert stats["loss"] == pytest.approx(stats["recon"] + trained["vae"].beta * stats["kl"], rel=1e-5)
+    # One step on one full batch (64 segments = batch_size) of a copy: fit reports the KL of the encoder's Gaussians
+    # before that step, which must be the closed form computed from encode()'s mean and log-variance.
+    vae = small_vae()
+    vae.load_state_dict(trained["vae"].state_dict())
+    features, mask = data["features"][:64], data["mask"][:64]
+    vae.update_normalization(features, mask)  # what fit does first
+    expected = gaussian_kl(*vae.encode(features, mask)).mean().item()
+    assert vae.fit(features, mask, epochs=1, max_steps=1)["kl"] == pytest.approx(expected, rel=1e-5)
+    # the last epoch's reported KL is the data's KL under the final weights (measured 97.1 vs 99.3), and the trained
+    # posterior carries information about the segment: ~92-99 nats, an untrained encoder gives ~7
+    final = gaussian_kl(*trained["vae"].encode(data["features"], data["mask"])).mean().item()
+    assert stats["kl"] == pytest.approx(final, rel=0.1)
+    assert final > 50.0
 
 
 def test_decoded_mean_is_closest_to_own_segment(trained: dict, data: dict[str, np.ndarray]) -> None:
@@ -293,22 +312,60 @@ def test_bad_fit_arguments(data: dict[str, np.ndarray]) -> None:
     assert int(vae.n_updates) == 0
 
 
-# ---------------------------------------------------------------------------- speed (printed, not asserted)
+# ---------------------------------------------------------------------------- speed (batching asserted, time printed)
 
 
-def test_encode_decode_speed(data: dict[str, np.ndarray]) -> None:
+def test_encode_decode_speed(data: dict[str, np.ndarray], monkeypatch: pytest.MonkeyPatch) -> None:
+    """What makes encode/decode fast is batching: one network call per INFERENCE_CHUNK segments, giving the same
+    values as segment-by-segment calls. That is asserted; the time is only printed (the CPU is shared)."""
+    import sb3_sequel.vae as vae_module
+
     vae = SegmentVAE(FEATURE_DIM, SEGMENT_LENGTH, seed=0)  # default size (hidden_dim=256)
+    vae.update_normalization(data["features"], data["mask"])
     index = np.arange(2000) % len(data["features"])
     features, mask = data["features"][index], data["mask"][index]
+    calls = {"encode": 0, "decode": 0}
+
+    def counted(name, network):
+        def call(*args):
+            calls[name] += 1
+            return network(*args)
+
+        return call
+
+    monkeypatch.setattr(vae, "_encode_normalized", counted("encode", vae._encode_normalized))
+    monkeypatch.setattr(vae, "_decode_normalized", counted("decode", vae._decode_normalized))
     vae.decode(vae.encode(features[:8], mask[:8])[0])  # warm-up
     timings = []
     for _ in range(3):  # best of 3: the CPU is shared
+        calls.update(encode=0, decode=0)
         start = time.perf_counter()
-        mu, _ = vae.encode(features, mask)
+        mu, logvar = vae.encode(features, mask)
         decoded, decoded_mask = vae.decode(mu)
         timings.append(time.perf_counter() - start)
+        assert calls == {"encode": 1, "decode": 1}  # 2000 segments < INFERENCE_CHUNK: one call each
     print(f"\nencode+decode of 2000 segments of {SEGMENT_LENGTH}x{FEATURE_DIM}: {min(timings) * 1e3:.0f} ms (1 thread)")
     assert decoded.shape == (2000, SEGMENT_LENGTH, FEATURE_DIM) and decoded_mask.shape == (2000, SEGMENT_LENGTH)
+    error = vae.reconstruction_error(features, mask)
+
+    # segment by segment (every 25th): the same numbers as the batch
+    for i in range(0, 2000, 25):
+        mu_i, logvar_i = vae.encode(features[i : i + 1], mask[i : i + 1])
+        torch.testing.assert_close(mu_i, mu[i : i + 1], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(logvar_i, logvar[i : i + 1], rtol=1e-5, atol=1e-5)
+        decoded_i, decoded_mask_i = vae.decode(mu[i : i + 1])
+        torch.testing.assert_close(decoded_i, decoded[i : i + 1], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(decoded_mask_i, decoded_mask[i : i + 1], rtol=1e-5, atol=1e-5)
+
+    # in chunks of 512 (as for more than INFERENCE_CHUNK segments): 4 calls each, the same numbers
+    monkeypatch.setattr(vae_module, "INFERENCE_CHUNK", 512)
+    calls.update(encode=0, decode=0)
+    mu_c, logvar_c = vae.encode(features, mask)
+    decoded_c, decoded_mask_c = vae.decode(mu)
+    assert calls == {"encode": 4, "decode": 4}
+    for got, want in ((mu_c, mu), (logvar_c, logvar), (decoded_c, decoded), (decoded_mask_c, decoded_mask)):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert vae.reconstruction_error(features, mask) == pytest.approx(error, rel=1e-5)
 
 
 def test_the_default_vae_reconstructs_segments_it_was_not_trained_on():
