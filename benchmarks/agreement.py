@@ -10,6 +10,8 @@ decoded segments; SURF logs the share of unlabeled pairs its threshold accepted 
 groups the sessions into 1-2 (the VAE's and the reward model's first fits) and 3 onwards (the SEQUEL issue's
 target: ≥ 2 synthesized pairs per labeled query at ≥ 90% agreement), averaged over seeds and sessions; agreement is
 weighted by the pairs each session added, so a session that synthesized 2 pairs weighs less than one with 200.
+Where the runs logged it, the synthesized agreement is also split into the pairs the judge was confident about
+(confidence ≥ τ) and the stopping pair of each query (the first below τ, stored too by Algorithm 1's repeat-until).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ def group_stats(histories: list[list[dict[str, float]]], first: int, last: int |
     sessions = 0
     per_query, zeta, skipped, accepted = [], [], [], []
     synth_agree, synth_weight, pseudo_agree, pseudo_weight = [], [], [], []
+    split: dict[str, tuple[list[float], list[float]]] = {"confident": ([], []), "below_tau": ([], [])}
     for history in histories:
         for k, h in enumerate(history, start=1):
             if not within(k):
@@ -55,6 +58,13 @@ def group_stats(histories: list[list[dict[str, float]]], first: int, last: int |
                 if n > 0 and np.isfinite(a):
                     synth_agree.append(a)
                     synth_weight.append(n)
+                below = h.get("synthesized_below_tau")
+                for key, share, out in (("confident", 1 - (below or 0.0), split["confident"]),
+                                        ("below_tau", below or 0.0, split["below_tau"])):  # fmt: skip
+                    a = h.get(f"synthesized_label_agreement_{key}", float("nan"))
+                    if below is not None and n * share > 0 and np.isfinite(a):
+                        out[0].append(a)
+                        out[1].append(n * share)
             if "pseudo_label_acceptance" in h:
                 accepted.append(h["pseudo_label_acceptance"])
                 a = h.get("pseudo_label_agreement", float("nan"))
@@ -74,6 +84,8 @@ def group_stats(histories: list[list[dict[str, float]]], first: int, last: int |
         "zeta_reached": mean(zeta),
         "synthesis_skipped": mean(skipped),
         "synthesized_label_agreement": weighted(synth_agree, synth_weight),
+        "agreement_confident": weighted(*split["confident"]),
+        "agreement_below_tau": weighted(*split["below_tau"]),
         "pseudo_label_acceptance": mean(accepted),
         "pseudo_label_agreement": weighted(pseudo_agree, pseudo_weight),
     }
@@ -119,16 +131,21 @@ def main(argv: list[str] | None = None) -> int:
     def cell(v: float | None, pct: bool = False) -> str:
         return "–" if v is None else (f"{100 * v:.1f}%" if pct else f"{v:g}")
 
+    def split_cell(r: dict[str, Any]) -> str:
+        if r["agreement_confident"] is None and r["agreement_below_tau"] is None:
+            return ""
+        return f" ({cell(r['agreement_confident'], True)} / {cell(r['agreement_below_tau'], True)})"
+
     lines = [
         "| env | method | seeds | sessions | synthesized pairs per labeled query | ζ reached | sessions skipped "
-        "| synthesized-label agreement | pseudo-labels accepted | pseudo-label agreement |",
+        "| synthesized-label agreement (confident / stopping pair) | pseudo-labels accepted | pseudo-label agreement |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['env']} | {r['method']} | {r['seeds']} | {r['session_group']} ({r['sessions']}) "
             f"| {cell(r['synthesized_per_query'])} | {cell(r['zeta_reached'])} | {cell(r['synthesis_skipped'], True)} "
-            f"| {cell(r['synthesized_label_agreement'], True)} | {cell(r['pseudo_label_acceptance'], True)} "
+            f"| {cell(r['synthesized_label_agreement'], True)}{split_cell(r)} | {cell(r['pseudo_label_acceptance'], True)} "
             f"| {cell(r['pseudo_label_agreement'], True)} |"
         )
     write_results(args.out, "agreement", rows, "\n".join(lines))

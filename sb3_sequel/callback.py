@@ -632,16 +632,21 @@ class PreferenceCallback(BaseCallback):
     def _synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:
         """Algorithm 1, lines 13-23, for labeled queries: the pairs go into D_u; returns what to log."""
         assert self.vae is not None and self.reward_model is not None
-        pairs, syn = synthesize(
+        pairs, syn, confidence = synthesize(
             self.vae, self.reward_model, seg0.features(), seg0.mask, seg1.features(), seg1.mask, labels, self.tau,
-            self.delta, generator=self.torch_generator,
+            self.delta, generator=self.torch_generator, return_confidence=True,
         )  # fmt: skip
         self.synthesized.add(pairs)
         self.synthesized.last_stats = syn
         out: dict[str, float] = {}
         if self._true_reward_fn is not None and len(pairs):
             r0, r1 = (self._window_returns(f, m) for f, m in ((pairs.f0, pairs.m0), (pairs.f1, pairs.m1)))
-            out["synthesized_label_agreement"] = label_agreement(pairs.labels.numpy(), r0, r1)[0]
+            labels_np = pairs.labels.numpy()
+            out["synthesized_label_agreement"] = label_agreement(labels_np, r0, r1)[0]
+            # the same, split at τ: the pairs the judge was confident about, and the stopping pair below it
+            for key, part in (("confident", confidence >= self.tau), ("below_tau", confidence < self.tau)):
+                if part.any():
+                    out[f"synthesized_label_agreement_{key}"] = label_agreement(labels_np[part], r0[part], r1[part])[0]
         return out
 
     def _start_background(

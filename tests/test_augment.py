@@ -182,6 +182,12 @@ def test_interpolation_stores_pairs_up_to_the_first_below_tau_in_the_labels_dire
     np.testing.assert_allclose(pairs.f1[:, 0, 0].numpy(), 1 - zeta0, atol=1e-6)  # Eq. 7 mirrors Eq. 6
     assert zeta0.max() < 0.5
     assert stats["synthesized_pairs"] == 6 and stats["synthesized_per_query"] == 3.0
+    # each stored pair's confidence in its label's direction: the stopping pair of each query is the one below τ
+    _, again, confidence = synthesize(_LineVAE(), _KnownModel(), f0, m, f1, m, labels, tau=0.9, delta=0.025,
+                                      return_confidence=True)  # fmt: skip
+    order = np.argsort(zeta0 + 10 * (out_labels == 0.0))
+    np.testing.assert_allclose(confidence[order], [0.95, 0.95, 0.95, 0.95, 0.6, 0.05], atol=1e-6)
+    assert again["synthesized_below_tau"] == pytest.approx(2 / 6)
 
 
 def test_interpolation_never_reaches_one_half_when_always_confident():

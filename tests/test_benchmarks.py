@@ -69,3 +69,20 @@ def test_compare_keeps_the_rows_of_envs_run_in_an_earlier_sitting(tmp_path):
     assert [(r["env"], str(r["iqm_normalized"])) for r in rows] == [("A-v0", "0.8"), ("B-v0", "0.9")]
     assert table == ["| env | arm |", "|---|---|", "| A-v0 | pref |", "| B-v0 | pref |"]
     assert lines == ["- A-v0: P(SEQUEL > pref) = 0.6", "- B-v0: P(SEQUEL > pref) = 0.7"]
+
+
+def test_agreement_splits_confident_pairs_from_stopping_pairs_by_their_counts():
+    from agreement import group_stats
+
+    history = [
+        {"synthesized_pairs": 100.0, "synthesized_per_query": 2.0, "synthesized_label_agreement": 0.9,
+         "synthesized_below_tau": 0.5, "synthesized_label_agreement_confident": 1.0,
+         "synthesized_label_agreement_below_tau": 0.8},
+        {"synthesized_pairs": 300.0, "synthesized_per_query": 6.0, "synthesized_label_agreement": 0.9,
+         "synthesized_below_tau": 1 / 6, "synthesized_label_agreement_confident": 0.92,
+         "synthesized_label_agreement_below_tau": 0.8},
+    ]  # fmt: skip
+    stats = group_stats([history], 1, None)
+    # confident: 50 pairs at 1.0 and 250 at 0.92; stopping: 50 at 0.8 and 50 at 0.8
+    assert stats["agreement_confident"] == pytest.approx((50 * 1.0 + 250 * 0.92) / 300, abs=1e-3)
+    assert stats["agreement_below_tau"] == pytest.approx(0.8, abs=1e-3)

@@ -107,6 +107,13 @@ def test_the_callback_logs_the_agreement_of_the_pairs_it_synthesized_this_sessio
     r1 = cb._window_returns(pairs.f1[:n], pairs.m1[:n])
     assert first["synthesized_label_agreement"] == label_agreement(pairs.labels[:n].numpy(), r0, r1)[0]
     assert "synthesized_label_agreement" in cb.history[1]
+    # split at τ: the confident pairs and the stopping pairs together are the whole (weighted by their counts)
+    below = first["synthesized_below_tau"]
+    assert 0 < below <= 1
+    whole = (1 - below) * first.get("synthesized_label_agreement_confident", 0.0) + below * first[
+        "synthesized_label_agreement_below_tau"
+    ]
+    assert whole == pytest.approx(first["synthesized_label_agreement"], abs=0.03)  # pairs with equal returns aside
 
 
 def test_surf_logs_the_agreement_of_its_accepted_pseudo_labels():

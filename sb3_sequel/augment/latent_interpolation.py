@@ -61,13 +61,17 @@ def synthesize(
     generator: torch.Generator | None = None,
     chunk: int = 4096,
     block: int = 4,
-) -> tuple[PairTensors, dict[str, float]]:
+    return_confidence: bool = False,
+) -> tuple[PairTensors, dict[str, float]] | tuple[PairTensors, dict[str, float], np.ndarray]:
     """Synthesize the interpolated queries of a session's new labeled queries.
 
     :param vae: a fitted :class:`~sb3_sequel.vae.SegmentVAE`
     :param model: the reward model whose confidence decides where to stop
     :param f0: (Q, S, D) features of σ0 (same for ``f1``), ``m0``/``m1`` (Q, S) masks, ``labels`` (Q,)
-    :return: the synthesized pairs (soft decoded masks) and statistics for logging
+    :param return_confidence: also return each stored pair's confidence in its label's direction (the last pair of
+        each query is the one below τ, unless the walk reached ζ < 0.5 confidently)
+    :return: the synthesized pairs (soft decoded masks) and statistics for logging (``synthesized_below_tau``: the
+        share of stored pairs whose confidence is below τ)
     """
     labels = np.asarray(labels, dtype=np.float32)
     decided = np.flatnonzero(labels != 0.5)
@@ -75,7 +79,8 @@ def synthesize(
     k = len(zetas)
     empty = PairTensors.from_numpy(f0[:0], m0[:0], f1[:0], m1[:0], labels[:0])
     if len(decided) == 0:
-        return empty, {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0}
+        nothing = {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0}
+        return (empty, nothing, np.zeros(0)) if return_confidence else (empty, nothing)
     y = labels[decided]
     with torch.no_grad():
         both_f = np.concatenate([f0[decided], f1[decided]])
@@ -107,12 +112,14 @@ def synthesize(
     sel = torch.as_tensor(np.flatnonzero(step_ids < keep_n[query_ids]))
     g0, h0, g1, h1 = (torch.cat([p[2][i] for p in parts])[sel] for i in range(4))
     pairs = PairTensors(g0, h0, g1, h1, torch.as_tensor(y[query_ids[sel.numpy()]]))
+    kept_confidence = confidence[query_ids[sel.numpy()], step_ids[sel.numpy()]]
     stats = {
         "synthesized_pairs": float(len(pairs)),
         "synthesized_per_query": float(keep_n.mean()),
         "zeta_reached": float(zetas[keep_n - 1].mean()),
+        "synthesized_below_tau": float((kept_confidence < tau).mean()),
     }
-    return pairs, stats
+    return (pairs, stats, kept_confidence) if return_confidence else (pairs, stats)
 
 
 def _decode(
