@@ -1,0 +1,104 @@
+"""Golden runs: what a seeded run of each method does, session by session, pinned to committed values.
+
+A restructuring of the callback, the learner or the augmentations must leave these numbers unchanged (same seeds,
+same draws, same gradient steps); a change that is meant to alter them regenerates the file and says why::
+
+    SB3_SEQUEL_WRITE_GOLDEN=1 python -m pytest tests/test_golden.py
+
+The runs are small (Pendulum, 3 sessions of 20 queries, tiny networks, foreground training) so that they are
+exactly reproducible on one thread: background training is off because its timing decides which reward the agent
+sees at each step.
+"""
+
+import hashlib
+import json
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper
+from sb3_sequel.offline import fit_reward_model
+
+GOLDEN = os.path.join(os.path.dirname(__file__), "data", "golden.json")
+WRITE = os.environ.get("SB3_SEQUEL_WRITE_GOLDEN") == "1"
+#: session statistics compared exactly (counts) and to 4 decimals (losses, accuracies, ζ, errors)
+COUNTS = ("labels_used", "labels_answered", "D_l_size", "D_u_size", "synthesized_pairs", "reward_steps")
+VALUES = ("eval_accuracy", "loss", "train_accuracy", "synthesized_per_query", "zeta_reached",
+          "pseudo_label_acceptance", "vae_reconstruction_error")  # fmt: skip
+
+
+def _digest(*arrays):
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(np.asarray(a, dtype=np.float32)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _weights(model):
+    return round(float(sum(p.detach().double().abs().sum() for p in model.ensemble.parameters())), 3)
+
+
+def _callback_run(method, tmp_path):
+    torch.manual_seed(0)
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    env.seed(0)
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=2, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(
+        augmentation=method, max_feedback=60, queries_per_session=20, feedback_freq=256, segment_length=20,
+        hidden_sizes=[16], eval_queries=50, min_segments=5, max_reward_steps=40, reward_lr=3e-3, reward_epochs=40,
+        vae_max_steps=8, vae_epochs=2,
+        vae_max_error=1e9, background_training=False, save_path=tmp_path / method, seed=0, verbose=0,
+    )  # fmt: skip
+    model.learn(768, callback=cb)
+    sessions = []
+    for h in cb.history:
+        row = {k: int(h[k]) for k in COUNTS if k in h}
+        row.update({k: round(float(h[k]), 4) for k in VALUES if k in h})
+        sessions.append(row)
+    data = cb.dataset.arrays()
+    return {
+        "sessions": sessions,
+        "labels": _digest(data["labels"]),
+        "segments": _digest(data["seg0_obs"], data["seg1_obs"]),
+        "reward_weights": _weights(cb.reward_model),
+        "synthesized": _digest(cb.synthesized.pairs.f0) if len(cb.synthesized) else None,
+    }
+
+
+def _offline_run(method):
+    dataset = PreferenceDataset.load(os.path.join(os.path.dirname(__file__), "data", "preferences_v1"))
+    model, report = fit_reward_model(dataset, epochs=5, hidden_sizes=(16,), augmentation=method, vae_epochs=2,
+                                     vae_max_error=1e9, seed=0)  # fmt: skip
+    keep = {k: (round(float(v), 4) if isinstance(v, float) else v) for k, v in report.items()
+            if isinstance(v, (int, float)) and not k.endswith("seconds")}  # fmt: skip
+    return {"report": keep, "reward_weights": _weights(model)}
+
+
+def _compare(key, result):
+    golden = {}
+    if os.path.exists(GOLDEN):
+        with open(GOLDEN) as f:
+            golden = json.load(f)
+    if WRITE:
+        golden[key] = result
+        with open(GOLDEN, "w") as f:
+            json.dump(golden, f, indent=1, sort_keys=True)
+            f.write("\n")
+        return
+    assert key in golden, f"no golden values for {key}: run with SB3_SEQUEL_WRITE_GOLDEN=1"
+    assert json.loads(json.dumps(result)) == golden[key]
+
+
+@pytest.mark.parametrize("method", ["none", "surf", "sequel"])
+def test_a_seeded_callback_run_repeats_its_golden_sessions(method, tmp_path):
+    _compare(f"callback-{method}", _callback_run(method, tmp_path))
+
+
+@pytest.mark.parametrize("method", ["none", "surf", "sequel"])
+def test_a_seeded_offline_fit_repeats_its_golden_report(method):
+    _compare(f"offline-{method}", _offline_run(method))
