@@ -5,7 +5,8 @@ same draws, same gradient steps); a change that is meant to alter them regenerat
 
     SB3_SEQUEL_WRITE_GOLDEN=1 python -m pytest tests/test_golden.py
 
-The runs are small (Pendulum, 3 sessions of 20 queries, tiny networks, foreground training) so that they are
+The runs are small (Pendulum with PPO for each method and SAC for SEQUEL, 3 sessions of 20 queries, tiny networks,
+foreground training; the checkpoint's buffer and reward weights and SAC's relabelled rewards are pinned too) so that they are
 exactly reproducible on one thread: background training is off because its timing decides which reward the agent
 sees at each step.
 """
@@ -18,10 +19,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from stable_baselines3 import PPO
+from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper
+from sb3_sequel.checkpoint import read_state
 from sb3_sequel.offline import fit_reward_model
 
 GOLDEN = os.path.join(os.path.dirname(__file__), "data", "golden.json")
@@ -43,11 +45,14 @@ def _weights(model):
     return round(float(sum(p.detach().double().abs().sum() for p in model.ensemble.parameters())), 3)
 
 
-def _callback_run(method, tmp_path):
+def _callback_run(algo, method, tmp_path):
     torch.manual_seed(0)
     env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
     env.seed(0)
-    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=2, seed=0, policy_kwargs=dict(net_arch=[16]))
+    if algo == "ppo":
+        model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=2, seed=0, policy_kwargs=dict(net_arch=[16]))
+    else:  # off-policy: the replay buffer is relabelled after every session
+        model = SAC("MlpPolicy", env, learning_starts=128, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
     cb = PreferenceCallback(
         augmentation=method, max_feedback=60, queries_per_session=20, feedback_freq=256, segment_length=20,
         hidden_sizes=[16], eval_queries=50, min_segments=5, max_reward_steps=40, reward_lr=3e-3, reward_epochs=40,
@@ -61,7 +66,16 @@ def _callback_run(method, tmp_path):
         row.update({k: round(float(h[k]), 4) for k in VALUES if k in h})
         sessions.append(row)
     data = cb.dataset.arrays()
+    state = read_state(str(tmp_path / method / "checkpoint"))
+    checkpoint = {
+        "buffer": _digest(state["buffer"]["obs"], state["buffer"]["actions"]),
+        "reward_model": _digest(*[t.numpy() for t in state["reward_model"]["ensemble"].values()]),
+        "labels_used": state["progress"]["labels_used"],
+    }
+    if algo == "sac":
+        checkpoint["replay_rewards"] = _digest(model.replay_buffer.rewards[: model.replay_buffer.pos])
     return {
+        "checkpoint": checkpoint,
         "sessions": sessions,
         "labels": _digest(data["labels"]),
         "segments": _digest(data["seg0_obs"], data["seg1_obs"]),
@@ -94,9 +108,9 @@ def _compare(key, result):
     assert json.loads(json.dumps(result)) == golden[key]
 
 
-@pytest.mark.parametrize("method", ["none", "surf", "sequel"])
-def test_a_seeded_callback_run_repeats_its_golden_sessions(method, tmp_path):
-    _compare(f"callback-{method}", _callback_run(method, tmp_path))
+@pytest.mark.parametrize(("algo", "method"), [("ppo", "none"), ("ppo", "surf"), ("ppo", "sequel"), ("sac", "sequel")])
+def test_a_seeded_callback_run_repeats_its_golden_sessions(algo, method, tmp_path):
+    _compare(f"callback-{algo}-{method}", _callback_run(algo, method, tmp_path))
 
 
 @pytest.mark.parametrize("method", ["none", "surf", "sequel"])
