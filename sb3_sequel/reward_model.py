@@ -370,6 +370,8 @@ class RewardModel:
         state = safe_torch_load(path, "reward model")
         if not isinstance(state, dict) or state.get("format") != "sb3_sequel.reward_model":
             raise ValueError(f"{path} is not an sb3-sequel reward model file")
+        if state.get("version") != 1:
+            raise ValueError(f"{path} is a reward model of format version {state.get('version')!r}; this version reads 1")
         return cls.from_state(state, device)
 
     def check_compatible(self, space_description: dict[str, Any]) -> None:

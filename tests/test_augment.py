@@ -137,6 +137,14 @@ def test_crop_shares_its_length_and_stays_inside_the_segment():
     assert (out.f0[0, :, 0, 0] != out.f1[0, :, 0, 0]).float().mean() > 0.5
 
 
+@pytest.mark.parametrize("w", [0, 10, 11])
+def test_crop_window_outside_one_to_length_minus_one_is_refused(w):
+    with pytest.raises(ValueError, match=rf"^crop_window must be in \[1, segment_length - 1\] = \[1, 9\], got {w}$"):
+        TemporalCrop(10, w, torch.Generator())
+    assert TemporalCrop(10, 1, torch.Generator()).stored_length == 12
+    assert TemporalCrop(10, 9, torch.Generator()).stored_length == 28
+
+
 def test_zeta_schedule_stays_below_one_half():
     z = zeta_schedule(0.025)
     assert z[0] == pytest.approx(0.025) and z.max() < 0.5 and len(z) == 19

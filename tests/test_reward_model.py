@@ -122,3 +122,39 @@ def test_incompatible_spaces_are_refused():
 def test_bad_arguments(kwargs, name):
     with pytest.raises(ValueError, match=name):
         RewardModel(4, 2, **kwargs)
+
+
+def test_chunked_prediction_equals_one_call_for_any_chunk_size():
+    model = RewardModel(4, 2, hidden_sizes=(8,), seed=0)
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(23, 4)).astype(np.float32), rng.normal(size=(23, 2)).astype(np.float32)
+    whole = model.predict_reward(obs, act)
+    for chunk in (1, 5, 23, 100):
+        out = model.predict_reward_chunked(obs, act, chunk=chunk)
+        assert out.dtype == np.float32 and out.shape == (23,)
+        np.testing.assert_allclose(out, whole, rtol=1e-5, atol=1e-6)  # BLAS may sum a smaller batch in another order
+    np.testing.assert_allclose(model.predict_reward_chunked(obs, act), whole, rtol=1e-5, atol=1e-6)
+
+
+def test_a_file_that_is_not_a_reward_model_or_of_another_version_is_named(tmp_path):
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something.else", "version": 1}, other)
+    with pytest.raises(ValueError, match=r"other.pt is not an sb3-sequel reward model file$"):
+        RewardModel.load(other)
+    newer = tmp_path / "newer.pt"
+    state = RewardModel(4, 2, hidden_sizes=(8,)).state()
+    torch.save({**state, "version": 2}, newer)
+    with pytest.raises(ValueError, match=r"newer.pt is a reward model of format version 2; this version reads 1"):
+        RewardModel.load(newer)
+    payload = tmp_path / "payload.pt"
+    torch.save({"format": "sb3_sequel.reward_model", "x": __import__("collections").OrderedDict}, payload)
+    with pytest.raises(ValueError, match="reward model"):
+        RewardModel.load(payload)
+
+
+def test_state_names_its_format_and_version_and_restores_on_the_default_device():
+    model = RewardModel(4, 2, hidden_sizes=(8,), seed=1)
+    state = model.state()
+    assert (state["format"], state["version"]) == ("sb3_sequel.reward_model", 1)
+    again = RewardModel.from_state(state)
+    assert str(again.device) == "cpu" and again.n_updates == model.n_updates
