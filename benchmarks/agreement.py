@@ -7,8 +7,9 @@
 Every run logs, per session (``true_reward="auto"``), the pairs SEQUEL synthesized *in that session* (0 when its
 gate was closed), the ζ they reached and the share whose synthesized label agrees with the true return of the
 decoded segments; SURF logs the share of unlabeled pairs its threshold accepted and their agreement. The table
-groups the sessions into 1-2 (the VAE's and the reward model's first fits) and 3 onwards (the SEQUEL issue's
-target: ≥ 2 synthesized pairs per labeled query at ≥ 90% agreement), averaged over seeds and sessions; agreement is
+groups the sessions into 1-2 (the VAE's and the reward model's first fits), 3 (where the VAE's held-out error
+should be ≤ 0.2) and 3 onwards (the SEQUEL issue's target: ≥ 2 synthesized pairs per labeled query at ≥ 90%
+agreement), averaged over seeds and sessions; agreement is
 weighted by the pairs each session added, so a session that synthesized 2 pairs weighs less than one with 200.
 Where the runs logged it, the synthesized agreement is also split into the pairs the judge was confident about
 (confidence ≥ τ) and the stopping pair of each query (the first below τ, stored too by Algorithm 1's repeat-until).
@@ -27,7 +28,7 @@ from tables import write_results
 from sb3_sequel.plotting import find_runs
 
 #: session groups of the table: (name, first session, last session or None)
-GROUPS = (("1-2", 1, 2), ("3+", 3, None))
+GROUPS = (("1-2", 1, 2), ("3", 3, 3), ("3+", 3, None))
 
 
 def _finite(history: list[dict[str, float]], key: str) -> list[tuple[int, float]]:
@@ -78,8 +79,11 @@ def group_stats(histories: list[list[dict[str, float]]], first: int, last: int |
     def weighted(x: list[float], w: list[float]) -> float | None:
         return round(float(np.average(x, weights=w)), 3) if x else None
 
+    vae = [h["vae_heldout_error"] for history in histories for k, h in enumerate(history, start=1)
+           if within(k) and np.isfinite(h.get("vae_heldout_error", float("nan")))]  # fmt: skip
     return {
         "sessions": sessions,
+        "vae_heldout_error": mean(vae),
         "synthesized_per_query": mean(per_query),
         "zeta_reached": mean(zeta),
         "synthesis_skipped": mean(skipped),
@@ -137,14 +141,16 @@ def main(argv: list[str] | None = None) -> int:
         return f" ({cell(r['agreement_confident'], True)} / {cell(r['agreement_below_tau'], True)})"
 
     lines = [
-        "| env | method | seeds | sessions | synthesized pairs per labeled query | ζ reached | sessions skipped "
+        "| env | method | seeds | sessions | VAE held-out error | synthesized pairs per labeled query | ζ reached "
+        "| sessions skipped "
         "| synthesized-label agreement (confident / stopping pair) | pseudo-labels accepted | pseudo-label agreement |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['env']} | {r['method']} | {r['seeds']} | {r['session_group']} ({r['sessions']}) "
-            f"| {cell(r['synthesized_per_query'])} | {cell(r['zeta_reached'])} | {cell(r['synthesis_skipped'], True)} "
+            f"| {cell(r['vae_heldout_error'])} | {cell(r['synthesized_per_query'])} | {cell(r['zeta_reached'])} "
+            f"| {cell(r['synthesis_skipped'], True)} "
             f"| {cell(r['synthesized_label_agreement'], True)}{split_cell(r)} | {cell(r['pseudo_label_acceptance'], True)} "
             f"| {cell(r['pseudo_label_agreement'], True)} |"
         )

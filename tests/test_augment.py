@@ -196,6 +196,13 @@ def test_interpolation_stores_pairs_up_to_the_first_below_tau_in_the_labels_dire
     order = np.argsort(zeta0 + 10 * (out_labels == 0.0))
     np.testing.assert_allclose(confidence[order], [0.95, 0.95, 0.95, 0.95, 0.6, 0.05], atol=1e-6)
     assert again["synthesized_below_tau"] == pytest.approx(2 / 6)
+    # without the stopping pairs: y = 1 keeps its 4 confident steps, y = 0 none
+    confident, stats = synthesize(_LineVAE(), _KnownModel(), f0, m, f1, m, labels, tau=0.9, delta=0.025,
+                                  keep_stopping_pair=False)  # fmt: skip
+    np.testing.assert_allclose(confident.f0[:, 0, 0].numpy(), [0.025, 0.05, 0.075, 0.1], atol=1e-6)
+    assert (confident.labels.numpy() == 1.0).all()
+    assert stats["synthesized_per_query"] == 2.0 and stats["synthesized_below_tau"] == 0.0
+    assert stats["zeta_reached"] == pytest.approx((0.1 + 0.0) / 2)
 
 
 def test_interpolation_never_reaches_one_half_when_always_confident():

@@ -62,12 +62,16 @@ def synthesize(
     chunk: int = 4096,
     block: int = 4,
     return_confidence: bool = False,
+    keep_stopping_pair: bool = True,
 ) -> tuple[PairTensors, dict[str, float]] | tuple[PairTensors, dict[str, float], np.ndarray]:
     """Synthesize the interpolated queries of a session's new labeled queries.
 
     :param vae: a fitted :class:`~sb3_sequel.vae.SegmentVAE`
     :param model: the reward model whose confidence decides where to stop
     :param f0: (Q, S, D) features of σ0 (same for ``f1``), ``m0``/``m1`` (Q, S) masks, ``labels`` (Q,)
+    :param keep_stopping_pair: store the first pair below τ too (Algorithm 1's repeat-until, the default); False
+        stores only the pairs the judge was confident about (measured: their labels agree with the true return far
+        more often, at one pair fewer per query; see the README's SEQUEL section)
     :param return_confidence: also return each stored pair's confidence in its label's direction (the last pair of
         each query is the one below τ, unless the walk reached ζ < 0.5 confidently)
     :return: the synthesized pairs (soft decoded masks) and statistics for logging (``synthesized_below_tau``: the
@@ -107,6 +111,8 @@ def synthesize(
         parts.append((np.repeat(active, len(steps)), np.tile(steps, len(active)), decoded))
         active = active[~(confidence[active][:, steps] < tau).any(axis=1)]
     keep_n = steps_to_keep(confidence, tau)
+    if not keep_stopping_pair:  # drop each query's last pair where it is below τ (a walk to ζ < 0.5 keeps all)
+        keep_n = keep_n - (confidence[np.arange(q), keep_n - 1] < tau)
     query_ids = np.concatenate([p[0] for p in parts])
     step_ids = np.concatenate([p[1] for p in parts])
     sel = torch.as_tensor(np.flatnonzero(step_ids < keep_n[query_ids]))
@@ -116,8 +122,8 @@ def synthesize(
     stats = {
         "synthesized_pairs": float(len(pairs)),
         "synthesized_per_query": float(keep_n.mean()),
-        "zeta_reached": float(zetas[keep_n - 1].mean()),
-        "synthesized_below_tau": float((kept_confidence < tau).mean()),
+        "zeta_reached": float(np.where(keep_n > 0, zetas[np.maximum(keep_n, 1) - 1], 0.0).mean()),
+        "synthesized_below_tau": float((kept_confidence < tau).mean()) if len(kept_confidence) else 0.0,
     }
     return (pairs, stats, kept_confidence) if return_confidence else (pairs, stats)
 
