@@ -27,7 +27,8 @@ from tables import write_results
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-#: (module, planted bug, file, original text, planted text, tests that must catch it)
+#: (module, planted bug, file, original text, planted text, tests that must catch it); a bug implemented by several
+#: edits gives a list of (original, planted) pairs and None
 BUGS = [
     ("utils.py", "atomic write done in place (`open(path, 'wb')`)", "sb3_sequel/utils.py",
      '    os.makedirs(directory, exist_ok=True)\n    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=directory)',
@@ -43,8 +44,8 @@ BUGS = [
      "        if not os.path.isfile(path):\n            return f\"it names {name}, which is missing\"\n", "",
      ["tests/test_crash_safety.py"]),
     ("callback.py (resume)", "answers newer than the checkpoint ignored", "sb3_sequel/callback.py",
-     '        if on_disk is not None and on_disk.get("labels_used", 0) > progress["labels_used"]:',
-     "        if False:",
+     [('        if on_disk is not None and on_disk.get("labels_used", 0) > progress["labels_used"]:', "        if False:"),
+      ("        self._count_unrecorded_sessions()\n", "")], None,
      ["tests/test_reliability.py::test_answers_saved_after_the_last_checkpoint_are_kept_and_counted_on_resume"]),
     ("callback.py (resume)", "answers whose progress was never written not counted", "sb3_sequel/callback.py",
      "        self._count_unrecorded_sessions()\n", "",
@@ -53,7 +54,8 @@ BUGS = [
      '            vae_ready = stats["vae_reconstruction_error"] <= self.vae_max_error', "            vae_ready = True",
      ["tests/test_callback.py::test_the_vae_gate_skips_synthesis_and_logs_zero_pairs_not_the_last_sessions"]),
     ("callback.py (relabelling)", "relabel without `unscale_action`", "sb3_sequel/callback.py",
-     "            actions = self.model.policy.unscale_action(actions)  # type: ignore[union-attr]\n", "",
+     "            actions = self.model.policy.unscale_action(actions)  # type: ignore[union-attr]\n",
+     "            pass\n",
      ["tests/test_callback.py::test_sac_learns_from_preferences_on_pendulum_with_relabelling"]),
     ("callback.py", "the `lambda_u` check removed", "sb3_sequel/callback.py",
      '        check_range("lambda_u", lambda_u, 0.0, None, finite=True)\n', "",
@@ -80,14 +82,17 @@ BUGS = [
 ]  # fmt: skip
 
 
-def plant(copy: str, path: str, old: str, new: str) -> None:
+def plant(copy: str, path: str, old: str | list[tuple[str, str]], new: str | None) -> None:
+    """Replace ``old`` by ``new`` in the copy's ``path`` (``old`` may be a list of (old, new) edits, all applied)."""
     target = os.path.join(copy, path)
     with open(target) as f:
         text = f.read()
-    if text.count(old) != 1:
-        raise SystemExit(f"{path}: the text to change was found {text.count(old)} times, expected once:\n{old}")
+    for before, after in old if isinstance(old, list) else [(old, new or "")]:
+        if text.count(before) != 1:
+            raise SystemExit(f"{path}: the text to change was found {text.count(before)} times, expected once:\n{before}")
+        text = text.replace(before, after)
     with open(target, "w") as f:
-        f.write(text.replace(old, new))
+        f.write(text)
 
 
 def run_tests(copy: str, tests: list[str]) -> tuple[bool, list[str], float]:
