@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import json
 import os
 import sys
@@ -23,29 +22,23 @@ from stable_baselines3.common.vec_env import DummyVecEnv, unwrap_vec_wrapper
 from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
 from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
 from sb3_sequel.augment.temporal_crop import TemporalCrop
-from sb3_sequel.checkpoint import read_run, read_state, write_checkpoint
+from sb3_sequel.checkpoint import check_resumable, read_run, read_state, write_checkpoint
+from sb3_sequel.config import GROUP_OF, NOT_SETTINGS, PreferenceConfig
 from sb3_sequel.dataset import PreferenceDataset
 from sb3_sequel.reward_model import RewardModel
 from sb3_sequel.segments import SegmentBuffer, SegmentRecorder, Segments
-from sb3_sequel.selection import SELECTION_METHODS, random_pairs, select_queries
-from sb3_sequel.teachers.base import Teacher
+from sb3_sequel.selection import random_pairs, select_queries
+from sb3_sequel.teachers import Teacher, make_teacher
 from sb3_sequel.teachers.scripted import ScriptedTeacher
 from sb3_sequel.trainer import PairTensors, RewardTrainer, UnlabeledSource
 from sb3_sequel.true_reward import TRUE_REWARDS, FeatureReward, label_agreement, segment_returns
 from sb3_sequel.true_reward import for_env as true_reward_for
-from sb3_sequel.utils import atomic_write_json, check_bool, check_choice, check_range, resolve_device
+from sb3_sequel.utils import atomic_write_json
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
-AUGMENTATIONS = ("none", "surf", "sequel")
-#: What each ``augmentation`` value switches on: (pseudo_labels, temporal_crop, latent_interpolation).
-AUGMENTATION_SWITCHES = {"none": (False, False, False), "surf": (True, True, False), "sequel": (False, False, True)}
-#: τ defaults of the paper: SURF 0.99, SEQUEL 0.9.
-DEFAULT_TAU = {"none": 0.99, "surf": 0.99, "sequel": 0.9}
 #: One segment in this many (by serial) is never trained on by the VAE: its error there is logged as
 #: ``preference/vae_heldout_error`` (the error on D_σ's trained part is ``vae_reconstruction_error``).
 VAE_HELDOUT = 20
-#: ``synthesis_judge`` values: see the class docstring.
-SYNTHESIS_JUDGES = ("trained", "paper")
 
 
 class PreferenceCallback(BaseCallback):
@@ -186,135 +179,16 @@ class PreferenceCallback(BaseCallback):
         synthesis_judge: str = "trained",
         verbose: int = 1,
     ) -> None:
-        init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__", "teacher", "resume_from")}
+        settings = {k: v for k, v in locals().items() if k not in ("self", "__class__", *NOT_SETTINGS)}
         super().__init__(verbose)
-        check_range("seed", seed, 0, 2**63 - 8, integer=True)  # seed + 7 seeds a torch generator
-        if true_reward is not None:
-            check_choice("true_reward", true_reward, ["auto", *TRUE_REWARDS])
-        self.true_reward = true_reward
+        #: every setting, checked (:mod:`sb3_sequel.config`); assigning one of the attributes named after a setting
+        #: (``callback.max_feedback = 60``) replaces it with a checked copy
+        self.config = PreferenceConfig.from_flat(**settings)
+        seed = self.config.run.seed
+        self.teacher = make_teacher(teacher, seed=seed)
+        self.save_path_arg = self.config.run.save_path
+        self.resume_from = check_resumable(resume_from)
         self._true_reward_fn: FeatureReward | None = None
-        check_choice("synthesis_judge", synthesis_judge, SYNTHESIS_JUDGES)
-        self.synthesis_judge = synthesis_judge
-        if save_path is not None and not isinstance(save_path, (str, os.PathLike)):
-            raise ValueError(f"save_path must be a folder (str or path), 'auto' or None, got {save_path!r}")
-        if teacher is None:
-            teacher = ScriptedTeacher(seed=seed)
-        elif isinstance(teacher, str):  # YAML files can only name a preset ...
-            teacher = ScriptedTeacher(teacher, seed=seed)
-        elif isinstance(teacher, dict):  # ... or give its arguments
-            allowed = [p for p in inspect.signature(ScriptedTeacher).parameters if p != "self"]
-            unknown = sorted(str(k) for k in teacher if k not in allowed)
-            if unknown:
-                raise ValueError(
-                    f"teacher has no setting {', '.join(map(repr, unknown))}; a dict may set: {', '.join(allowed)}"
-                )
-            teacher = ScriptedTeacher(**{"seed": seed, **teacher})
-        if not isinstance(teacher, Teacher):
-            raise ValueError(
-                "teacher must be a sb3_sequel Teacher (e.g. ScriptedTeacher()), a ScriptedTeacher preset name or a dict of "
-                f"ScriptedTeacher arguments, got {type(teacher).__name__}"
-            )
-        check_range("max_feedback", max_feedback, 1, None, integer=True)
-        check_range("queries_per_session", queries_per_session, 1, None, integer=True)
-        if max_feedback < queries_per_session:
-            raise ValueError(
-                f"max_feedback ({max_feedback}) must be at least queries_per_session ({queries_per_session}): "
-                "the first session alone would exceed the budget"
-            )
-        check_range("feedback_freq", feedback_freq, 1, None, integer=True)
-        check_range("segment_length", segment_length, 2, None, integer=True)
-        check_choice("selection", selection, SELECTION_METHODS)
-        check_range("uniform_fraction", uniform_fraction, 0.0, 1.0)
-        check_range("oversample", oversample, 1, None, integer=True)
-        check_range("query_pool_size", query_pool_size, 2, None, integer=True)
-        check_range("buffer_capacity", buffer_capacity, 2, None, integer=True)
-        check_range("min_segments", min_segments, 2, None, integer=True)
-        check_choice("augmentation", augmentation, AUGMENTATIONS)
-        use_pl, use_crop, use_interp = AUGMENTATION_SWITCHES[augmentation]
-        for name, value in (
-            ("pseudo_labels", pseudo_labels),
-            ("temporal_crop", temporal_crop),
-            ("latent_interpolation", latent_interpolation),
-        ):
-            check_bool(name, value, allow_none=True)
-        self.use_pseudo_labels = use_pl if pseudo_labels is None else pseudo_labels
-        self.use_temporal_crop = use_crop if temporal_crop is None else temporal_crop
-        self.use_latent_interpolation = use_interp if latent_interpolation is None else latent_interpolation
-        tau = DEFAULT_TAU["sequel" if self.use_latent_interpolation else "surf"] if tau is None else tau
-        check_range("tau", tau, 0.5, 1.0, high_inclusive=False)
-        check_range("mu", mu, 1, None, integer=True)
-        check_range("lambda_u", lambda_u, 0.0, None, finite=True)
-        check_range("delta", delta, 0.0, 0.5, low_inclusive=False, high_inclusive=False)
-        check_range("crop_window", crop_window, 0, segment_length - 1, integer=True)
-        if self.use_temporal_crop and crop_window == 0:
-            raise ValueError("crop_window must be >= 1 when temporal_crop is on, got 0")
-        check_range("unlabeled_ratio", unlabeled_ratio, 1, None, integer=True)
-        check_range("synthesized_capacity", synthesized_capacity, 1, None, integer=True)
-        check_range("n_members", n_members, 1, None, integer=True)
-        check_range("reward_lr", reward_lr, 0.0, None, low_inclusive=False, finite=True)
-        check_range("reward_batch_size", reward_batch_size, 1, None, integer=True)
-        check_range("reward_epochs", reward_epochs, 0.0, None, low_inclusive=False, finite=True)
-        check_range("max_reward_steps", max_reward_steps, 1, None, integer=True)
-        check_range("vae_latent_dim", vae_latent_dim, 1, None, integer=True)
-        check_range("vae_beta", vae_beta, 0.0, None, finite=True)
-        check_range("vae_epochs", vae_epochs, 1, None, integer=True)
-        check_range("vae_max_steps", vae_max_steps, 1, None, integer=True)
-        check_range("eval_queries", eval_queries, 0, None, integer=True)
-        check_range("holdout_fraction", holdout_fraction, 0.0, 1.0, high_inclusive=False)
-        self.teacher = teacher
-        self.max_feedback = int(max_feedback)
-        self.queries_per_session = int(queries_per_session)
-        self.feedback_freq = int(feedback_freq)
-        self.segment_length = int(segment_length)
-        self.selection = selection
-        self.uniform_fraction = float(uniform_fraction)
-        self.oversample = int(oversample)
-        self.query_pool_size = int(query_pool_size)
-        self.buffer_capacity = int(buffer_capacity)
-        self.min_segments = int(min_segments)
-        self.augmentation = augmentation
-        self.tau = float(tau)
-        self.mu = int(mu)
-        self.lambda_u = float(lambda_u)
-        self.delta = float(delta)
-        self.crop_window = int(crop_window) if self.use_temporal_crop else 0
-        self.unlabeled_ratio = int(unlabeled_ratio)
-        self.synthesized_capacity = int(synthesized_capacity)
-        self.n_members = int(n_members)
-        try:
-            self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
-        except (TypeError, ValueError, OverflowError) as exc:  # not iterable, not numbers, inf
-            raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes!r}") from exc
-        if len(self.hidden_sizes) == 0 or min(self.hidden_sizes) < 1:
-            raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes!r}")
-        self.reward_lr = float(reward_lr)
-        self.reward_batch_size = int(reward_batch_size)
-        self.reward_epochs = float(reward_epochs)
-        self.max_reward_steps = int(max_reward_steps)
-        self.vae_latent_dim = int(vae_latent_dim)
-        self.vae_beta = float(vae_beta)
-        self.vae_epochs = int(vae_epochs)
-        self.vae_max_steps = int(vae_max_steps)
-        check_range("vae_max_error", vae_max_error, 0.0, None, low_inclusive=False)
-        self.vae_max_error = float(vae_max_error)
-        self.eval_queries = int(eval_queries)
-        self.holdout_fraction = float(holdout_fraction)
-        check_bool("relabel_buffer", relabel_buffer)
-        check_bool("background_training", background_training)
-        self.relabel_buffer = bool(relabel_buffer)
-        self.background_training = bool(background_training)
-        if background_lag is not None:
-            check_range("background_lag", background_lag, 0, feedback_freq, integer=True)
-        self.background_lag = background_lag
-        self.save_path_arg = save_path
-        self.resume_from = None if resume_from is None else os.fspath(resume_from)
-        if self.resume_from is not None and not os.path.exists(os.path.join(self.resume_from, "checkpoint", "manifest.json")):
-            raise ValueError(f"resume_from={self.resume_from!r} holds no checkpoint (missing checkpoint/manifest.json)")
-        self._init_kwargs = {k: (list(v) if isinstance(v, tuple) else v) for k, v in init_kwargs.items()}
-        self._init_kwargs["save_path"] = None if save_path is None else os.fspath(save_path)
-        self.seed = int(seed)
-        resolve_device(device)  # fail here, not at the first session
-        self.device = device
         self.oracle = ScriptedTeacher.oracle(seed=seed)
         self.rng = np.random.default_rng(seed)
         self.torch_generator = torch.Generator().manual_seed(seed + 7)
@@ -339,9 +213,42 @@ class PreferenceCallback(BaseCallback):
         self._restore_pending = resume_from is not None
 
     # ------------------------------------------------------------------------------------------------ settings
+    def _configure(self, **changes: Any) -> None:
+        self.config = self.config.replace(**changes)
+
+    @property
+    def tau(self) -> float:
+        """τ as it is used: ``tau``, else the default of the active augmentation."""
+        return self.config.augmentation.effective_tau
+
+    @tau.setter
+    def tau(self, value: float | None) -> None:
+        self._configure(tau=value)
+
+    @property
+    def crop_window(self) -> int:
+        """The margin stored on each side of the judged steps: ``crop_window`` while cropping is on, else 0."""
+        return self.config.augmentation.effective_crop_window
+
+    @crop_window.setter
+    def crop_window(self, value: int) -> None:
+        self._configure(crop_window=value)
+
+    @property
+    def use_pseudo_labels(self) -> bool:
+        return self.config.augmentation.use_pseudo_labels
+
+    @property
+    def use_temporal_crop(self) -> bool:
+        return self.config.augmentation.use_temporal_crop
+
+    @property
+    def use_latent_interpolation(self) -> bool:
+        return self.config.augmentation.use_latent_interpolation
+
     @property
     def stored_length(self) -> int:
-        return self.segment_length + 2 * self.crop_window
+        return self.config.stored_length
 
     @property
     def labels_left(self) -> int:
@@ -895,7 +802,7 @@ class PreferenceCallback(BaseCallback):
         if isinstance(teacher_rng, np.random.Generator):
             rngs["teacher"] = teacher_rng.bit_generator.state
         state = {
-            "config": self._init_kwargs,
+            "config": self.config.to_dict(),
             "teacher": self._teacher_description(),
             "progress": self._progress(),
             "rng": rngs,
@@ -1034,3 +941,21 @@ def _stored_count(path: str, key: str) -> int:
 def _stored_queries(base: str) -> int:
     """Queries of the dataset at ``base`` as its JSON half says."""
     return _stored_count(base + ".json", "n_queries")
+
+
+def _setting(name: str) -> property:
+    """The callback's attribute for the setting ``name``: read from :attr:`PreferenceCallback.config`, and assigned
+    by replacing the config with a checked copy."""
+
+    def get(self: PreferenceCallback) -> Any:
+        return self.config.get(name)
+
+    def set(self: PreferenceCallback, value: Any) -> None:
+        self._configure(**{name: value})
+
+    return property(get, set, doc=f"The ``{name}`` setting (see :mod:`sb3_sequel.config`).")
+
+
+for _name in GROUP_OF:  # verbose is BaseCallback's; save_path is the resolved folder (the setting is save_path_arg)
+    if _name not in ("verbose", "save_path") and _name not in vars(PreferenceCallback):
+        setattr(PreferenceCallback, _name, _setting(_name))

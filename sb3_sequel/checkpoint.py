@@ -54,6 +54,16 @@ def _atomic_via_tmp(path: str, writer: Any) -> None:
             os.unlink(tmp)
 
 
+def check_resumable(resume_from: str | os.PathLike | None) -> str | None:
+    """``resume_from`` as a path, refused with a ValueError unless it is None or a run directory with a checkpoint."""
+    if resume_from is None:
+        return None
+    path = os.fspath(resume_from)
+    if not os.path.exists(os.path.join(path, "checkpoint", "manifest.json")):
+        raise ValueError(f"resume_from={path!r} holds no checkpoint (missing checkpoint/manifest.json)")
+    return path
+
+
 def sha256_file(path: str) -> str:
     """Hex SHA-256 of a file, read in chunks (replay buffers can be large)."""
     digest = hashlib.sha256()

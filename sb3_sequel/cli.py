@@ -26,7 +26,6 @@ import ast
 import difflib
 import importlib
 import importlib.util
-import inspect
 import os
 import sys
 import time
@@ -350,7 +349,7 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
 def train(args: argparse.Namespace) -> int:
     """Resolve method, teacher and budget into RL Zoo ``--hyperparams`` and run ``rl_zoo3.train``."""
     from sb3_sequel import zoo
-    from sb3_sequel.callback import PreferenceCallback
+    from sb3_sequel.config import PreferenceConfig
 
     if args.resume is not None:
         return resume(args)
@@ -390,8 +389,7 @@ def train(args: argparse.Namespace) -> int:
         if args.max_feedback is not None:
             overrides["max_feedback"] = args.max_feedback
         overrides.update(pref)
-        defaults = {k: p.default for k, p in inspect.signature(PreferenceCallback).parameters.items()}
-        budget = {**defaults, **settings, **overrides}
+        budget = {**PreferenceConfig().to_dict(), **settings, **overrides}
         if (
             isinstance(budget["max_feedback"], int)
             and isinstance(budget["queries_per_session"], int)

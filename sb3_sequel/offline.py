@@ -127,7 +127,7 @@ def fit_reward_model(
     from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
     from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
     from sb3_sequel.augment.temporal_crop import TemporalCrop
-    from sb3_sequel.callback import DEFAULT_TAU
+    from sb3_sequel.config import DEFAULT_TAU
     from sb3_sequel.reward_model import RewardModel
     from sb3_sequel.segments import Segments
     from sb3_sequel.trainer import PairTensors

@@ -92,6 +92,18 @@ def check_range(
         raise ValueError(f"{name} must be in {lb}{lo}, {hi}{hb}, got {value!r}")
 
 
+def check_sizes(name: str, value: Any) -> tuple[int, ...]:
+    """``value`` as a tuple of layer widths; ValueError naming ``name`` unless it is a non-empty list of positive
+    integers (``int()`` of each item: ``[64.0, "32"]`` is read as ``(64, 32)``)."""
+    try:
+        sizes = tuple(int(h) for h in value)
+    except (TypeError, ValueError, OverflowError) as exc:  # not iterable, not numbers, inf
+        raise ValueError(f"{name} must be a non-empty list of positive widths, got {value!r}") from exc
+    if len(sizes) == 0 or min(sizes) < 1:
+        raise ValueError(f"{name} must be a non-empty list of positive widths, got {value!r}")
+    return sizes
+
+
 def resolve_device(device: Any, name: str = "device") -> Any:
     """The ``torch.device`` that ``device`` names, checked to be usable on this machine; raises ValueError otherwise.
 

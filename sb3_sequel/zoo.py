@@ -45,8 +45,9 @@ from typing import Any
 import gymnasium as gym
 import yaml
 
-from sb3_sequel.callback import AUGMENTATION_SWITCHES, PreferenceCallback
+from sb3_sequel.callback import PreferenceCallback
 from sb3_sequel.checkpoint import checkpoint_file, read_manifest, read_run
+from sb3_sequel.config import AUGMENTATION_SWITCHES, check_settings
 from sb3_sequel.utils import atomic_write_bytes, atomic_write_json
 from sb3_sequel.version import __version__
 from sb3_sequel.wrapper import PreferenceRewardWrapper
@@ -164,7 +165,7 @@ def resolve_hyperparams(
     """Check and complete the sb3-sequel part of one RL Zoo hyperparameter entry; returns a new entry.
 
     The ``preference`` overrides are merged into the PreferenceCallback's settings (and removed), its ``seed``
-    defaults to ``seed``, every setting is checked by building the callback once, and with ``run_dir`` the
+    defaults to ``seed``, every setting is checked (:func:`sb3_sequel.config.check_settings`), and with ``run_dir`` the
     wrapper is pointed at the reward model the callback will save there (what ``rl_zoo3.enjoy`` needs).
     ``vec_env_wrapper``/``callback`` keys set to None are dropped (``enjoy`` expects them absent).
 
@@ -200,14 +201,14 @@ def resolve_hyperparams(
         label = f"{where}callback {name}"
         _check_keys(cls, kwargs, label, skip=())
         try:
-            callback = cls(**kwargs)
+            config = check_settings(kwargs)
         except (ValueError, TypeError) as exc:
             raise PreferenceConfigError(f"{label}: {exc}") from None
         limit = gym.spec(env_id).max_episode_steps if env_id is not None and env_id in gym.registry else None
-        if limit is not None and callback.stored_length > limit:
+        if limit is not None and config.stored_length > limit:
             raise PreferenceConfigError(
-                f"{label}: segment_length + 2 * crop_window = {callback.stored_length} is longer than an episode of "
-                f"{env_id} ({limit} steps); choose segment_length <= {limit - 2 * callback.crop_window}"
+                f"{label}: segment_length + 2 * crop_window = {config.stored_length} is longer than an episode of "
+                f"{env_id} ({limit} steps); choose segment_length <= {limit - 2 * config.stored_margin}"
             )
         save_paths.append(kwargs.get("save_path", "auto"))
         callbacks[i] = (name, kwargs)
@@ -565,11 +566,12 @@ def continue_monitor_files(run_dir: str | os.PathLike, until: float, now: float 
 # ------------------------------------------------------------------------------------------------- optuna
 def suggest_preference_params(trial: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
     """Draw the :data:`SEARCH_SPACE` settings that matter for this callback's method from an optuna trial."""
-    callback = PreferenceCallback(**kwargs)
+    config = check_settings(kwargs)
+    parts = config.augmentation
     wanted = ["queries_per_session"]
-    if callback.use_pseudo_labels or callback.use_latent_interpolation:
+    if parts.use_pseudo_labels or parts.use_latent_interpolation:
         wanted += ["tau", "lambda_u"]
-    if callback.use_latent_interpolation:
+    if parts.use_latent_interpolation:
         wanted.append("delta")
     params: dict[str, Any] = {}
     for name in wanted:
@@ -577,7 +579,8 @@ def suggest_preference_params(trial: Any, kwargs: dict[str, Any]) -> dict[str, A
         if kind == "categorical":
             choices = tuple(bounds[0])
             if name == "queries_per_session":
-                choices = tuple(c for c in choices if c <= callback.max_feedback) or (callback.max_feedback,)
+                budget = config.schedule.max_feedback
+                choices = tuple(c for c in choices if c <= budget) or (budget,)
             params[name] = trial.suggest_categorical(name, choices)
         else:
             params[name] = trial.suggest_float(name, bounds[0], bounds[1], log=kind == "log")

@@ -1,0 +1,408 @@
+"""The settings of a preference run, in groups: frozen dataclasses that check their values once, when built.
+
+:class:`PreferenceConfig` holds one group of each kind (:class:`ScheduleConfig`, :class:`QueryConfig`,
+:class:`AugmentationConfig`, :class:`RewardConfig`, :class:`VAEConfig`, :class:`RunConfig`). Each field keeps the
+name and the default of the :class:`~sb3_sequel.PreferenceCallback` argument (and RL Zoo YAML key) it comes from, and
+holds the value as given (numbers as ``int``/``float``, paths as ``str``); what a value resolves to (e.g. ``tau=None``:
+the default of the active augmentation) is a property of its group. The flat form, one key per callback argument, is
+what YAML files, ``--pref`` and checkpoints hold::
+
+    config = PreferenceConfig.from_flat(augmentation="surf", max_feedback=500)
+    config.augmentation.effective_tau      # 0.99
+    PreferenceConfig.from_flat(**config.to_dict()) == config
+
+:func:`check_settings` checks the keyword arguments of a callback as a YAML entry gives them (the teacher and
+``resume_from`` included) without building anything: RL Zoo's entry checks and the CLI use it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from sb3_sequel.selection import SELECTION_METHODS
+from sb3_sequel.true_reward import TRUE_REWARDS
+from sb3_sequel.utils import check_bool, check_choice, check_range, check_sizes, resolve_device
+
+AUGMENTATIONS = ("none", "surf", "sequel")
+#: What each ``augmentation`` value switches on: (pseudo_labels, temporal_crop, latent_interpolation).
+AUGMENTATION_SWITCHES = {"none": (False, False, False), "surf": (True, True, False), "sequel": (False, False, True)}
+#: τ defaults of the paper: SURF 0.99, SEQUEL 0.9.
+DEFAULT_TAU = {"none": 0.99, "surf": 0.99, "sequel": 0.9}
+#: ``synthesis_judge`` values (see :class:`AugmentationConfig`).
+SYNTHESIS_JUDGES = ("trained", "paper")
+#: The arguments of :class:`~sb3_sequel.PreferenceCallback` that are not settings of a config: who answers, and the
+#: run to continue.
+NOT_SETTINGS = ("teacher", "resume_from")
+
+
+def _set(obj: Any, name: str, value: Any) -> None:
+    """Store a normalized value on a frozen dataclass while it checks itself."""
+    object.__setattr__(obj, name, value)
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """When feedback sessions happen and how many queries they ask.
+
+    :param max_feedback: total queries to ask (skipped ones count: they cost the teacher's time too)
+    :param queries_per_session: queries per session (M in Algorithm 1)
+    :param feedback_freq: timesteps between sessions (paper: 20,000)
+    :param min_segments: the first session waits until this many segments exist
+    :param background_training: train the reward model of the second and later sessions on a background thread
+    :param background_lag: timesteps between a session and the switch to its reward model (None: half of
+        ``feedback_freq``; at most ``feedback_freq``)
+    """
+
+    max_feedback: int = 1000
+    queries_per_session: int = 50
+    feedback_freq: int = 20_000
+    min_segments: int = 20
+    background_training: bool = True
+    background_lag: int | None = None
+
+    def __post_init__(self) -> None:
+        check_range("max_feedback", self.max_feedback, 1, None, integer=True)
+        check_range("queries_per_session", self.queries_per_session, 1, None, integer=True)
+        if self.max_feedback < self.queries_per_session:
+            raise ValueError(
+                f"max_feedback ({self.max_feedback}) must be at least queries_per_session "
+                f"({self.queries_per_session}): the first session alone would exceed the budget"
+            )
+        check_range("feedback_freq", self.feedback_freq, 1, None, integer=True)
+        check_range("min_segments", self.min_segments, 2, None, integer=True)
+        check_bool("background_training", self.background_training)
+        if self.background_lag is not None:
+            check_range("background_lag", self.background_lag, 0, self.feedback_freq, integer=True)
+            _set(self, "background_lag", int(self.background_lag))
+        for name in ("max_feedback", "queries_per_session", "feedback_freq", "min_segments"):
+            _set(self, name, int(getattr(self, name)))
+        _set(self, "background_training", bool(self.background_training))
+
+    @property
+    def lag(self) -> int:
+        """Timesteps between a background session and the switch to its reward model."""
+        return self.feedback_freq // 2 if self.background_lag is None else self.background_lag
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """Which segments are kept, which pairs are asked and how the reward model is measured.
+
+    :param segment_length: l, steps per segment shown to the teacher (SURF/B-Pref: 50)
+    :param selection: ``uniform``, ``disagreement`` (paper) or ``entropy``
+    :param uniform_fraction: fraction of each session's queries drawn uniformly (paper's human study: 0.3)
+    :param oversample: candidates drawn per kept query for active selection (SURF/B-Pref: 10)
+    :param query_pool_size: queries are drawn from this many most recent segments
+    :param buffer_capacity: the most segments kept in D_σ (FIFO)
+    :param eval_queries: fresh pairs judged by the oracle to measure accuracy each session (0: off)
+    :param holdout_fraction: fraction of the answered queries kept out of training to measure accuracy against the
+        teacher's own labels (the paper's human study: 0.2)
+    """
+
+    segment_length: int = 50
+    selection: str = "disagreement"
+    uniform_fraction: float = 0.0
+    oversample: int = 10
+    query_pool_size: int = 2000
+    buffer_capacity: int = 10_000
+    eval_queries: int = 1000
+    holdout_fraction: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_range("segment_length", self.segment_length, 2, None, integer=True)
+        check_choice("selection", self.selection, SELECTION_METHODS)
+        check_range("uniform_fraction", self.uniform_fraction, 0.0, 1.0)
+        check_range("oversample", self.oversample, 1, None, integer=True)
+        check_range("query_pool_size", self.query_pool_size, 2, None, integer=True)
+        check_range("buffer_capacity", self.buffer_capacity, 2, None, integer=True)
+        check_range("eval_queries", self.eval_queries, 0, None, integer=True)
+        check_range("holdout_fraction", self.holdout_fraction, 0.0, 1.0, high_inclusive=False)
+        for name in ("segment_length", "oversample", "query_pool_size", "buffer_capacity", "eval_queries"):
+            _set(self, name, int(getattr(self, name)))
+        _set(self, "uniform_fraction", float(self.uniform_fraction))
+        _set(self, "holdout_fraction", float(self.holdout_fraction))
+
+
+@dataclass(frozen=True)
+class AugmentationConfig:
+    """The semi-supervised augmentation of the reward training and its hyperparameters (the paper's names).
+
+    :param augmentation: ``none`` (plain preference learning after Christiano et al.), ``surf`` (pseudo-labels +
+        temporal cropping) or ``sequel`` (latent interpolation); the three switches below override it
+    :param pseudo_labels: SURF pseudo-labels on/off (None: from ``augmentation``)
+    :param temporal_crop: temporal cropping on/off (None: from ``augmentation``)
+    :param latent_interpolation: SEQUEL query synthesis on/off (None: from ``augmentation``)
+    :param tau: confidence threshold τ (None: 0.99 for SURF, 0.9 for SEQUEL, as the paper); see
+        :attr:`effective_tau`
+    :param mu: unlabeled batch ratio μ (paper: 4)
+    :param lambda_u: unlabeled loss weight λ (paper: 1)
+    :param delta: interpolation increment δ (paper: 0.025)
+    :param crop_window: w, crop lengths are drawn from [l − w, l + w] (SURF: 5); stored segments carry this margin
+        on each side only while temporal cropping is on (:attr:`effective_crop_window`)
+    :param unlabeled_ratio: SURF's unlabeled pool size per session, as a multiple of the session's queries
+    :param synthesized_capacity: the most synthesized pairs kept in D_u
+    :param synthesis_judge: which reward model's confidence stops SEQUEL's interpolation: ``"trained"`` (the model
+        after the session's training) or ``"paper"`` (Algorithm 1's order, the model before it saw the new labels)
+    """
+
+    augmentation: str = "none"
+    pseudo_labels: bool | None = None
+    temporal_crop: bool | None = None
+    latent_interpolation: bool | None = None
+    tau: float | None = None
+    mu: int = 4
+    lambda_u: float = 1.0
+    delta: float = 0.025
+    crop_window: int = 5
+    unlabeled_ratio: int = 10
+    synthesized_capacity: int = 20_000
+    synthesis_judge: str = "trained"
+
+    def __post_init__(self) -> None:
+        check_choice("augmentation", self.augmentation, AUGMENTATIONS)
+        for name in ("pseudo_labels", "temporal_crop", "latent_interpolation"):
+            value = getattr(self, name)
+            check_bool(name, value, allow_none=True)
+            _set(self, name, None if value is None else bool(value))
+        check_range("tau", self.effective_tau, 0.5, 1.0, high_inclusive=False)
+        check_range("mu", self.mu, 1, None, integer=True)
+        check_range("lambda_u", self.lambda_u, 0.0, None, finite=True)
+        check_range("delta", self.delta, 0.0, 0.5, low_inclusive=False, high_inclusive=False)
+        check_range("crop_window", self.crop_window, 0, None, integer=True)
+        if self.use_temporal_crop and self.crop_window == 0:
+            raise ValueError("crop_window must be >= 1 when temporal_crop is on, got 0")
+        check_range("unlabeled_ratio", self.unlabeled_ratio, 1, None, integer=True)
+        check_range("synthesized_capacity", self.synthesized_capacity, 1, None, integer=True)
+        check_choice("synthesis_judge", self.synthesis_judge, SYNTHESIS_JUDGES)
+        if self.tau is not None:
+            _set(self, "tau", float(self.tau))
+        for name in ("mu", "crop_window", "unlabeled_ratio", "synthesized_capacity"):
+            _set(self, name, int(getattr(self, name)))
+        _set(self, "lambda_u", float(self.lambda_u))
+        _set(self, "delta", float(self.delta))
+
+    def _switch(self, name: str, index: int) -> bool:
+        value = getattr(self, name)
+        return AUGMENTATION_SWITCHES[self.augmentation][index] if value is None else bool(value)
+
+    @property
+    def use_pseudo_labels(self) -> bool:
+        """Whether SURF's pseudo-labels are on (``pseudo_labels``, else what ``augmentation`` says)."""
+        return self._switch("pseudo_labels", 0)
+
+    @property
+    def use_temporal_crop(self) -> bool:
+        """Whether temporal cropping is on (``temporal_crop``, else what ``augmentation`` says)."""
+        return self._switch("temporal_crop", 1)
+
+    @property
+    def use_latent_interpolation(self) -> bool:
+        """Whether SEQUEL's query synthesis is on (``latent_interpolation``, else what ``augmentation`` says)."""
+        return self._switch("latent_interpolation", 2)
+
+    @property
+    def effective_tau(self) -> float:
+        """τ: ``tau``, else the paper's default of the active parts (0.9 with latent interpolation, else 0.99)."""
+        if self.tau is not None:
+            return self.tau
+        return DEFAULT_TAU["sequel" if self.use_latent_interpolation else "surf"]
+
+    @property
+    def effective_crop_window(self) -> int:
+        """The margin w stored on each side of the judged steps: ``crop_window`` while cropping is on, else 0."""
+        return self.crop_window if self.use_temporal_crop else 0
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """The reward ensemble and its training per session.
+
+    :param n_members: reward ensemble size
+    :param hidden_sizes: hidden widths of each reward network
+    :param reward_lr: Adam learning rate of the reward model
+    :param reward_batch_size: labeled pairs per reward gradient step
+    :param reward_epochs: passes over D_l per session, stopped early once the training accuracy reaches 97%
+    :param max_reward_steps: cap on reward gradient steps per session
+    """
+
+    n_members: int = 3
+    hidden_sizes: tuple[int, ...] = (256, 256, 256)
+    reward_lr: float = 3e-4
+    reward_batch_size: int = 128
+    reward_epochs: float = 50.0
+    max_reward_steps: int = 100
+
+    def __post_init__(self) -> None:
+        check_range("n_members", self.n_members, 1, None, integer=True)
+        check_range("reward_lr", self.reward_lr, 0.0, None, low_inclusive=False, finite=True)
+        check_range("reward_batch_size", self.reward_batch_size, 1, None, integer=True)
+        check_range("reward_epochs", self.reward_epochs, 0.0, None, low_inclusive=False, finite=True)
+        check_range("max_reward_steps", self.max_reward_steps, 1, None, integer=True)
+        _set(self, "hidden_sizes", check_sizes("hidden_sizes", self.hidden_sizes))
+        for name in ("n_members", "reward_batch_size", "max_reward_steps"):
+            _set(self, name, int(getattr(self, name)))
+        _set(self, "reward_lr", float(self.reward_lr))
+        _set(self, "reward_epochs", float(self.reward_epochs))
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """SEQUEL's segment VAE (:class:`~sb3_sequel.vae.SegmentVAE`) and its fit per session.
+
+    :param vae_latent_dim: latent channels per 4 steps of the segment VAE
+    :param vae_beta: β of the VAE loss (Eq. 5)
+    :param vae_epochs: VAE fine-tuning epochs over D_σ per session
+    :param vae_max_steps: cap on VAE gradient steps per session (3× epochs and steps for the first fit)
+    :param vae_max_error: synthesize only while the VAE's reconstruction error on D_σ is at most this
+    """
+
+    vae_latent_dim: int = 32
+    vae_beta: float = 0.1
+    vae_epochs: int = 50
+    vae_max_steps: int = 300
+    vae_max_error: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_range("vae_latent_dim", self.vae_latent_dim, 1, None, integer=True)
+        check_range("vae_beta", self.vae_beta, 0.0, None, finite=True)
+        check_range("vae_epochs", self.vae_epochs, 1, None, integer=True)
+        check_range("vae_max_steps", self.vae_max_steps, 1, None, integer=True)
+        check_range("vae_max_error", self.vae_max_error, 0.0, None, low_inclusive=False)
+        for name in ("vae_latent_dim", "vae_epochs", "vae_max_steps"):
+            _set(self, name, int(getattr(self, name)))
+        _set(self, "vae_beta", float(self.vae_beta))
+        _set(self, "vae_max_error", float(self.vae_max_error))
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Where a run writes, how it is seeded and what it reports.
+
+    :param relabel_buffer: relabel an off-policy replay buffer with the new reward after each session
+    :param save_path: run directory (``"auto"``: next to the Monitor files or the logger's folder; None: nothing saved)
+    :param seed: seed of the reward model, the VAE and the query draws
+    :param device: torch device of the reward model and VAE
+    :param true_reward: the label-agreement diagnostic: ``"auto"``, an env id of :mod:`sb3_sequel.true_reward` or None
+    :param verbose: 0 silent, 1 one line per session
+    """
+
+    relabel_buffer: bool = True
+    save_path: str | None = "auto"
+    seed: int = 0
+    device: str = "cpu"
+    true_reward: str | None = None
+    verbose: int = 1
+
+    def __post_init__(self) -> None:
+        check_range("seed", self.seed, 0, 2**63 - 8, integer=True)  # seed + 7 seeds a torch generator
+        if self.true_reward is not None:
+            check_choice("true_reward", self.true_reward, ["auto", *TRUE_REWARDS])
+        if self.save_path is not None and not isinstance(self.save_path, (str, os.PathLike)):
+            raise ValueError(f"save_path must be a folder (str or path), 'auto' or None, got {self.save_path!r}")
+        check_bool("relabel_buffer", self.relabel_buffer)
+        resolve_device(self.device)  # fail here, not at the first session
+        _set(self, "seed", int(self.seed))
+        _set(self, "save_path", None if self.save_path is None else os.fspath(self.save_path))
+        _set(self, "relabel_buffer", bool(self.relabel_buffer))
+
+
+#: The groups of :class:`PreferenceConfig`, in the order their values are checked.
+GROUPS: dict[str, type] = {
+    "run": RunConfig,
+    "schedule": ScheduleConfig,
+    "queries": QueryConfig,
+    "augmentation": AugmentationConfig,
+    "reward": RewardConfig,
+    "vae": VAEConfig,
+}
+#: Flat setting → the group that holds it.
+GROUP_OF: dict[str, str] = {f.name: group for group, cls in GROUPS.items() for f in dataclasses.fields(cls)}
+
+
+@dataclass(frozen=True)
+class PreferenceConfig:
+    """Every setting of a preference run, one frozen group of each kind (see the module docstring).
+
+    Checks between groups: ``crop_window`` is below ``segment_length``.
+    """
+
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    queries: QueryConfig = field(default_factory=QueryConfig)
+    augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def __post_init__(self) -> None:
+        for group, cls in GROUPS.items():
+            if not isinstance(getattr(self, group), cls):
+                raise ValueError(f"{group} must be a {cls.__name__}, got {type(getattr(self, group)).__name__}")
+        check_range("crop_window", self.augmentation.crop_window, 0, self.queries.segment_length - 1, integer=True)
+
+    @classmethod
+    def from_flat(cls, **flat: Any) -> PreferenceConfig:
+        """The config of flat settings (the callback's keyword arguments, YAML keys); missing ones take their default.
+
+        :raises TypeError: for a key that is no setting
+        :raises ValueError: naming the first setting whose value is wrong
+        """
+        unknown = sorted(str(k) for k in flat if k not in GROUP_OF)
+        if unknown:
+            raise TypeError(f"{', '.join(map(repr, unknown))} is no setting of a preference run")
+        groups: dict[str, Any] = {}
+        for group, group_cls in GROUPS.items():
+            if group == "augmentation" and "crop_window" in flat:  # with its bound, before the group's own checks
+                segment_length = groups["queries"].segment_length
+                check_range("crop_window", flat["crop_window"], 0, segment_length - 1, integer=True)
+            groups[group] = group_cls(**{k: v for k, v in flat.items() if GROUP_OF[k] == group})
+        return cls(**groups)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The flat settings (every key, as :meth:`from_flat` takes them; tuples as lists, for YAML and JSON)."""
+        out = {}
+        for group in GROUPS:
+            for name, value in dataclasses.asdict(getattr(self, group)).items():
+                out[name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    def replace(self, **flat: Any) -> PreferenceConfig:
+        """A copy with some flat settings changed, checked as a new config."""
+        return PreferenceConfig.from_flat(**{**self.to_dict(), **flat})
+
+    def get(self, name: str) -> Any:
+        """The value of one flat setting."""
+        if name not in GROUP_OF:
+            raise KeyError(f"{name!r} is no setting of a preference run")
+        return getattr(getattr(self, GROUP_OF[name]), name)
+
+    @property
+    def stored_margin(self) -> int:
+        """Steps stored on each side of the judged ones (the crop margin w while cropping is on, else 0)."""
+        return self.augmentation.effective_crop_window
+
+    @property
+    def stored_length(self) -> int:
+        """Steps stored per segment: ``segment_length`` plus the crop margin on each side."""
+        return self.queries.segment_length + 2 * self.stored_margin
+
+
+def check_settings(settings: Mapping[str, Any]) -> PreferenceConfig:
+    """Check the keyword arguments of a :class:`~sb3_sequel.PreferenceCallback` without building it.
+
+    The settings go into a :class:`PreferenceConfig`; ``teacher`` must name a teacher (a preset, a dict of arguments,
+    a :class:`~sb3_sequel.teachers.Teacher` or None) and ``resume_from`` a run with a checkpoint. Keys that are neither
+    (the arguments of a subclass) are left to their owner.
+
+    :raises ValueError: naming the first wrong setting
+    """
+    from sb3_sequel.checkpoint import check_resumable
+    from sb3_sequel.teachers import make_teacher
+
+    config = PreferenceConfig.from_flat(**{k: v for k, v in settings.items() if k in GROUP_OF})
+    make_teacher(settings.get("teacher"), seed=config.run.seed)
+    check_resumable(settings.get("resume_from"))
+    return config
