@@ -20,17 +20,17 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import DummyVecEnv, unwrap_vec_wrapper
 
 from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
-from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
-from sb3_sequel.augment.temporal_crop import TemporalCrop
+from sb3_sequel.augment.registry import AugmentationPart
 from sb3_sequel.checkpoint import check_resumable, read_run, read_state, write_checkpoint
 from sb3_sequel.config import GROUP_OF, NOT_SETTINGS, PreferenceConfig
 from sb3_sequel.dataset import PreferenceDataset
 from sb3_sequel.reward_model import RewardModel
 from sb3_sequel.segments import SegmentBuffer, SegmentRecorder, Segments
 from sb3_sequel.selection import random_pairs, select_queries
+from sb3_sequel.session import Answers, Session
 from sb3_sequel.teachers import Teacher, make_teacher
 from sb3_sequel.teachers.scripted import ScriptedTeacher
-from sb3_sequel.trainer import PairTensors, RewardTrainer, UnlabeledSource
+from sb3_sequel.trainer import PairTensors, RewardTrainer
 from sb3_sequel.true_reward import TRUE_REWARDS, FeatureReward, label_agreement, segment_returns
 from sb3_sequel.true_reward import for_env as true_reward_for
 from sb3_sequel.utils import atomic_write_json
@@ -304,20 +304,8 @@ class PreferenceCallback(BaseCallback):
             mu=self.mu,
             lambda_u=self.lambda_u,
         )
-        self.crop = (
-            TemporalCrop(self.segment_length, self.crop_window, self.torch_generator) if self.use_temporal_crop else None
-        )
-        if self.use_latent_interpolation and self.vae is None:
-            from sb3_sequel.vae import SegmentVAE
-
-            self.vae = SegmentVAE(
-                fl.obs_dim + fl.act_dim,
-                self.stored_length,
-                latent_dim=self.vae_latent_dim,
-                beta=self.vae_beta,
-                device=self.device,
-                seed=self.seed,
-            )
+        for part in self.parts:
+            part.setup(self)
         self.save_path = self._resolve_save_path()
         if self.resume_from is None and self.save_path is not None and not self._resumed:
             # answers on disk that this callback does not hold (a learn() called again holds its own)
@@ -397,28 +385,30 @@ class PreferenceCallback(BaseCallback):
         self.teacher.close()
 
     # -------------------------------------------------------------------------------------------------- session
+    @property
+    def parts(self) -> tuple[AugmentationPart, ...]:
+        """The active augmentation parts (:mod:`sb3_sequel.augment.registry`), in the order their hooks run."""
+        return self.config.augmentation.parts
+
     def run_session(self) -> dict[str, float]:
         """One feedback session (see the class docstring); returns the numbers it logged."""
         assert self.buffer is not None and self.reward_model is not None and self.dataset is not None
-        t0 = time.perf_counter()
-        stats: dict[str, float] = {"timesteps": float(self.num_timesteps)}
         l, w = self.segment_length, self.crop_window
         recent = self.buffer.indices(most_recent=self.query_pool_size)
         pool = self.buffer.get(recent)
+        n_queries = min(self.queries_per_session, self.labels_left)
+        session = Session(self.n_sessions, self.num_timesteps, time.perf_counter(), pool, n_queries)
+        stats = session.stats
+        stats["timesteps"] = float(self.num_timesteps)
         judged = pool.window(w, l)
 
         if self.eval_queries and self.reward_model.n_updates > 0:
             stats["eval_accuracy"] = self.evaluate(self.buffer.get(self._fresh_slots()))
         self.teacher.set_margin(float(np.mean(judged.returns())))
         self.teacher.set_progress(self.labels_used, self.max_feedback)
+        for part in self.parts:
+            part.before_queries(self, session)
 
-        vae_data = self._vae_data() if self.vae is not None else None
-        vae_ready = False
-        if vae_data is not None and self.synthesis_judge == "paper":  # Algorithm 1, line 8, before the queries
-            stats.update(self._fit_vae(*vae_data))
-            vae_ready = stats["vae_reconstruction_error"] <= self.vae_max_error
-
-        n_queries = min(self.queries_per_session, self.labels_left)
         i0, i1 = select_queries(
             judged, n_queries, self.selection, self.reward_model, self.rng, self.oversample, self.uniform_fraction
         )
@@ -449,9 +439,14 @@ class PreferenceCallback(BaseCallback):
                 stacklevel=2,
             )
         answered = self._hold_out(seg0, seg1, labels, answered)
-        new0, new1, new_labels = seg0[answered], seg1[answered], labels[answered].astype(np.float32)
+        session.answers = Answers(seg0[answered], seg1[answered], labels[answered].astype(np.float32))
         self.dataset.add(
-            new0, new1, new_labels, teacher=self.teacher.name, timestep=self.num_timesteps, session=self.n_sessions
+            session.answers.seg0,
+            session.answers.seg1,
+            session.answers.labels,
+            teacher=self.teacher.name,
+            timestep=self.num_timesteps,
+            session=self.n_sessions,
         )
         stats["labels_used"] = float(self.labels_used)
         stats["labels_left"] = float(self.labels_left)
@@ -459,58 +454,48 @@ class PreferenceCallback(BaseCallback):
         if self.holdout_fraction > 0:
             stats["holdout_size"] = float(len(self.holdout))  # type: ignore[arg-type]
 
-        sources: list[UnlabeledSource] = []
-        if self.use_latent_interpolation:  # what this session synthesized: nothing unless synthesis runs below
-            self.synthesized.last_stats = {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0}
-            stats["synthesis_skipped"] = 0.0
-        later = None  # "trained": VAE fit and synthesis after the reward training (in the background from session 2)
-        if self.use_latent_interpolation and self.synthesis_judge == "paper" and len(answered):
-            if vae_ready:  # Algorithm 1's order: judged by the model before it saw the labels
-                stats.update(self._synthesize(new0, new1, new_labels))
-            else:
-                stats["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
-        elif vae_data is not None:
-            later = (vae_data, (new0, new1, new_labels) if len(answered) else None)
-        if self.use_latent_interpolation:
-            sources.append(self.synthesized)
-        if self.use_pseudo_labels:
-            feats = pool.features()
-            unlabeled = uniform_pool(feats, pool.mask, self.unlabeled_ratio * n_queries, self.rng)
-            true_labels = None
-            if self._true_reward_fn is not None:
-                r0, r1 = (self._window_returns(f, m) for f, m in ((unlabeled.f0, unlabeled.m0), (unlabeled.f1, unlabeled.m1)))
-                true_labels = np.where(r1 > r0, 1.0, np.where(r0 > r1, 0.0, np.nan))
-            sources.append(PseudoLabeler(unlabeled, self.tau, l, w, true_labels=true_labels))
-
+        for part in self.parts:
+            part.after_answers(self, session)
         d0, d1 = self.dataset.segments(0), self.dataset.segments(1)
-        labeled = PairTensors.from_numpy(d0.features(), d0.mask, d1.features(), d1.mask, self.dataset.labels)
-        stats["prepare_seconds"] = time.perf_counter() - t0
+        session.labeled = PairTensors.from_numpy(d0.features(), d0.mask, d1.features(), d1.mask, self.dataset.labels)
+        stats["prepare_seconds"] = time.perf_counter() - session.started
         self.n_sessions += 1
         self.next_session_at = self.num_timesteps + self.feedback_freq
         self.last_session_serial = self.buffer.total_added - 1
         self._save_dataset()  # the answers are on disk before any training starts
         if self.background_training and self.reward_model.n_updates > 0:
-            self._start_background(labeled, sources, stats, t0, later)
+            self._start_background(session)
             return stats
-        stats.update(self._train(labeled, sources, later))
-        return self._finish_session(stats, sources, t0)
+        stats.update(self._train(session))
+        return self._finish_session(session)
 
-    def _train(self, labeled: PairTensors, sources: list[UnlabeledSource], later: tuple | None) -> dict[str, float]:
-        """Eq. 4 on D_l and D_u; then (``synthesis_judge="trained"``) the VAE is fine-tuned and the session's queries
-        are interpolated, judged by the model that has just fitted their labels, and join D_u for the next sessions.
-        From the second session on all of it runs on the background thread, off the agent's critical path."""
-        out = self.trainer.train(labeled, sources, self.crop)
-        if later is not None:
-            vae_data, queries = later
-            out.update(self._fit_vae(*vae_data))
-            if queries is not None:
-                if out["vae_reconstruction_error"] <= self.vae_max_error:
-                    out.update(self._synthesize(*queries))
-                else:
-                    out["synthesis_skipped"] = 1.0  # the decoder cannot yet reproduce segments: its queries would be noise
+    def _train(self, session: Session) -> dict[str, float]:
+        """Eq. 4 on D_l and the session's unlabeled sources, then the work the parts deferred until after it (SEQUEL's
+        VAE fit and synthesis judged by the trained model). From the second session on all of it runs on the
+        background thread, off the agent's critical path."""
+        assert session.labeled is not None
+        crop = next((c for c in (part.crop(self) for part in self.parts) if c is not None), None)
+        out = self.trainer.train(session.labeled, session.sources, crop)
+        for work in session.deferred:
+            out.update(work())
         return out
 
-    def _vae_data(self) -> tuple[Segments, Segments | None]:
+    def build_vae(self) -> Any:
+        """A new segment VAE for the stored segments (SEQUEL's, see :class:`~sb3_sequel.vae.SegmentVAE`)."""
+        from sb3_sequel.vae import SegmentVAE
+
+        assert self.wrapper is not None
+        fl = self.wrapper.flattener
+        return SegmentVAE(
+            fl.obs_dim + fl.act_dim,
+            self.stored_length,
+            latent_dim=self.vae_latent_dim,
+            beta=self.vae_beta,
+            device=self.device,
+            seed=self.seed,
+        )
+
+    def vae_segments(self) -> tuple[Segments, Segments | None]:
         """D_σ for the VAE: the segments it trains on, and every VAE_HELDOUT-th one (by serial), never trained on."""
         assert self.buffer is not None
         slots = self.buffer.indices()
@@ -519,7 +504,7 @@ class PreferenceCallback(BaseCallback):
             return self.buffer.get(slots[~held] if (~held).sum() >= 2 else slots), None
         return self.buffer.get(slots[~held]), self.buffer.get(slots[held])
 
-    def _fit_vae(self, trained: Segments, unseen: Segments | None) -> dict[str, float]:
+    def fit_vae(self, trained: Segments, unseen: Segments | None = None) -> dict[str, float]:
         """Algorithm 1, line 8: fine-tune the VAE (the first fit starts from scratch and gets a larger budget)."""
         assert self.vae is not None
         first = int(self.vae.n_updates) == 0
@@ -536,7 +521,7 @@ class PreferenceCallback(BaseCallback):
             out["vae_heldout_error"] = self.vae.reconstruction_error(unseen.features(), unseen.mask)
         return out
 
-    def _synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:
+    def synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:
         """Algorithm 1, lines 13-23, for labeled queries: the pairs go into D_u; returns what to log."""
         assert self.vae is not None and self.reward_model is not None
         pairs, syn, confidence = synthesize(
@@ -556,14 +541,15 @@ class PreferenceCallback(BaseCallback):
                     out[f"synthesized_label_agreement_{key}"] = label_agreement(labels_np[part], r0[part], r1[part])[0]
         return out
 
-    def _start_background(
-        self,
-        labeled: PairTensors,
-        sources: list[UnlabeledSource],
-        stats: dict[str, float],
-        t0: float,
-        later: tuple | None = None,
-    ) -> None:
+    def true_labels(self, f0: Any, m0: Any, f1: Any, m1: Any) -> np.ndarray | None:
+        """The labels the true reward gives pairs of stored segments (1, 0, NaN for ties), for the diagnostic only;
+        None when ``true_reward`` is off."""
+        if self._true_reward_fn is None:
+            return None
+        r0, r1 = self._window_returns(f0, m0), self._window_returns(f1, m1)
+        return np.where(r1 > r0, 1.0, np.where(r0 > r1, 0.0, np.nan))
+
+    def _start_background(self, session: Session) -> None:
         """Train on the second core while the agent keeps collecting with the published reward."""
         assert self.reward_model is not None
         self.reward_model.auto_publish = False
@@ -571,36 +557,35 @@ class PreferenceCallback(BaseCallback):
 
         def work() -> None:
             try:
-                result["stats"] = self._train(labeled, sources, later)
+                result["stats"] = self._train(session)
             except BaseException as exc:  # re-raised in the main thread at the join
                 result["error"] = exc
 
         thread = threading.Thread(target=work, name="sb3-sequel-reward-training", daemon=True)
         thread.start()
         lag = self.feedback_freq // 2 if self.background_lag is None else self.background_lag
-        self._pending = (thread, result, sources, stats, t0, self.num_timesteps + lag)
+        self._pending = (thread, result, session, self.num_timesteps + lag)
 
     def _join_background(self) -> None:
         assert self._pending is not None and self.reward_model is not None
-        thread, result, sources, stats, t0, _ = self._pending
+        thread, result, session, _ = self._pending
         wait = time.perf_counter()
         thread.join()
         self._pending = None
         self.reward_model.auto_publish = True
         if "error" in result:
             raise RuntimeError("reward training failed; the preference data on disk is complete") from result["error"]
-        stats.update(result["stats"])
-        stats["background_wait_seconds"] = time.perf_counter() - wait
-        self._finish_session(stats, sources, t0, background=True)
+        session.stats.update(result["stats"])
+        session.stats["background_wait_seconds"] = time.perf_counter() - wait
+        self._finish_session(session, background=True)
 
-    def _finish_session(
-        self, stats: dict[str, float], sources: list[UnlabeledSource], t0: float, background: bool = False
-    ) -> dict[str, float]:
+    def _finish_session(self, session: Session, background: bool = False) -> dict[str, float]:
         assert self.reward_model is not None
+        stats = session.stats
         self.reward_model.publish()
         if self.wrapper is not None and self.wrapper.reward_model is not self.reward_model:
             self.wrapper.set_reward_model(self.reward_model)  # from now on the env pays the learned reward
-        for source in sources:
+        for source in session.sources:
             stats.update(source.stats())
         if isinstance(self.model, OffPolicyAlgorithm) and self.relabel_buffer:
             stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
@@ -612,7 +597,9 @@ class PreferenceCallback(BaseCallback):
         stats["published_at"] = float(self.num_timesteps)
         # in the background the session's cost to the agent is the time spent outside the training thread
         stats["session_seconds"] = (
-            (stats["prepare_seconds"] + stats["background_wait_seconds"]) if background else time.perf_counter() - t0
+            (stats["prepare_seconds"] + stats["background_wait_seconds"])
+            if background
+            else time.perf_counter() - session.started
         )
         stats.pop("prepare_seconds", None)
         for key, value in stats.items():

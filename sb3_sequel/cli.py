@@ -35,10 +35,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sb3_sequel.augment import registry
 from sb3_sequel.version import __version__
 
-#: ``--method`` → the callback's ``augmentation`` (``true``: no wrapper and no callback, the true-reward reference).
-METHODS = {"sequel": "sequel", "surf": "surf", "pref": "none", "true": None}
+#: ``--method`` → the callback's ``augmentation`` (``true``: no wrapper and no callback, the true-reward reference);
+#: derived from the augmentation registry (:mod:`sb3_sequel.augment.registry`), so a registered one is a method too.
+METHODS = registry.METHODS
 #: The B-Pref teachers (:data:`sb3_sequel.teachers.scripted.PRESETS`), listed here to keep ``--help`` light.
 TEACHERS = ("oracle", "mistake", "noisy", "skip", "myopic", "equal")
 #: Modules that register more subcommands when imported.

@@ -23,15 +23,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from sb3_sequel.augment.registry import AUGMENTATIONS, SWITCHES, AugmentationPart, default_tau, resolve_parts
 from sb3_sequel.selection import SELECTION_METHODS
 from sb3_sequel.true_reward import TRUE_REWARDS
 from sb3_sequel.utils import check_bool, check_choice, check_range, check_sizes, resolve_device
 
-AUGMENTATIONS = ("none", "surf", "sequel")
-#: What each ``augmentation`` value switches on: (pseudo_labels, temporal_crop, latent_interpolation).
-AUGMENTATION_SWITCHES = {"none": (False, False, False), "surf": (True, True, False), "sequel": (False, False, True)}
-#: τ defaults of the paper: SURF 0.99, SEQUEL 0.9.
-DEFAULT_TAU = {"none": 0.99, "surf": 0.99, "sequel": 0.9}
 #: ``synthesis_judge`` values (see :class:`AugmentationConfig`).
 SYNTHESIS_JUDGES = ("trained", "paper")
 #: The arguments of :class:`~sb3_sequel.PreferenceCallback` that are not settings of a config: who answers, and the
@@ -132,7 +128,8 @@ class AugmentationConfig:
     """The semi-supervised augmentation of the reward training and its hyperparameters (the paper's names).
 
     :param augmentation: ``none`` (plain preference learning after Christiano et al.), ``surf`` (pseudo-labels +
-        temporal cropping) or ``sequel`` (latent interpolation); the three switches below override it
+        temporal cropping), ``sequel`` (latent interpolation) or another registered one
+        (:mod:`sb3_sequel.augment.registry`); the three switches below add or remove its built-in parts
     :param pseudo_labels: SURF pseudo-labels on/off (None: from ``augmentation``)
     :param temporal_crop: temporal cropping on/off (None: from ``augmentation``)
     :param latent_interpolation: SEQUEL query synthesis on/off (None: from ``augmentation``)
@@ -163,8 +160,8 @@ class AugmentationConfig:
     synthesis_judge: str = "trained"
 
     def __post_init__(self) -> None:
-        check_choice("augmentation", self.augmentation, AUGMENTATIONS)
-        for name in ("pseudo_labels", "temporal_crop", "latent_interpolation"):
+        check_choice("augmentation", self.augmentation, list(AUGMENTATIONS))
+        for name in SWITCHES:
             value = getattr(self, name)
             check_bool(name, value, allow_none=True)
             _set(self, name, None if value is None else bool(value))
@@ -173,8 +170,9 @@ class AugmentationConfig:
         check_range("lambda_u", self.lambda_u, 0.0, None, finite=True)
         check_range("delta", self.delta, 0.0, 0.5, low_inclusive=False, high_inclusive=False)
         check_range("crop_window", self.crop_window, 0, None, integer=True)
-        if self.use_temporal_crop and self.crop_window == 0:
-            raise ValueError("crop_window must be >= 1 when temporal_crop is on, got 0")
+        margin_part = next((part for part in self.parts if part.needs_margin), None)
+        if margin_part is not None and self.crop_window == 0:
+            raise ValueError(f"crop_window must be >= 1 when {margin_part.name} is on, got 0")
         check_range("unlabeled_ratio", self.unlabeled_ratio, 1, None, integer=True)
         check_range("synthesized_capacity", self.synthesized_capacity, 1, None, integer=True)
         check_choice("synthesis_judge", self.synthesis_judge, SYNTHESIS_JUDGES)
@@ -185,36 +183,39 @@ class AugmentationConfig:
         _set(self, "lambda_u", float(self.lambda_u))
         _set(self, "delta", float(self.delta))
 
-    def _switch(self, name: str, index: int) -> bool:
-        value = getattr(self, name)
-        return AUGMENTATION_SWITCHES[self.augmentation][index] if value is None else bool(value)
+    @property
+    def parts(self) -> tuple[AugmentationPart, ...]:
+        """The active parts: the augmentation's, with the switches that are set applied (in the order they run)."""
+        return resolve_parts(self)
+
+    def _uses(self, name: str) -> bool:
+        return any(part.name == name for part in self.parts)
 
     @property
     def use_pseudo_labels(self) -> bool:
         """Whether SURF's pseudo-labels are on (``pseudo_labels``, else what ``augmentation`` says)."""
-        return self._switch("pseudo_labels", 0)
+        return self._uses("pseudo_labels")
 
     @property
     def use_temporal_crop(self) -> bool:
         """Whether temporal cropping is on (``temporal_crop``, else what ``augmentation`` says)."""
-        return self._switch("temporal_crop", 1)
+        return self._uses("temporal_crop")
 
     @property
     def use_latent_interpolation(self) -> bool:
         """Whether SEQUEL's query synthesis is on (``latent_interpolation``, else what ``augmentation`` says)."""
-        return self._switch("latent_interpolation", 2)
+        return self._uses("latent_interpolation")
 
     @property
     def effective_tau(self) -> float:
         """τ: ``tau``, else the paper's default of the active parts (0.9 with latent interpolation, else 0.99)."""
-        if self.tau is not None:
-            return self.tau
-        return DEFAULT_TAU["sequel" if self.use_latent_interpolation else "surf"]
+        return default_tau(self.parts) if self.tau is None else self.tau
 
     @property
     def effective_crop_window(self) -> int:
-        """The margin w stored on each side of the judged steps: ``crop_window`` while cropping is on, else 0."""
-        return self.crop_window if self.use_temporal_crop else 0
+        """The margin w stored on each side of the judged steps: ``crop_window`` while a part needs one (temporal
+        cropping), else 0."""
+        return self.crop_window if any(part.needs_margin for part in self.parts) else 0
 
 
 @dataclass(frozen=True)

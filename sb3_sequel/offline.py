@@ -34,14 +34,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from sb3_sequel.augment.registry import AUGMENTATIONS
 from sb3_sequel.dataset import EXPORT_FORMATS, PreferenceDataset
 from sb3_sequel.utils import atomic_write_json, check_choice, check_range
 
 if TYPE_CHECKING:
     from sb3_sequel.reward_model import RewardModel
     from sb3_sequel.trainer import PairTensors
-
-AUGMENTATIONS = ("none", "surf", "sequel")
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -127,7 +126,7 @@ def fit_reward_model(
     from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
     from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
     from sb3_sequel.augment.temporal_crop import TemporalCrop
-    from sb3_sequel.config import DEFAULT_TAU
+    from sb3_sequel.config import AugmentationConfig
     from sb3_sequel.reward_model import RewardModel
     from sb3_sequel.segments import Segments
     from sb3_sequel.trainer import PairTensors
@@ -136,15 +135,15 @@ def fit_reward_model(
         raise ValueError(f"dataset must be a PreferenceDataset, got {type(dataset).__name__}")
     check_range("epochs", epochs, 0.0, None, low_inclusive=False)
     check_range("holdout", holdout, 0.0, 1.0, high_inclusive=False)
-    check_choice("augmentation", augmentation, AUGMENTATIONS)
+    check_choice("augmentation", augmentation, list(AUGMENTATIONS))
     check_range("mu", mu, 1, None, integer=True)
     check_range("lambda_u", lambda_u, 0.0, None)
     check_range("unlabeled_ratio", unlabeled_ratio, 1, None, integer=True)
     check_range("vae_latent_dim", vae_latent_dim, 1, None, integer=True)
     check_range("vae_epochs", vae_epochs, 1, None, integer=True)
     check_range("vae_max_error", vae_max_error, 0.0, None, low_inclusive=False)
-    tau = DEFAULT_TAU[augmentation] if tau is None else tau
-    check_range("tau", tau, 0.5, 1.0, high_inclusive=False)
+    switches = AugmentationConfig(augmentation, tau=tau)  # τ's default is the one of the augmentation's parts
+    tau, parts = switches.effective_tau, switches.parts
     w = dataset.crop_window if crop_window is None else crop_window
     check_range("crop_window", w, 0, (dataset.length - 1) // 2, integer=True)
     w = int(w)
@@ -172,7 +171,7 @@ def fit_reward_model(
     args = (seg_len, w, mu, lambda_u)
     extra: dict[str, float] = {}
 
-    if augmentation == "sequel":
+    if switches.use_latent_interpolation:
         from sb3_sequel.vae import SegmentVAE
 
         first = _train_phase(model, labeled, [], None, epochs / 2, *args)
@@ -197,8 +196,9 @@ def fit_reward_model(
         extra.update(pool.stats())
     else:
         sources = []
-        crop = TemporalCrop(seg_len, w, generator) if augmentation == "surf" and w > 0 else None
-        if augmentation == "surf":
+        cropped = any(part.needs_margin for part in parts)
+        crop = TemporalCrop(seg_len, w, generator) if cropped and w > 0 else None
+        if switches.use_pseudo_labels:
             both = Segments.concatenate([s0, s1])
             pool_pairs = uniform_pool(both.features(), both.mask, unlabeled_ratio * len(train), rng)
             sources.append(PseudoLabeler(pool_pairs, tau, seg_len, w))
@@ -265,7 +265,7 @@ def add_reward_fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=128, help="labeled pairs per step (default: %(default)s)")
     parser.add_argument("--holdout", type=float, default=0.2, help="held-out fraction for accuracy (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of split, weights and augmentations (default: %(default)s)")
-    parser.add_argument("--augmentation", choices=AUGMENTATIONS, default="none", help="default: %(default)s")
+    parser.add_argument("--augmentation", choices=list(AUGMENTATIONS), default="none", help="default: %(default)s")
     parser.add_argument("--tau", type=float, default=None, help="confidence threshold (default: 0.99 SURF, 0.9 SEQUEL)")
     parser.add_argument(
         "--crop-window", type=int, default=None, help="margin w of the stored segments (default: the dataset's)"

@@ -45,9 +45,10 @@ from typing import Any
 import gymnasium as gym
 import yaml
 
+from sb3_sequel.augment import registry
 from sb3_sequel.callback import PreferenceCallback
 from sb3_sequel.checkpoint import checkpoint_file, read_manifest, read_run
-from sb3_sequel.config import AUGMENTATION_SWITCHES, check_settings
+from sb3_sequel.config import check_settings
 from sb3_sequel.utils import atomic_write_bytes, atomic_write_json
 from sb3_sequel.version import __version__
 from sb3_sequel.wrapper import PreferenceRewardWrapper
@@ -56,8 +57,9 @@ from sb3_sequel.wrapper import PreferenceRewardWrapper
 PREFERENCE_KEY = "preference"
 #: The Meta-World tasks of the paper, registered as ``MetaWorld-<task>`` (see :func:`register_envs`).
 METAWORLD_TASKS = ("door-close-v3", "drawer-close-v3", "window-close-v3", "reach-v3")
-#: Method names used by the CLI, ``run_info.json`` and the plots, by the callback's ``augmentation``.
-METHOD_OF_AUGMENTATION = {"sequel": "sequel", "surf": "surf", "none": "pref"}
+#: Method names used by the CLI, ``run_info.json`` and the plots, by the callback's ``augmentation`` (derived from the
+#: augmentation registry).
+METHOD_OF_AUGMENTATION = registry.METHOD_OF_AUGMENTATION
 #: What optuna may change, by PreferenceCallback setting: ("float", low, high), ("log", low, high) or
 #: ("categorical", choices). τ and λ are drawn only when pseudo-labels or interpolation are on, δ only for SEQUEL.
 SEARCH_SPACE: dict[str, tuple[Any, ...]] = {
@@ -249,24 +251,15 @@ def resolve_hyperparams(
 
 
 def method_of(hyperparams: dict[str, Any]) -> str:
-    """``sequel``, ``surf``, ``pref``, ``reuse`` (a fixed saved reward model) or ``true`` for a resolved entry.
+    """``sequel``, ``surf``, ``pref`` (the method name of a registered augmentation,
+    :mod:`sb3_sequel.augment.registry`), ``reuse`` (a fixed saved reward model) or ``true`` for a resolved entry.
 
     Switches set against the ``augmentation`` (e.g. temporal cropping on for SEQUEL) are appended: ``sequel+crop``.
     """
     for name, kwargs in _items(hyperparams.get("callback"), "callback", ""):
         cls = _resolve_class(name)
         if cls is not None and issubclass(cls, PreferenceCallback):
-            kwargs = kwargs or {}
-            augmentation = kwargs.get("augmentation", "none")
-            method = METHOD_OF_AUGMENTATION.get(augmentation, str(augmentation))
-            defaults = AUGMENTATION_SWITCHES.get(augmentation, (False, False, False))
-            for key, short, default in zip(
-                ("pseudo_labels", "temporal_crop", "latent_interpolation"), ("pl", "crop", "interp"), defaults, strict=True
-            ):
-                value = kwargs.get(key)
-                if value is not None and bool(value) != default:
-                    method += ("+" if value else "-") + short
-            return method
+            return registry.method_of(kwargs or {})
     for name, _ in _items(hyperparams.get("vec_env_wrapper"), "vec_env_wrapper", ""):
         cls = _resolve_class(name)
         if cls is not None and issubclass(cls, PreferenceRewardWrapper):

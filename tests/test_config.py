@@ -19,9 +19,9 @@ def test_the_config_has_every_callback_setting_with_the_callback_default():
 
 
 def test_flat_settings_round_trip_and_resolve_in_their_groups():
-    config = PreferenceConfig.from_flat(augmentation="surf", hidden_sizes=[64.0, "32"], max_feedback=200, save_path=None)
+    config = PreferenceConfig.from_flat(augmentation="surf", hidden_sizes=[64.0, "32"], max_feedback=100, save_path=None)
     assert PreferenceConfig.from_flat(**config.to_dict()) == config
-    assert config.reward.hidden_sizes == (64, 32) and config.schedule.max_feedback == 200
+    assert config.reward.hidden_sizes == (64, 32) and config.schedule.max_feedback == 100
     assert config.augmentation.tau is None and config.augmentation.effective_tau == 0.99
     assert config.stored_length == 50 + 2 * 5 and config.stored_margin == 5
     sequel = config.replace(augmentation="sequel")

@@ -1,0 +1,74 @@
+"""The augmentation registry: the built-in methods are entries of it, and a new one is one line."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, cli, zoo
+from sb3_sequel.augment.registry import AUGMENTATIONS, Augmentation, AugmentationPart, register, unregister
+from sb3_sequel.trainer import PairTensors
+
+
+class SwappedAnswers(AugmentationPart):
+    """Each answered query once more with its sides swapped and its label flipped, as an unlabeled source."""
+
+    name = "swapped_answers"
+    short = "swap"
+
+    def after_answers(self, host, session):
+        a = session.answers
+        pairs = PairTensors.from_numpy(a.seg1.features(), a.seg1.mask, a.seg0.features(), a.seg0.mask, 1 - a.labels)
+        session.sources.append(_Swapped(pairs))
+
+
+class _Swapped:
+    name = "swapped_answers"
+
+    def __init__(self, pairs):
+        self.pairs, self.batches = pairs, 0
+
+    def batch(self, model, batch_size):
+        self.batches += 1
+        return self.pairs.gather(model.member_indices(len(self.pairs), batch_size))
+
+    def stats(self):
+        return {"swapped_pairs": float(len(self.pairs)), "swapped_batches": float(self.batches)}
+
+
+@pytest.fixture
+def swap():
+    entry = register(Augmentation("swap", parts=("temporal_crop", SwappedAnswers())))  # the one line
+    yield entry
+    unregister("swap")
+
+
+def test_the_built_in_methods_are_registry_entries():
+    assert list(AUGMENTATIONS) == ["none", "surf", "sequel"]
+    assert dict(cli.METHODS) == {"pref": "none", "surf": "surf", "sequel": "sequel", "true": None}
+    assert dict(zoo.METHOD_OF_AUGMENTATION) == {"none": "pref", "surf": "surf", "sequel": "sequel"}
+    with pytest.raises(ValueError, match="registered already"):
+        register(Augmentation("surf"))
+    with pytest.raises(ValueError, match="is no part"):
+        Augmentation("typo", parts=("pseudo_label",))
+
+
+def test_a_registered_augmentation_trains_with_its_own_part(swap, tmp_path):
+    assert cli.METHODS["swap"] == "swap" and zoo.METHOD_OF_AUGMENTATION["swap"] == "swap"
+    entry = {"callback": [{"sb3_sequel.PreferenceCallback": {"augmentation": "swap", "temporal_crop": False}}]}
+    assert zoo.method_of(entry) == "swap-crop"
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=1, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(
+        augmentation="swap", max_feedback=20, queries_per_session=10, feedback_freq=256, segment_length=20,
+        crop_window=3, hidden_sizes=(16,), eval_queries=20, min_segments=5, max_reward_steps=10,
+        background_training=False, save_path=tmp_path, verbose=0,
+    )  # fmt: skip
+    assert cb.use_temporal_crop and not cb.use_pseudo_labels and cb.stored_length == 26 and cb.tau == 0.99
+    model.learn(512, callback=cb)
+    assert [int(h["labels_used"]) for h in cb.history] == [10, 20]
+    for h in cb.history:  # every gradient step drew a batch of the swapped answers
+        assert h["swapped_batches"] == h["reward_steps"] and h["swapped_pairs"] == h["labels_answered"]
+    assert cb.dataset.segments(0).obs.shape[1] == 26  # stored with the crop margin its temporal_crop part needs
+    assert np.isfinite(cb.history[-1]["loss_unlabeled"])
