@@ -3,7 +3,8 @@
 Layout of ``RUN/checkpoint/`` (``RUN`` is the callback's ``save_path``)::
 
     manifest.json            {"format": "sb3_sequel.checkpoint", "version": 1, "generation": G, "files": {...}, ...}
-    state-G.pt               callback state: schedule position, RNG states, reward model (+ optimizer), D_σ, D_u
+    state-G.pt               run state: settings, progress, and each learner component's state() (RNGs, teacher
+                             config, reward model + optimizer, D_σ, D_u); see PreferenceLearner.state
     vae-G.pt                 segment VAE (+ optimizer), when SEQUEL is on
     agent-G.zip              the SB3 agent
     replay_buffer-G.pkl      off-policy replay buffer
@@ -195,6 +196,23 @@ def read_state(folder: str, manifest: dict[str, Any] | None = None) -> dict[str,
     if missing:
         raise ValueError(f"{path} is not an sb3-sequel checkpoint state (missing {', '.join(missing)})")
     return state
+
+
+def resume_arguments(run_dir: str | os.PathLike, teacher: Any = None, **overrides: Any) -> dict[str, Any]:
+    """The :class:`~sb3_sequel.PreferenceCallback` keyword arguments that continue the run in ``run_dir``: the
+    checkpoint's settings (``save_path`` ``"auto"`` or None: ``run_dir``) with ``overrides``, ``resume_from`` and
+    the teacher (``teacher``, else the one the checkpoint's teacher config rebuilds)."""
+    run_dir = os.fspath(run_dir)
+    state = read_state(os.path.join(run_dir, "checkpoint"))
+    kwargs = dict(state["config"])
+    if kwargs.get("save_path") == "auto" or kwargs.get("save_path") is None:
+        kwargs["save_path"] = run_dir
+    kwargs.update(overrides)
+    if teacher is None:
+        teacher = state.get("teacher")
+        if teacher is None:
+            raise ValueError(f"the run in {run_dir} used a teacher without a config: pass teacher=... to load it")
+    return {**kwargs, "teacher": teacher, "resume_from": run_dir}
 
 
 def load_agent(run_dir: str | os.PathLike, algo_class: type, venv: Any, device: str = "auto") -> Any:

@@ -18,6 +18,7 @@ what YAML files, ``--pref`` and checkpoints hold::
 from __future__ import annotations
 
 import dataclasses
+import operator
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -48,9 +49,12 @@ class ScheduleConfig:
     :param queries_per_session: queries per session (M in Algorithm 1)
     :param feedback_freq: timesteps between sessions (paper: 20,000)
     :param min_segments: the first session waits until this many segments exist
-    :param background_training: train the reward model of the second and later sessions on a background thread
+    :param background_training: after the first session, train the reward model in a background thread (on the
+        machine's second core) while the agent keeps collecting with the last published reward; the new reward
+        takes over at the first rollout end ``background_lag`` timesteps after the session (waiting there if
+        training is not done), so runs stay deterministic. The first session always trains in the foreground.
     :param background_lag: timesteps between a session and the switch to its reward model (None: half of
-        ``feedback_freq``; at most ``feedback_freq``)
+        ``feedback_freq``; must be at most ``feedback_freq``)
     """
 
     max_feedback: int = 1000
@@ -96,7 +100,8 @@ class QueryConfig:
     :param buffer_capacity: the most segments kept in D_σ (FIFO)
     :param eval_queries: fresh pairs judged by the oracle to measure accuracy each session (0: off)
     :param holdout_fraction: fraction of the answered queries kept out of training to measure accuracy against the
-        teacher's own labels (the paper's human study: 0.2)
+        teacher's own labels (the paper's human study: 0.2); they are saved in ``save_path/holdout`` like D_l and
+        count against ``max_feedback``. Logged after every session as ``preference/holdout_accuracy``
     """
 
     segment_length: int = 50
@@ -142,8 +147,12 @@ class AugmentationConfig:
         on each side only while temporal cropping is on (:attr:`effective_crop_window`)
     :param unlabeled_ratio: SURF's unlabeled pool size per session, as a multiple of the session's queries
     :param synthesized_capacity: the most synthesized pairs kept in D_u
-    :param synthesis_judge: which reward model's confidence stops SEQUEL's interpolation: ``"trained"`` (the model
-        after the session's training) or ``"paper"`` (Algorithm 1's order, the model before it saw the new labels)
+    :param synthesis_judge: which reward model's confidence stops SEQUEL's interpolation (Algorithm 1, line 22):
+        ``"trained"`` (default) the model after this session's training, so that it has fitted the labels it judges;
+        the pairs join D_u for the following sessions, and the VAE is fine-tuned after the reward training too, on
+        the background thread from the second session on (off the agent's critical path). ``"paper"``: Algorithm 1's
+        order, the model before it saw the new labels; the queries were picked where that model is least sure
+        (disagreement), so its confidence in the label is below τ at the first ζ step and each query gives one pair
     """
 
     augmentation: str = "none"
@@ -226,8 +235,11 @@ class RewardConfig:
     :param hidden_sizes: hidden widths of each reward network
     :param reward_lr: Adam learning rate of the reward model
     :param reward_batch_size: labeled pairs per reward gradient step
-    :param reward_epochs: passes over D_l per session, stopped early once the training accuracy reaches 97%
-    :param max_reward_steps: cap on reward gradient steps per session
+    :param reward_epochs: passes over D_l per session (SURF/PEBBLE: 50), stopped early once the training accuracy
+        reaches 97%
+    :param max_reward_steps: cap on reward gradient steps per session: it bounds the wall-clock cost of a session
+        (one step of the default 3 × 3×256 ensemble on 128 pairs of 50 steps takes ~0.5 s on one CPU core, ~5× that
+        with μ = 4 unlabeled pairs per labeled one)
     """
 
     n_members: int = 3
@@ -254,11 +266,16 @@ class RewardConfig:
 class VAEConfig:
     """SEQUEL's segment VAE (:class:`~sb3_sequel.vae.SegmentVAE`) and its fit per session.
 
-    :param vae_latent_dim: latent channels per 4 steps of the segment VAE
+    :param vae_latent_dim: latent channels per 4 steps of the segment VAE (its time-local "conv" latent: 32 × ⌈L/4⌉
+        numbers per segment)
     :param vae_beta: β of the VAE loss (Eq. 5)
     :param vae_epochs: VAE fine-tuning epochs over D_σ per session
-    :param vae_max_steps: cap on VAE gradient steps per session (3× epochs and steps for the first fit)
-    :param vae_max_error: synthesize only while the VAE's reconstruction error on D_σ is at most this
+    :param vae_max_steps: cap on VAE gradient steps per session (3× epochs and steps for the first fit); with the
+        defaults a session's fit takes ~5 s on one CPU core (HalfCheetah, 50-step segments) and the held-out error
+        reaches ~0.2 within ~1,000 steps (``benchmarks/vae_quality.py``)
+    :param vae_max_error: synthesize only while the VAE's reconstruction error on D_σ (MSE in normalized units,
+        decoding the encoder mean; 1 is what predicting the mean segment gets) is at most this: a decoder that
+        cannot reproduce segments yet would turn labeled queries into noise carrying confident labels
     """
 
     vae_latent_dim: int = 32
@@ -284,10 +301,15 @@ class RunConfig:
     """Where a run writes, how it is seeded and what it reports.
 
     :param relabel_buffer: relabel an off-policy replay buffer with the new reward after each session
-    :param save_path: run directory (``"auto"``: next to the Monitor files or the logger's folder; None: nothing saved)
+    :param save_path: run directory for reward model, VAE and preference data; ``"auto"`` uses ``preference/`` in
+        the folder of the training env's Monitor files (RL Zoo's run directory), else in the logger's folder (or
+        ``./runs/preference-<time>``); None saves nothing
     :param seed: seed of the reward model, the VAE and the query draws
     :param device: torch device of the reward model and VAE
-    :param true_reward: the label-agreement diagnostic: ``"auto"``, an env id of :mod:`sb3_sequel.true_reward` or None
+    :param true_reward: a diagnostic, never seen by the learner: ``"auto"`` (the env's, where
+        :mod:`sb3_sequel.true_reward` knows it) or one of its env ids computes the true return of synthesized and
+        pseudo-labeled pairs from their features, and each session logs how often their labels agree with it
+        (``preference/synthesized_label_agreement``, ``preference/pseudo_label_agreement``); None: off
     :param verbose: 0 silent, 1 one line per session
     """
 
@@ -389,6 +411,32 @@ class PreferenceConfig:
     def stored_length(self) -> int:
         """Steps stored per segment: ``segment_length`` plus the crop margin on each side."""
         return self.queries.segment_length + 2 * self.stored_margin
+
+
+#: settings read back as they are used, where they differ from the value given: τ's default resolved, the crop
+#: margin 0 while no part needs one
+RESOLVED = {"tau": "augmentation.effective_tau", "crop_window": "stored_margin"}
+
+
+def _setting_attribute(name: str) -> property:
+    read = RESOLVED.get(name)
+
+    def get(self: Any) -> Any:
+        return self.config.get(name) if read is None else operator.attrgetter(read)(self.config)
+
+    def put(self: Any, value: Any) -> None:
+        self.config = self.config.replace(**{name: value})
+
+    return property(get, put, doc=f"The ``{name}`` setting (:mod:`sb3_sequel.config`).")
+
+
+def add_setting_attributes(cls: type, skip: tuple[str, ...] = ()) -> None:
+    """Give ``cls``, whose objects hold a :class:`PreferenceConfig` as ``config``, an attribute per flat setting
+    (but ``skip``): read from the config (those of :data:`RESOLVED` as they are used), assigned by replacing the
+    config with a checked copy (``callback.max_feedback = 60``)."""
+    for name in GROUP_OF:
+        if name not in skip:
+            setattr(cls, name, _setting_attribute(name))
 
 
 def check_settings(settings: Mapping[str, Any]) -> PreferenceConfig:

@@ -369,6 +369,21 @@ class PreferenceDataset:
             "created_by": f"sb3-sequel {__version__}",
         }
 
+    def state(self) -> dict[str, Any]:
+        """The whole dataset as plain data (metadata and arrays), e.g. to keep it inside a checkpoint."""
+        return {"metadata": self.metadata(), "arrays": dict(self.arrays())}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> PreferenceDataset:
+        """The dataset of :meth:`state`, checked as :meth:`load` checks files."""
+        meta, arrays = state["metadata"], state["arrays"]
+        ds = cls(meta["segment_length"], meta["obs_dim"], meta["act_dim"], meta["spaces"], meta.get("crop_window", 0))
+        ds.teachers = list(meta["teachers"])
+        arrays = _checked_arrays("the dataset state", dict(arrays), {**meta, "n_queries": len(arrays["labels"])})
+        if len(arrays["labels"]):
+            ds._parts = [arrays]
+        return ds
+
     def _signature(self, base: str) -> tuple[Any, Any]:
         return _stat(base + ".npz"), _stat(base + ".json")
 

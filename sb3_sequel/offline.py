@@ -32,49 +32,16 @@ import sys
 import time
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from sb3_sequel.augment.registry import AUGMENTATIONS
 from sb3_sequel.dataset import EXPORT_FORMATS, PreferenceDataset
 from sb3_sequel.utils import atomic_write_json, check_choice, check_range
 
 if TYPE_CHECKING:
     from sb3_sequel.reward_model import RewardModel
-    from sb3_sequel.trainer import PairTensors
 
 
 def _finite_or_none(value: float) -> float | None:
     return None if value is None or not math.isfinite(value) else float(value)
-
-
-def _train_phase(
-    model: RewardModel,
-    labeled: PairTensors,
-    sources: list,
-    crop: Any,
-    epochs: float,
-    segment_length: int,
-    crop_window: int,
-    mu: int,
-    lambda_u: float,
-) -> dict[str, float]:
-    """``epochs`` passes over ``labeled`` as one trainer session with a fixed number of gradient steps."""
-    from sb3_sequel.trainer import RewardTrainer
-
-    batch = model.batch_size if sources else min(model.batch_size, len(labeled))
-    steps = max(1, math.ceil(epochs * len(labeled) / batch))
-    trainer = RewardTrainer(
-        model,
-        segment_length,
-        crop_window,
-        epochs,
-        max_steps=steps,
-        min_steps=steps,
-        target_accuracy=1.0,
-        mu=mu,
-        lambda_u=lambda_u,
-    )
-    return trainer.train(labeled, sources, crop)
 
 
 def fit_reward_model(
@@ -121,15 +88,12 @@ def fit_reward_model(
         mean segment gets) is at most this, as the callback does
     :param device: torch device
     """
-    import torch
-
-    from sb3_sequel.augment.latent_interpolation import SynthesizedPool, synthesize
-    from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
-    from sb3_sequel.augment.temporal_crop import TemporalCrop
-    from sb3_sequel.config import AugmentationConfig
+    from sb3_sequel.augment.latent_interpolation import zeta_schedule
+    from sb3_sequel.config import AugmentationConfig, PreferenceConfig
+    from sb3_sequel.learner import PreferenceLearner
     from sb3_sequel.reward_model import RewardModel
     from sb3_sequel.segments import Segments
-    from sb3_sequel.trainer import PairTensors
+    from sb3_sequel.session import Answers, Session
 
     if not isinstance(dataset, PreferenceDataset):
         raise ValueError(f"dataset must be a PreferenceDataset, got {type(dataset).__name__}")
@@ -142,8 +106,7 @@ def fit_reward_model(
     check_range("vae_latent_dim", vae_latent_dim, 1, None, integer=True)
     check_range("vae_epochs", vae_epochs, 1, None, integer=True)
     check_range("vae_max_error", vae_max_error, 0.0, None, low_inclusive=False)
-    switches = AugmentationConfig(augmentation, tau=tau)  # τ's default is the one of the augmentation's parts
-    tau, parts = switches.effective_tau, switches.parts
+    parts = AugmentationConfig(augmentation, tau=tau)  # τ's default is the one of the augmentation's parts
     w = dataset.crop_window if crop_window is None else crop_window
     check_range("crop_window", w, 0, (dataset.length - 1) // 2, integer=True)
     w = int(w)
@@ -164,49 +127,38 @@ def fit_reward_model(
         device=device,
         space_description=dataset.spaces,
     )
+    settings: dict[str, Any] = dict(augmentation=augmentation, tau=tau, mu=mu, lambda_u=lambda_u, seed=seed,
+                                    unlabeled_ratio=unlabeled_ratio, vae_latent_dim=vae_latent_dim,
+                                    vae_epochs=vae_epochs, vae_max_error=vae_max_error, device=device,
+                                    buffer_capacity=2, save_path=None, verbose=0)  # fmt: skip
+    cropped = w > 0 and any(part.needs_margin for part in parts.parts)  # the data's margin lets the crop move
+    settings.update(temporal_crop=cropped, crop_window=w if cropped else 0, segment_length=max(2, seg_len))
+    if parts.use_latent_interpolation:  # D_u keeps every pair synthesized from the training queries
+        settings.update(delta=delta, synthesized_capacity=max(1, len(train) * len(zeta_schedule(delta))))
+    learner = PreferenceLearner(PreferenceConfig.from_flat(**settings), dataset=train, reward_model=model, margin=w)
     s0, s1 = train.segments(0), train.segments(1)
-    labeled = PairTensors.from_numpy(s0.features(), s0.mask, s1.features(), s1.mask, train.labels)
-    generator = torch.Generator().manual_seed(seed + 7)
-    rng = np.random.default_rng(seed)
-    args = (seg_len, w, mu, lambda_u)
+    both = Segments.concatenate([s0, s1])
     extra: dict[str, float] = {}
 
-    if switches.use_latent_interpolation:
-        from sb3_sequel.vae import SegmentVAE
-
-        first = _train_phase(model, labeled, [], None, epochs / 2, *args)
-        both = Segments.concatenate([s0, s1])
-        vae = SegmentVAE(
-            dataset.obs_dim + dataset.act_dim, dataset.length, latent_dim=vae_latent_dim, device=device, seed=seed
-        )
-        vae.fit(both.features(), both.mask, epochs=vae_epochs)
-        extra["vae_reconstruction_error"] = vae.reconstruction_error(both.features(), both.mask)
-        pool = SynthesizedPool()
+    if parts.use_latent_interpolation:
+        first = learner.train(epochs=epochs / 2)
+        extra["vae_reconstruction_error"] = learner.fit_vae(both, epochs=vae_epochs)["vae_reconstruction_error"]
         if extra["vae_reconstruction_error"] <= vae_max_error:
-            pairs, syn = synthesize(
-                vae, model, s0.features(), s0.mask, s1.features(), s1.mask, train.labels, tau, delta, generator=generator
-            )
-            pool = SynthesizedPool(max(1, len(pairs)))
-            pool.add(pairs)
-            pool.last_stats = syn
+            learner.synthesize(s0, s1, train.labels)  # judged by the model of the first half
         else:  # a decoder that cannot reproduce segments would turn labeled queries into noise with confident labels
             extra["synthesis_skipped"] = 1.0
-        stats = _train_phase(model, labeled, [pool] if len(pool) else [], None, epochs / 2, *args)
+        pool = learner.synthesized
+        stats = learner.train([pool] if len(pool) else [], epochs=epochs / 2)
         stats["reward_steps"] += first["reward_steps"]
         extra.update(pool.stats())
-    else:
-        sources = []
-        cropped = any(part.needs_margin for part in parts)
-        crop = TemporalCrop(seg_len, w, generator) if cropped and w > 0 else None
-        if switches.use_pseudo_labels:
-            both = Segments.concatenate([s0, s1])
-            pool_pairs = uniform_pool(both.features(), both.mask, unlabeled_ratio * len(train), rng)
-            sources.append(PseudoLabeler(pool_pairs, tau, seg_len, w))
-        stats = _train_phase(model, labeled, sources, crop, epochs, *args)
+    else:  # one session whose queries are the training queries, and whose unlabeled pool their segments
+        session = Session(0, 0, t0, both, len(train), answers=Answers(s0, s1, train.labels))
+        sources = learner.augment(session)
+        stats = learner.train(sources, epochs=epochs, labeled=session.labeled)
         for source in sources:
             extra.update(source.stats())
-        extra["temporal_crop"] = float(crop is not None)
-    model.publish()
+        extra["temporal_crop"] = float(learner.crop() is not None)
+    learner.publish()
 
     def accuracy(part: PreferenceDataset) -> float | None:
         if len(part) == 0:

@@ -132,6 +132,56 @@ def bradley_terry_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torc
     return ce.mean(dim=-1)
 
 
+@dataclass(frozen=True, eq=False)
+class RewardSnapshot:
+    """The reward of an ensemble at one moment, as read-only numpy arrays: what an environment pays.
+
+    The env's hot path evaluates one row per env, where numpy's matrix-vector products are several times faster than
+    torch's; and a snapshot never changes, so the ensemble can train on another thread while the env pays it.
+
+    :param layers: (weight (M, in, out), bias (M, 1, out)) of every layer
+    :param absorbing: (M,) the members' absorbing-state rewards
+    :param version: the ensemble's ``n_updates`` when the snapshot was taken
+    """
+
+    layers: tuple[tuple[np.ndarray, np.ndarray], ...]
+    absorbing: np.ndarray
+    version: int
+
+    @classmethod
+    def of(cls, ensemble: RewardEnsemble, version: int) -> RewardSnapshot:
+        """A snapshot of ``ensemble``'s current weights."""
+        with torch.no_grad():
+            layers = tuple(
+                (_frozen(layer.weight), _frozen(layer.bias))  # type: ignore[arg-type]
+                for layer in ensemble.layers
+            )
+            absorbing = ensemble.absorbing_reward().cpu().numpy().astype(np.float32)
+        absorbing.setflags(write=False)
+        return cls(layers, absorbing, version)
+
+    def member_rewards(self, x: np.ndarray) -> np.ndarray:
+        """(M, B) rewards minus the absorbing reward of every member for (B, obs_dim + act_dim) rows."""
+        h = x
+        last = len(self.layers) - 1
+        for i, (w, b) in enumerate(self.layers):
+            h = h @ w + b  # (B, in) @ (M, in, out) broadcasts to (M, B, out)
+            if i < last:
+                h = np.maximum(h, 0.01 * h)
+        return np.tanh(h[..., 0]) - self.absorbing[:, None]
+
+    def predict(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Ensemble-mean reward minus the absorbing reward for a batch of flat (obs, action) rows: (B,) float32."""
+        x = np.concatenate([np.asarray(obs, dtype=np.float32), np.asarray(actions, dtype=np.float32)], axis=1)
+        return self.member_rewards(x).sum(axis=0) * np.float32(1.0 / len(self.absorbing))
+
+
+def _frozen(parameter: torch.Tensor) -> np.ndarray:
+    array = parameter.detach().cpu().numpy().copy()
+    array.setflags(write=False)
+    return array
+
+
 @dataclass
 class PairBatch:
     """Torch tensors of a batch of queries, per member: features (M, N, L, D), masks (M, N, L), labels (M, N).
@@ -209,49 +259,26 @@ class RewardModel:
         self.optimizer = torch.optim.Adam(self.ensemble.parameters(), lr=lr)
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.n_updates = 0
-        #: when True, :meth:`predict_reward` republishes the weights after every update; the callback turns it off
-        #: while it trains in the background and publishes explicitly
-        self.auto_publish = True
-        self._np_layers: list[tuple[np.ndarray, np.ndarray]] = []
-        self._np_absorbing = np.zeros(n_members, dtype=np.float32)
-        self.publish()
+        #: the last published weights (:meth:`publish`); an env pays these while the model trains
+        self.snapshot = self.publish()
 
     @property
     def input_dim(self) -> int:
         return self.obs_dim + self.act_dim
 
     # ----------------------------------------------------------------------------------------------- inference
-    def publish(self) -> None:
-        """Copy the current weights into the numpy snapshot that :meth:`predict_reward` uses.
-
-        The environment's hot path evaluates one row per env, where numpy's matrix-vector products are several
-        times faster than torch's; the snapshot also lets the ensemble train in a background thread while the env
-        keeps paying the published reward.
-        """
-        with torch.no_grad():
-            self._np_layers = [
-                (layer.weight.detach().cpu().numpy().copy(), layer.bias.detach().cpu().numpy().copy())  # type: ignore[operator]
-                for layer in self.ensemble.layers
-            ]
-            self._np_absorbing = self.ensemble.absorbing_reward().cpu().numpy().astype(np.float32)
-        self._published_version = self.n_updates
-
-    def _np_forward(self, x: np.ndarray) -> np.ndarray:
-        if self.auto_publish and self._published_version != self.n_updates:
-            self.publish()
-        h = x
-        last = len(self._np_layers) - 1
-        for i, (w, b) in enumerate(self._np_layers):
-            h = h @ w + b  # (B, in) @ (M, in, out) broadcasts to (M, B, out)
-            if i < last:
-                h = np.maximum(h, 0.01 * h)
-        return np.tanh(h[..., 0]) - self._np_absorbing[:, None]
+    def publish(self) -> RewardSnapshot:
+        """Take a :class:`RewardSnapshot` of the current weights as :attr:`snapshot` (a new object: whoever holds the
+        previous one keeps paying it) and return it."""
+        self.snapshot = RewardSnapshot.of(self.ensemble, self.n_updates)
+        return self.snapshot
 
     def predict_reward(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Ensemble-mean reward minus the absorbing reward for a batch of flat (obs, action) rows: (B,) float32."""
-        x = np.concatenate([np.asarray(obs, dtype=np.float32), np.asarray(actions, dtype=np.float32)], axis=1)
-        r = self._np_forward(x)
-        return r.sum(axis=0) * np.float32(1.0 / self.n_members)
+        """Ensemble-mean reward minus the absorbing reward of the current weights (published first when they changed
+        since the last snapshot) for a batch of flat (obs, action) rows: (B,) float32."""
+        if self.snapshot.version != self.n_updates:
+            self.publish()
+        return self.snapshot.predict(obs, actions)
 
     def predict_reward_chunked(self, obs: np.ndarray, actions: np.ndarray, chunk: int = 65536) -> np.ndarray:
         """:meth:`predict_reward` for many rows (e.g. relabelling a replay buffer), in chunks to bound memory."""

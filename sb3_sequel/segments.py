@@ -16,6 +16,7 @@ Policy for episodes that end early (documented once, here):
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -165,6 +166,37 @@ class SegmentBuffer:
 
     def all(self) -> Segments:
         return self.get(self.indices())
+
+    #: the arrays of :meth:`state`, one row per slot
+    STATE_ARRAYS = ("obs", "actions", "rewards", "mask", "states", "serial")
+
+    def state(self) -> dict[str, Any]:
+        """Every slot and counter, for a checkpoint (:meth:`load_state` restores it)."""
+        return {**{key: getattr(self, key) for key in self.STATE_ARRAYS}, "total_added": self.total_added}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Take the slots and counters of :meth:`state`, whose segments must have this buffer's length and sizes (its
+        capacity becomes the state's)."""
+        obs, actions = np.asarray(state["obs"]), np.asarray(state["actions"])
+        shapes = (obs.shape[1:], actions.shape[1:])
+        if obs.ndim != 3 or shapes != ((self.length, self.obs_dim), (self.length, self.act_dim)):
+            raise ValueError(
+                f"the state holds segments of shape {shapes[0]} with {shapes[1]} actions, this buffer stores "
+                f"{(self.length, self.obs_dim)} with {(self.length, self.act_dim)}"
+            )
+        capacity = obs.shape[0]
+        for key in self.STATE_ARRAYS:
+            value = state[key]
+            if value is not None and len(value) != capacity:
+                raise ValueError(f"the state's {key} has {len(value)} rows, its obs {capacity}")
+        if capacity < 2:
+            raise ValueError(f"capacity must be at least 2 segments, got {capacity}")
+        self.capacity = capacity
+        self.obs, self.actions = obs, actions
+        self.rewards, self.mask = np.asarray(state["rewards"]), np.asarray(state["mask"])
+        self.states = None if state["states"] is None else np.asarray(state["states"])
+        self.serial = np.asarray(state["serial"])
+        self.total_added = int(state["total_added"])
 
 
 class SegmentRecorder:

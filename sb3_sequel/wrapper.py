@@ -13,7 +13,7 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
-from sb3_sequel.reward_model import RewardModel
+from sb3_sequel.reward_model import RewardModel, RewardSnapshot
 from sb3_sequel.segments import SegmentRecorder
 from sb3_sequel.spaces import SpaceFlattener
 from sb3_sequel.utils import atomic_write_bytes, check_bool, safe_torch_load
@@ -40,7 +40,9 @@ class PreferenceRewardWrapper(VecEnvWrapper):
       :attr:`true_episode_returns` (also without Monitor).
 
     When a :class:`~sb3_sequel.PreferenceCallback` is attached it adds a segment recorder; then every transition
-    (s_t, a_t, r_t) is recorded, along with ``info["render_state"]`` when the env provides one.
+    (s_t, a_t, r_t) is recorded, along with ``info["render_state"]`` when the env provides one. After each feedback
+    session the callback :meth:`publish` es the new reward: the env then pays that immutable
+    :class:`~sb3_sequel.reward_model.RewardSnapshot` while the next session's training changes the model.
 
     :param venv: a VecEnv, a gymnasium env, or an env id for ``gym.make``
     :param reward_model: a :class:`~sb3_sequel.reward_model.RewardModel`, the path of a saved one, or None
@@ -92,6 +94,8 @@ class PreferenceRewardWrapper(VecEnvWrapper):
                 raise ValueError(f"reward_model must be a RewardModel, a path or None, got {type(reward_model).__name__}")
             reward_model.check_compatible(self.flattener.describe())
         self.reward_model: RewardModel | None = reward_model
+        #: the reward the env pays, once one was published (:meth:`publish`); until then, ``reward_model``'s own
+        self.reward_snapshot: RewardSnapshot | None = None
         self.training = training
         self.check_finite = check_finite
         self.recorder: SegmentRecorder | None = None
@@ -127,7 +131,9 @@ class PreferenceRewardWrapper(VecEnvWrapper):
                 f"({type(exc).__name__}); the preference data on disk is complete up to the last feedback session"
             ) from exc
         n = self.num_envs
-        if self.reward_model is None:
+        if self.reward_snapshot is not None:
+            rewards = self.reward_snapshot.predict(self._last_obs, self._actions)
+        elif self.reward_model is None:
             rewards = self._zeros.copy()
         else:
             rewards = self.reward_model.predict_reward(self._last_obs, self._actions)
@@ -164,9 +170,18 @@ class PreferenceRewardWrapper(VecEnvWrapper):
 
     # --------------------------------------------------------------------------------------------- persistence
     def set_reward_model(self, reward_model: RewardModel | None) -> None:
+        """Pay ``reward_model`` (its current weights, as they change) from now on; None pays 0."""
         if reward_model is not None:
             reward_model.check_compatible(self.flattener.describe())
         self.reward_model = reward_model
+        self.reward_snapshot = None
+
+    def publish(self, reward_model: RewardModel) -> None:
+        """Pay ``reward_model``'s published :attr:`~sb3_sequel.reward_model.RewardModel.snapshot` from now on, until
+        the next publish: the model may train meanwhile (the callback trains it on another thread)."""
+        if reward_model is not self.reward_model:
+            self.set_reward_model(reward_model)
+        self.reward_snapshot = reward_model.snapshot
 
     def save(self, path: str | os.PathLike) -> None:
         """Save the wrapper's settings and reward model (not the env), like ``VecNormalize.save``."""

@@ -437,6 +437,7 @@ def test_answers_saved_after_the_last_checkpoint_are_kept_and_counted_on_resume(
 
 
 def test_answers_on_disk_whose_progress_was_never_written_count_against_the_budget(tmp_path, monkeypatch):
+    from sb3_sequel import rundir
     from sb3_sequel.checkpoint import load_agent
 
     run = tmp_path / "run"
@@ -445,12 +446,13 @@ def test_answers_on_disk_whose_progress_was_never_written_count_against_the_budg
     cb = _fault_callback("oracle", 256, run)  # 100 labels, 20 a session
     model.learn(256, callback=cb)
 
-    def killed(folder):
+    def killed(folder, progress):
         raise RuntimeError("killed between the answers and progress.json")
 
-    monkeypatch.setattr(cb, "_save_progress", killed)
+    monkeypatch.setattr(rundir, "write_progress", killed)
     with pytest.raises(RuntimeError, match="killed between"):
         model.learn(256, callback=cb, reset_num_timesteps=False)
+    monkeypatch.undo()
     assert len(PreferenceDataset.load(run / "preferences")) == 40 and _sessions(run)["labels_used"] == 20
     resumed = PreferenceCallback.load(run)
     agent = load_agent(run, PPO, PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))

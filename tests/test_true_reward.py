@@ -103,8 +103,8 @@ def test_the_callback_logs_the_agreement_of_the_pairs_it_synthesized_this_sessio
     pairs = cb.synthesized.pairs
     assert first["synthesized_pairs"] == first["D_u_size"] > 0
     n = int(first["synthesized_pairs"])
-    r0 = cb._window_returns(pairs.f0[:n], pairs.m0[:n])
-    r1 = cb._window_returns(pairs.f1[:n], pairs.m1[:n])
+    r0 = cb.learner.window_returns(pairs.f0[:n], pairs.m0[:n])
+    r1 = cb.learner.window_returns(pairs.f1[:n], pairs.m1[:n])
     assert first["synthesized_label_agreement"] == label_agreement(pairs.labels[:n].numpy(), r0, r1)[0]
     assert "synthesized_label_agreement" in cb.history[1]
     # split at τ: the confident pairs and the stopping pairs together are the whole (weighted by their counts)

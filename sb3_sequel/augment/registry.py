@@ -56,6 +56,14 @@ class AugmentationHost(Protocol):
     vae: Any
     synthesized: SynthesizedPool
 
+    @property
+    def segment_length(self) -> int:
+        """l, the steps the teacher judges."""
+
+    @property
+    def margin(self) -> int:
+        """w, the steps stored on each side of the judged ones."""
+
     def build_vae(self) -> Any:
         """A new segment VAE for the stored segments."""
 
@@ -167,12 +175,12 @@ class PseudoLabelPart(AugmentationPart):
     def after_answers(self, host: AugmentationHost, session: Session) -> None:
         from sb3_sequel.augment.pseudo_label import PseudoLabeler, uniform_pool
 
-        pool, config = session.pool, host.config
-        n_pairs = config.augmentation.unlabeled_ratio * session.n_queries
+        pool, augmentation = session.pool, host.config.augmentation
+        n_pairs = augmentation.unlabeled_ratio * session.n_queries
         unlabeled = uniform_pool(pool.features(), pool.mask, n_pairs, host.rng)
         truth = host.true_labels(unlabeled.f0, unlabeled.m0, unlabeled.f1, unlabeled.m1)
-        tau, length, margin = config.augmentation.effective_tau, config.queries.segment_length, config.stored_margin
-        session.sources.append(PseudoLabeler(unlabeled, tau, length, margin, true_labels=truth))
+        tau = augmentation.effective_tau
+        session.sources.append(PseudoLabeler(unlabeled, tau, host.segment_length, host.margin, true_labels=truth))
 
 
 class TemporalCropPart(AugmentationPart):
@@ -185,8 +193,7 @@ class TemporalCropPart(AugmentationPart):
     def crop(self, host: AugmentationHost) -> Crop | None:
         from sb3_sequel.augment.temporal_crop import TemporalCrop
 
-        config = host.config
-        return TemporalCrop(config.queries.segment_length, config.stored_margin, host.torch_generator)
+        return TemporalCrop(host.segment_length, host.margin, host.torch_generator)
 
 
 #: The built-in parts, by name, in the order their hooks run.

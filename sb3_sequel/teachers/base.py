@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Any
 
 import numpy as np
 
@@ -23,7 +24,8 @@ class Teacher(ABC):
 
     :meth:`label` returns one float per query: 0 (σ0 preferred), 1 (σ1 preferred), 0.5 (equal) or NaN (skipped;
     the query is dropped). A teacher may be told the typical segment return of the current policy through
-    :meth:`set_margin`, which the scripted teacher uses for its skip/equal thresholds.
+    :meth:`set_margin`, which the scripted teacher uses for its skip/equal thresholds. :meth:`config` says how to
+    build the same teacher again (a checkpoint keeps it, :func:`sb3_sequel.teachers.make_teacher` reads it).
     """
 
     #: recorded with every answer in the preference data (who/what answered)
@@ -41,3 +43,9 @@ class Teacher(ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources (servers, files)."""
+
+    def config(self) -> dict[str, Any] | None:
+        """What builds this teacher again: ``{"type": <a key of sb3_sequel.teachers.TEACHER_TYPES>, **arguments}``
+        of plain data (numbers, strings, lists, dicts, arrays), or None when it cannot be rebuilt (it must then be
+        given again to continue a run)."""
+        return None

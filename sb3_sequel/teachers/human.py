@@ -97,6 +97,8 @@ class HumanTeacher(Teacher):
         self.env_id = env_id
         self.env_kwargs = dict(env_kwargs or {})
         self.render_fn = render_fn if render_fn is not None else SegmentRenderer(env_id, self.env_kwargs, width, height, fps)
+        self.width, self.height, self.fps = width, height, fps
+        self._own_renderer = render_fn is None
         self.task = task
         self.timeout = timeout
         self.max_feedback = max_feedback
@@ -109,6 +111,15 @@ class HumanTeacher(Teacher):
         self.clips: ClipWorker | None = None
         self.server: LabelServer | None = None
         self.last_session: Session | None = None
+
+    def config(self) -> dict[str, Any] | None:
+        """The settings of the page, without the access token (a rebuilt teacher gets a fresh one) and None with a
+        ``render_fn`` of one's own (a function cannot be stored)."""
+        if not self._own_renderer:
+            return None
+        names = ("run_dir", "env_id", "env_kwargs", "task", "timeout", "max_feedback", "host", "port", "width",
+                 "height", "fps", "open_browser", "verbose")  # fmt: skip
+        return {"type": "human", **{name: getattr(self, name) for name in names}}
 
     @property
     def url(self) -> str | None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from typing import Any
 
 import numpy as np
 
@@ -63,6 +64,8 @@ class RecordedTeacher(Teacher):
         on_missing: str = "skip",
         name: str | None = None,
     ) -> None:
+        #: the file the recording was read from (None: it was given as an object)
+        self.source = None if not isinstance(dataset, (str, os.PathLike)) else os.path.abspath(os.fspath(dataset))
         if isinstance(dataset, (str, os.PathLike)):
             dataset = PreferenceDataset.load(dataset)
         if not isinstance(dataset, PreferenceDataset):
@@ -81,6 +84,18 @@ class RecordedTeacher(Teacher):
 
     def __len__(self) -> int:
         return len(self.dataset)
+
+    def config(self) -> dict[str, Any]:
+        """The recording (its file, or its data when it was given as an object), ``on_missing`` and the name."""
+        dataset: Any = self.source if self.source is not None else self.dataset.state()
+        return {"type": "recorded", "dataset": dataset, "on_missing": self.on_missing, "name": self.name}
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> RecordedTeacher:
+        config = dict(config)
+        if isinstance(config.get("dataset"), dict):
+            config["dataset"] = PreferenceDataset.from_state(config["dataset"])
+        return cls(**config)
 
     # ------------------------------------------------------------------------------------------------ lookup
     def _lookup_table(self, length: int) -> dict[tuple[bytes, bytes], float]:

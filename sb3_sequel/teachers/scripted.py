@@ -91,6 +91,19 @@ class ScriptedTeacher(Teacher):
         self.margin: float | None = None
         self.name = f"scripted:{preset}"
 
+    def config(self) -> dict[str, Any]:
+        """The preset and the resolved noise parameters (a teacher built from them answers the same)."""
+        return {
+            "type": "scripted",
+            "preset": self.preset,
+            "beta": self.beta,
+            "gamma": self.gamma,
+            "eps_mistake": self.eps_mistake,
+            "eps_skip": self.eps_skip,
+            "eps_equal": self.eps_equal,
+            "seed": self.seed,
+        }
+
     @classmethod
     def oracle(cls, seed: int | None = 0) -> ScriptedTeacher:
         """The noiseless teacher used to measure reward accuracy."""

@@ -1,0 +1,179 @@
+"""The files of a preference run directory, besides its checkpoint (:mod:`sb3_sequel.checkpoint`).
+
+``RUN/preferences.npz/json`` is D_l, ``RUN/holdout.npz/json`` the held-out answers, ``RUN/progress.json`` the budget,
+the schedule and every session's statistics, ``RUN/reward_model.pt`` and ``RUN/vae.pt`` the models. The answers
+are written as soon as they arrive (before the training), and no file is ever replaced by one holding less: a file
+with more answers or a later progress than this process holds is another process's, or a run this one failed to
+restore, and is the only copy of its labels.
+
+Where a run writes (``save_path="auto"``) is found here too: next to the Monitor files of the training env (RL Zoo's
+run directory), else in the logger's folder, else in ``./runs/preference-<time>``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from sb3_sequel.config import ScheduleConfig
+from sb3_sequel.dataset import PreferenceDataset
+from sb3_sequel.utils import atomic_write_json
+
+#: the progress keys a newer ``progress.json`` (answers saved after the last checkpoint) sets on resume
+POSITION_KEYS = ("labels_used", "sessions", "next_session_at", "last_session_serial")
+
+
+def stored_count(path: str, key: str) -> int:
+    """The integer ``key`` of the JSON file at ``path`` (0 when there is none or it cannot be read)."""
+    try:
+        with open(path) as f:
+            return int(json.load(f).get(key, 0))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return 0
+
+
+def stored_queries(base: str) -> int:
+    """Queries of the dataset at ``base`` as its JSON half says."""
+    return stored_count(base + ".json", "n_queries")
+
+
+def write_progress(folder: str, progress: dict[str, Any]) -> None:
+    atomic_write_json(os.path.join(folder, "progress.json"), progress)
+
+
+def write_answers(
+    folder: str, dataset: PreferenceDataset, holdout: PreferenceDataset | None, progress: dict[str, Any]
+) -> list[str]:
+    """Write D_l, the held-out answers and progress into ``folder``, never over a fuller version of one of them;
+    returns the names of the files kept."""
+    kept = []
+    for name, data in (("preferences", dataset), ("holdout", holdout)):
+        if data is None or (name == "holdout" and not len(data)):
+            continue
+        base = os.path.join(folder, name)
+        if stored_queries(base) > len(data):
+            kept.append(f"{name}.npz/json")
+            continue
+        data.save(base)
+    if stored_count(os.path.join(folder, "progress.json"), "labels_used") > progress["labels_used"]:
+        kept.append("progress.json")
+    else:
+        write_progress(folder, progress)
+    return kept
+
+
+def write_run(
+    folder: str,
+    reward_model: Any,
+    dataset: PreferenceDataset,
+    holdout: PreferenceDataset | None,
+    vae: Any,
+    progress: dict[str, Any],
+) -> None:
+    """Write the reward model, the answers, progress and the VAE into ``folder``; files holding more answers than
+    this run are kept and named in a warning."""
+    os.makedirs(folder, exist_ok=True)
+    reward_model.save(os.path.join(folder, "reward_model.pt"))
+    kept = write_answers(folder, dataset, holdout, progress)
+    if vae is not None:
+        vae.save(os.path.join(folder, "vae.pt"))
+    if kept:
+        warnings.warn(
+            f"kept {', '.join(kept)} in {folder}: the files there hold more than this run (not replaced)", stacklevel=3
+        )
+
+
+def refuse_foreign_answers(folder: str, held: int) -> None:
+    """Refuse to start a run in ``folder`` when its D_l holds more than the ``held`` answers of this run."""
+    stored = stored_queries(os.path.join(folder, "preferences"))
+    if stored > held:
+        raise ValueError(
+            f"save_path {folder!r} already holds a preference run with {stored} answers: continue it "
+            "with PreferenceCallback.load(save_path) (or resume_from=save_path), or choose another save_path"
+        )
+
+
+def resumed_position(
+    progress: dict[str, Any],
+    on_disk: dict[str, Any] | None,
+    answers: list[PreferenceDataset | None],
+    schedule: ScheduleConfig,
+) -> dict[str, int]:
+    """Where a resumed run stands: ``labels_used``, ``sessions``, ``next_session_at`` and ``last_session_serial``.
+
+    The checkpoint's ``progress`` gives them, unless ``progress.json`` (``on_disk``) holds more labels: the answers
+    are saved before the training, so they can be newer than the checkpoint, and they stay counted. Sessions whose
+    answers reached the disk but whose progress did not (a kill between the two writes) are counted from the
+    answers: each stored answer carries its 0-based session and the timestep it was asked at, and a session asks
+    ``min(queries_per_session, labels left)`` queries (its skipped ones are not stored, but were asked).
+
+    :param progress: the checkpoint's progress
+    :param on_disk: ``progress.json`` (None when missing)
+    :param answers: D_l and the held-out answers on disk
+    """
+    latest = dict(progress)
+    if on_disk is not None and on_disk.get("labels_used", 0) > progress["labels_used"]:
+        latest.update({k: on_disk[k] for k in POSITION_KEYS if k in on_disk})
+    position = {
+        "labels_used": int(latest["labels_used"]),
+        "sessions": int(latest["sessions"]),
+        "next_session_at": int(latest["next_session_at"]),
+        "last_session_serial": int(latest.get("last_session_serial", -1)),
+    }
+    parts = [d.arrays() for d in answers if d is not None and len(d)]
+    if not parts:
+        return position
+    sessions = np.concatenate([a["sessions"] for a in parts])
+    timesteps = np.concatenate([a["timesteps"] for a in parts])
+    for session in range(position["sessions"], int(sessions.max()) + 1):
+        position["labels_used"] += min(schedule.queries_per_session, schedule.max_feedback - position["labels_used"])
+        position["sessions"] = session + 1
+        asked_at = timesteps[sessions == session]
+        if len(asked_at):
+            position["next_session_at"] = max(position["next_session_at"], int(asked_at.max()) + schedule.feedback_freq)
+    return position
+
+
+# ------------------------------------------------------------------------------------------------ save_path="auto"
+def monitor_dir(venv: Any) -> str | None:
+    """Folder of the first training env's Monitor file: RL Zoo's run directory (only for envs in this process)."""
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    if not isinstance(venv, DummyVecEnv):
+        return None  # the Monitor of a SubprocVecEnv lives in another process
+    env = venv.envs[0]
+    while isinstance(env, gym.Wrapper):
+        writer = getattr(env, "results_writer", None) if isinstance(env, Monitor) else None
+        if writer is not None:
+            return os.path.dirname(writer.file_handler.name) or "."
+        env = env.env
+    return None
+
+
+def resolve_save_path(
+    setting: str | None, resume_from: str | None, venv: Any, logger_dir: Callable[[], str | None]
+) -> str | None:
+    """The run directory a ``save_path`` setting names (``"auto"``: see the module docstring; None: none).
+
+    :param resume_from: the run a callback continues (``"auto"`` is that run's directory)
+    :param venv: the VecEnv below the PreferenceRewardWrapper, whose Monitor files may name the run directory
+    :param logger_dir: gives the SB3 logger's folder (None: no logger), asked only when the Monitor files name none
+    """
+    if setting is None:
+        return None
+    if setting != "auto":
+        return os.fspath(setting)
+    if resume_from is not None:
+        return resume_from
+    folder = monitor_dir(venv) or logger_dir()
+    if folder:
+        return os.path.join(folder, "preference")
+    return os.path.join("runs", time.strftime("preference-%Y%m%d-%H%M%S"))

@@ -1,0 +1,166 @@
+"""PreferenceLearner without SB3, teachers that rebuild from their config, and checkpoints of the previous layout."""
+
+import json
+import os
+import shutil
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, RecordedTeacher, ScriptedTeacher
+from sb3_sequel.checkpoint import load_agent, read_state
+from sb3_sequel.learner import PreferenceLearner
+from sb3_sequel.segments import SegmentBuffer, Segments
+from sb3_sequel.teachers import make_teacher
+
+DATA = os.path.join(os.path.dirname(__file__), "data")
+
+
+def _segments(rng, n, length):
+    """Random 3-dim observations whose first coordinate is the true reward of a step."""
+    obs = rng.normal(size=(n, length, 3)).astype(np.float32)
+    actions = rng.normal(size=(n, length, 1)).astype(np.float32)
+    return Segments(obs, actions, obs[..., 0].copy(), np.ones((n, length), bool))
+
+
+SETTINGS = dict(
+    segment_length=10, max_feedback=150, queries_per_session=50, hidden_sizes=[32], reward_lr=3e-3, eval_queries=200,
+    max_reward_steps=60, seed=0, save_path=None,
+)  # fmt: skip
+
+
+def test_a_learner_driven_by_hand_with_numpy_segments_learns_the_reward():
+    rng = np.random.default_rng(0)
+    learner = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, augmentation="surf", **SETTINGS)
+    assert learner.stored_length == 10 + 2 * 5  # SURF's crop margin on each side of the judged steps
+    learner.add_segments(_segments(rng, 300, learner.stored_length))
+    session = learner.open_session(timestep=1000)  # step by step, as a notebook would
+    answers = learner.query(session)
+    assert len(answers) == session.stats["labels_answered"] == 50 and len(learner.dataset) == 50
+    sources = learner.augment(session)
+    assert [s.name for s in sources] == ["pseudo_label"] and learner.crop() is not None
+    first = learner.close_session(session, learner.train_session(session))
+    assert first["labels_used"] == 50 and first["reward_steps"] > 0 and "eval_accuracy" not in first
+    for _ in range(2):  # the same, in one call
+        learner.add_segments(_segments(rng, 100, learner.stored_length))
+        stats = learner.run_session(timestep=2000)
+    assert learner.labels_left == 0 and learner.n_sessions == 3 and stats["eval_accuracy"] > 0.8
+    assert learner.dataset.arrays()["timesteps"].tolist() == [1000] * 50 + [2000] * 100
+    # the published reward follows the true one (the first observation coordinate)
+    obs = rng.normal(size=(500, 3)).astype(np.float32)
+    predicted = learner.reward_model.predict_reward(obs, np.zeros((500, 1), np.float32))
+    assert np.corrcoef(predicted, obs[:, 0])[0, 1] > 0.8
+
+
+def test_a_learner_continues_from_its_state_as_if_it_had_never_stopped():
+    rng = np.random.default_rng(1)
+    batches = [_segments(rng, 120, 10) for _ in range(3)]
+
+    def fresh():
+        return PreferenceLearner.from_flat("noisy", obs_dim=3, act_dim=1, augmentation="none", holdout_fraction=0.2,
+                                           **SETTINGS)  # fmt: skip
+
+    def session(learner, batch):
+        learner.add_segments(batch)
+        return learner.run_session()
+
+    straight = fresh()
+    for batch in batches:
+        expected = session(straight, batch)
+    stopped = fresh()
+    for batch in batches[:2]:
+        session(stopped, batch)
+    state = stopped.state()
+    assert set(state) >= {"teacher", "rng", "reward_model", "buffer", "synthesized", "n_labeled"}
+    resumed = fresh()
+    resumed.load_state(state, dataset=stopped.dataset, holdout=stopped.holdout, progress=stopped.progress())
+    got = session(resumed, batches[2])
+
+    def timeless(stats):
+        return {k: v for k, v in stats.items() if "seconds" not in k}
+
+    assert timeless(got) == timeless(expected)
+    longer = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, **{**SETTINGS, "segment_length": 12})
+    with pytest.raises(ValueError, match=r"checkpoint stores segments of shape \(10, 3\), this run needs \(12, 3\)"):
+        longer.load_state(state, dataset=stopped.dataset)
+
+
+def test_the_segment_buffer_round_trips_through_its_state():
+    rng = np.random.default_rng(2)
+    buffer = SegmentBuffer(5, 4, 3, 1)
+    buffer.add(_segments(rng, 7, 4))
+    copy = SegmentBuffer(2, 4, 3, 1)
+    copy.load_state(buffer.state())
+    assert copy.capacity == 5 and copy.total_added == 7 and len(copy) == 5
+    np.testing.assert_array_equal(copy.all().obs, buffer.all().obs)
+    with pytest.raises(ValueError, match="this buffer stores"):
+        SegmentBuffer(5, 6, 3, 1).load_state(buffer.state())
+
+
+def test_every_teacher_type_rebuilds_from_its_config(tmp_path):
+    scripted = ScriptedTeacher("mistake", eps_equal=0.05, seed=4)
+    again = make_teacher(scripted.config())
+    assert type(again) is ScriptedTeacher and again.config() == scripted.config()
+    dataset = PreferenceDataset.load(os.path.join(DATA, "preferences_v1"))
+    for given in (dataset, os.path.join(DATA, "preferences_v1")):  # in memory (its data is kept) or a file
+        recorded = RecordedTeacher(given, on_missing="error", name="recording")
+        rebuilt = make_teacher(recorded.config())
+        assert isinstance(rebuilt, RecordedTeacher) and rebuilt.config()["on_missing"] == "error"
+        s0, s1 = dataset.segments(0), dataset.segments(1)
+        np.testing.assert_array_equal(rebuilt.label(s0, s1), recorded.label(s0, s1))
+    pytest.importorskip("fastapi")
+    from sb3_sequel.teachers.human import HumanTeacher
+
+    human = HumanTeacher(tmp_path, env_id="Pendulum-v1", task="swing up", timeout=30, width=64, verbose=False)
+    config = human.config()
+    assert "token" not in config and make_teacher(config).config() == config
+    assert HumanTeacher(tmp_path, render_fn=lambda segment: None).config() is None  # a function cannot be stored
+
+
+def test_a_run_with_a_recorded_teacher_continues_with_it(tmp_path):
+    run = tmp_path / "run"
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=1, seed=0, policy_kwargs=dict(net_arch=[8]))
+    recording = PreferenceDataset(20, 3, 1)  # Pendulum's sizes
+    pairs = _segments(np.random.default_rng(3), 8, 20)
+    recording.add(pairs[np.arange(4)], pairs[np.arange(4, 8)], [0.0, 1.0, 1.0, 0.5])
+    recording.save(tmp_path / "recording")
+    teacher = RecordedTeacher(tmp_path / "recording", name="recording")
+    cb = PreferenceCallback(teacher, max_feedback=20, queries_per_session=10, feedback_freq=256, segment_length=20,
+                            hidden_sizes=[8], min_segments=5, max_reward_steps=5, save_path=run, verbose=0)  # fmt: skip
+    with pytest.warns(UserWarning, match="skipped all 10 queries"):  # the recording holds none of this run's pairs
+        model.learn(256, callback=cb)
+    assert read_state(str(run / "checkpoint"))["teacher"] == {
+        "type": "recorded", "dataset": str(tmp_path / "recording"), "on_missing": "skip", "name": "recording"
+    }  # fmt: skip
+    resumed = PreferenceCallback.load(run)
+    assert isinstance(resumed.teacher, RecordedTeacher) and resumed.teacher.name == "recording"
+    assert len(resumed.teacher) == len(recording)
+
+
+def test_a_checkpoint_of_the_previous_layout_continues_as_that_code_continued_it(tmp_path):
+    """``run_v1_surf`` was written by the code before the learner existed (SURF, a mistaken teacher, a held-out
+    share, 2 sessions); the numbers below are what that code did when it continued the run for 2 more sessions."""
+    run = tmp_path / "run"
+    shutil.copytree(os.path.join(DATA, "run_v1_surf"), run)
+    assert "type" not in read_state(str(run / "checkpoint"))["teacher"]  # the scripted teacher's arguments only
+    torch.manual_seed(0)
+    cb = PreferenceCallback.load(run, save_path=run)
+    assert isinstance(cb.teacher, ScriptedTeacher) and cb.teacher.eps_mistake == 0.1
+    agent = load_agent(run, PPO, PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
+    agent.learn(512, callback=cb, reset_num_timesteps=False)
+    keys = ("timesteps", "labels_used", "D_l_size", "holdout_size", "loss", "train_accuracy", "eval_accuracy",
+            "holdout_accuracy", "pseudo_label_acceptance")  # fmt: skip
+    assert [{k: round(h[k], 4) for k in keys} for h in cb.history[2:]] == [
+        {"timesteps": 768.0, "labels_used": 30.0, "D_l_size": 24.0, "holdout_size": 6.0, "loss": 2.3602,
+         "train_accuracy": 0.5339, "eval_accuracy": 0.55, "holdout_accuracy": 0.6667, "pseudo_label_acceptance": 0.303},
+        {"timesteps": 1024.0, "labels_used": 40.0, "D_l_size": 32.0, "holdout_size": 8.0, "loss": 2.4727,
+         "train_accuracy": 0.5391, "eval_accuracy": 0.2, "holdout_accuracy": 0.5, "pseudo_label_acceptance": 0.2361},
+    ]  # fmt: skip
+    weights = float(sum(p.detach().double().abs().sum() for p in cb.reward_model.ensemble.parameters()))
+    assert round(weights, 4) == 35.1046 and (len(cb.dataset), len(cb.holdout)) == (32, 8)
+    assert json.loads((run / "progress.json").read_text())["labels_used"] == 40
