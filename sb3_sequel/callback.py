@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
 from sb3_sequel import rundir
 from sb3_sequel.checkpoint import check_resumable, read_run, resume_arguments, write_checkpoint
-from sb3_sequel.config import NOT_SETTINGS, PreferenceConfig, add_setting_attributes
+from sb3_sequel.config import NOT_SETTINGS, PreferenceConfig, add_setting_attributes, check_episode_limit
 from sb3_sequel.learner import PreferenceLearner
 from sb3_sequel.schedule import BackgroundTraining, Schedule
 from sb3_sequel.segments import SegmentRecorder, Segments
@@ -142,13 +142,9 @@ class PreferenceCallback(BaseCallback):
         except Exception:  # some VecEnvs cannot answer; then there is nothing to check
             spec = None
         fl, learner = wrapper.flattener, self.learner
-        limit = getattr(spec, "max_episode_steps", None)
-        if limit is not None and learner.stored_length > limit:
-            raise ValueError(
-                f"segment_length + 2 * crop_window = {learner.stored_length} is longer than the environment's episode "
-                f"limit ({limit} steps for {spec.id}); choose segment_length <= {limit - 2 * learner.margin}"
-            )
-        learner.use_true_reward(getattr(spec, "id", None), fl.obs_dim)
+        env_id = getattr(spec, "id", None)
+        check_episode_limit(learner.stored_length, learner.margin, getattr(spec, "max_episode_steps", None), env_id)
+        learner.use_true_reward(env_id, fl.obs_dim)
         learner.build(fl.obs_dim, fl.act_dim, fl.describe(), reward_model=wrapper.reward_model)
         assert learner.buffer is not None and learner.dataset is not None
         wrapper.recorder = SegmentRecorder(wrapper.num_envs, learner.buffer)

@@ -402,6 +402,10 @@ class PreferenceConfig:
             raise KeyError(f"{name!r} is no setting of a preference run")
         return getattr(getattr(self, GROUP_OF[name]), name)
 
+    def check_episode_limit(self, limit: int | None, env_id: str | None) -> None:
+        """Refuse stored segments longer than an episode of the env (see :func:`check_episode_limit`)."""
+        check_episode_limit(self.stored_length, self.stored_margin, limit, env_id)
+
     @property
     def stored_margin(self) -> int:
         """Steps stored on each side of the judged ones (the crop margin w while cropping is on, else 0)."""
@@ -411,6 +415,19 @@ class PreferenceConfig:
     def stored_length(self) -> int:
         """Steps stored per segment: ``segment_length`` plus the crop margin on each side."""
         return self.queries.segment_length + 2 * self.stored_margin
+
+
+def check_episode_limit(stored_length: int, margin: int, limit: int | None, env_id: str | None) -> None:
+    """Refuse segments of ``stored_length`` steps (the judged ones and ``margin`` on each side) longer than an episode.
+
+    :param limit: the env's ``max_episode_steps`` (None: no limit, nothing to check)
+    :param env_id: the env's id, for the message
+    """
+    if limit is not None and stored_length > limit:
+        raise ValueError(
+            f"segment_length + 2 * crop_window = {stored_length} is longer than an episode of {env_id} ({limit} steps), "
+            f"the environment's episode limit; choose segment_length <= {limit - 2 * margin}"
+        )
 
 
 #: settings read back as they are used, where they differ from the value given: τ's default resolved, the crop

@@ -70,7 +70,7 @@ from typing import Any
 import numpy as np
 
 from sb3_sequel.segments import Segments
-from sb3_sequel.utils import atomic_write_bytes, atomic_write_json, check_choice, check_range
+from sb3_sequel.utils import atomic_write_bytes, atomic_write_json, check_choice, check_int, check_range
 from sb3_sequel.version import __version__
 
 FORMAT_NAME = "sb3_sequel.preferences"
@@ -88,13 +88,6 @@ QUERY_ARRAYS = {
     "teacher_ids": np.int64,
 }
 EXPORT_FORMATS = ("csv", "jsonl")
-
-
-def _as_int(name: str, value: Any, low: int, high: int | None = None) -> int:
-    if isinstance(value, np.integer):
-        value = int(value)
-    check_range(name, value, low, high, integer=True)
-    return int(value)
 
 
 def _base(path: str | os.PathLike) -> str:
@@ -128,13 +121,13 @@ class PreferenceDataset:
         spaces: dict[str, Any] | None = None,
         crop_window: int = 0,
     ) -> None:
-        self.length = _as_int("length", length, 1)
-        self.obs_dim = _as_int("obs_dim", obs_dim, 1)
-        self.act_dim = _as_int("act_dim", act_dim, 0)
+        self.length = check_int("length", length, 1)
+        self.obs_dim = check_int("obs_dim", obs_dim, 1)
+        self.act_dim = check_int("act_dim", act_dim, 0)
         if spaces is not None and not isinstance(spaces, dict):
             raise ValueError(f"spaces must be a dict describing the env spaces or None, got {type(spaces).__name__}")
         self.spaces = spaces
-        self.crop_window = _as_int("crop_window", crop_window, 0, (self.length - 1) // 2)
+        self.crop_window = check_int("crop_window", crop_window, 0, (self.length - 1) // 2)
         self._parts: list[dict[str, np.ndarray]] = []
         self._cache: dict[str, np.ndarray] | None = None
         self.teachers: list[str] = []
@@ -302,7 +295,7 @@ class PreferenceDataset:
         reward model's accuracy.
         """
         check_range("fraction", fraction, 0.0, 1.0)
-        seed = _as_int("seed", seed, 0)
+        seed = check_int("seed", seed, 0)
         n = len(self)
         n_held = int(round(fraction * n))
         held = np.zeros(n, dtype=bool)

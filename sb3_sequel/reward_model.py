@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from sb3_sequel.segments import Segments
-from sb3_sequel.utils import atomic_write_bytes, check_range, resolve_device, safe_torch_load
+from sb3_sequel.utils import atomic_write_bytes, check_range, check_sizes, resolve_device, safe_torch_load
 
 
 class EnsembleLinear(nn.Module):
@@ -233,12 +233,7 @@ class RewardModel:
             raise ValueError(f"obs_dim must be >= 1 and act_dim >= 0, got obs_dim={obs_dim}, act_dim={act_dim}")
         if n_members < 1:
             raise ValueError(f"n_members must be >= 1, got {n_members}")
-        try:
-            hidden_sizes = tuple(int(h) for h in hidden_sizes)
-        except (TypeError, ValueError, OverflowError) as exc:  # not iterable, not numbers, inf
-            raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes!r}") from exc
-        if len(hidden_sizes) == 0 or min(hidden_sizes) < 1:
-            raise ValueError(f"hidden_sizes must be a non-empty list of positive widths, got {hidden_sizes}")
+        hidden_sizes = check_sizes("hidden_sizes", hidden_sizes)
         if not lr > 0:
             raise ValueError(f"lr must be > 0, got {lr}")
         if batch_size < 1:

@@ -92,6 +92,15 @@ def check_range(
         raise ValueError(f"{name} must be in {lb}{lo}, {hi}{hb}, got {value!r}")
 
 
+def check_int(name: str, value: Any, low: int, high: int | None = None) -> int:
+    """``value`` as an ``int``; ValueError naming ``name`` unless it is an integer (numpy's, or a float without a
+    fraction) in ``[low, high]``."""
+    if isinstance(value, np.integer):
+        value = int(value)
+    check_range(name, value, low, high, integer=True)
+    return int(value)
+
+
 def check_sizes(name: str, value: Any) -> tuple[int, ...]:
     """``value`` as a tuple of layer widths; ValueError naming ``name`` unless it is a non-empty list of positive
     integers (``int()`` of each item: ``[64.0, "32"]`` is read as ``(64, 32)``)."""

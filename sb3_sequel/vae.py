@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sb3_sequel.utils import atomic_write_bytes, check_range, resolve_device, safe_torch_load
+from sb3_sequel.utils import atomic_write_bytes, check_int, check_range, resolve_device, safe_torch_load
 
 ArrayLike = np.ndarray | torch.Tensor
 
@@ -33,13 +33,6 @@ MAX_SIZE = 2**31 - 1
 FORMAT_VERSION = 1
 #: "conv": a latent column per 4 steps (time-local, the default); "dense": one latent vector per segment
 ARCHITECTURES = ("conv", "dense")
-
-
-def _check_int(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
-    if isinstance(value, np.integer):
-        value = int(value)
-    check_range(name, value, low=minimum, high=maximum, integer=True)
-    return int(value)
 
 
 def _check_float(name: str, value: Any, minimum: float, strict: bool) -> float:
@@ -153,15 +146,15 @@ class SegmentVAE(nn.Module):
         if architecture not in ARCHITECTURES:
             raise ValueError(f"architecture must be one of {list(ARCHITECTURES)}, got {architecture!r}")
         self.architecture = architecture
-        self.feature_dim = _check_int("feature_dim", feature_dim, 1, MAX_SIZE)
-        self.segment_length = _check_int("segment_length", segment_length, 4, MAX_SIZE)
-        self.latent_dim = _check_int("latent_dim", latent_dim, 1, MAX_SIZE)
-        self.hidden_dim = _check_int("hidden_dim", hidden_dim, 4, MAX_SIZE)
+        self.feature_dim = check_int("feature_dim", feature_dim, 1, MAX_SIZE)
+        self.segment_length = check_int("segment_length", segment_length, 4, MAX_SIZE)
+        self.latent_dim = check_int("latent_dim", latent_dim, 1, MAX_SIZE)
+        self.hidden_dim = check_int("hidden_dim", hidden_dim, 4, MAX_SIZE)
         self.beta = _check_float("beta", beta, 0.0, strict=False)
         self.lr = _check_float("lr", lr, 0.0, strict=True)
-        self.batch_size = _check_int("batch_size", batch_size, 1)
+        self.batch_size = check_int("batch_size", batch_size, 1)
         if seed is not None:
-            self.seed: int | None = _check_int("seed", seed, 0)
+            self.seed: int | None = check_int("seed", seed, 0)
         else:
             self.seed = None
         self.device = resolve_device(device)
@@ -405,9 +398,9 @@ class SegmentVAE(nn.Module):
             the last, possibly partial, epoch) and ``mse`` (feature squared error per real step and dimension, in
             normalized units, over the same batches).
         """
-        epochs = _check_int("epochs", epochs, 1)
+        epochs = check_int("epochs", epochs, 1)
         if max_steps is not None:
-            max_steps = _check_int("max_steps", max_steps, 1)
+            max_steps = check_int("max_steps", max_steps, 1)
         features_t, mask_t = self._as_tensors(features, mask)
         n_segments = features_t.shape[0]
         if n_segments == 0:

@@ -202,16 +202,11 @@ def resolve_hyperparams(
             kwargs.setdefault("seed", int(seed))
         label = f"{where}callback {name}"
         _check_keys(cls, kwargs, label, skip=())
+        limit = gym.spec(env_id).max_episode_steps if env_id is not None and env_id in gym.registry else None
         try:
-            config = check_settings(kwargs)
+            check_settings(kwargs).check_episode_limit(limit, env_id)
         except (ValueError, TypeError) as exc:
             raise PreferenceConfigError(f"{label}: {exc}") from None
-        limit = gym.spec(env_id).max_episode_steps if env_id is not None and env_id in gym.registry else None
-        if limit is not None and config.stored_length > limit:
-            raise PreferenceConfigError(
-                f"{label}: segment_length + 2 * crop_window = {config.stored_length} is longer than an episode of "
-                f"{env_id} ({limit} steps); choose segment_length <= {limit - 2 * config.stored_margin}"
-            )
         save_paths.append(kwargs.get("save_path", "auto"))
         callbacks[i] = (name, kwargs)
     if overrides:

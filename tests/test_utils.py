@@ -1,10 +1,11 @@
-"""Shared helpers: the device check that every torch component goes through."""
+"""Shared helpers: the device check that every torch component goes through, and the argument checks."""
 
+import numpy as np
 import pytest
 import torch
 
-from sb3_sequel import PreferenceCallback, RewardModel
-from sb3_sequel.utils import resolve_device
+from sb3_sequel import PreferenceCallback, PreferenceDataset, RewardModel
+from sb3_sequel.utils import check_int, check_sizes, resolve_device
 from sb3_sequel.vae import SegmentVAE
 
 
@@ -60,3 +61,19 @@ def test_a_bad_device_string_names_the_argument(device):
 def test_every_component_refuses_an_unusable_device_up_front(torch_build, factory):
     with pytest.raises(ValueError, match=r"^device 0 is not usable"):
         factory(0)
+
+
+def test_one_integer_check_and_one_width_check_serve_every_module():
+    assert check_int("n", np.int64(3), 1) == 3 and check_int("n", 4.0, 1, 5) == 4
+    with pytest.raises(ValueError, match=r"^n must be in \[1, 5\], got 6"):
+        check_int("n", 6, 1, 5)
+    assert check_sizes("hidden_sizes", [64.0, "32"]) == (64, 32)
+    for bad in ([], [0], "x", None):
+        with pytest.raises(ValueError, match=r"^hidden_sizes must be a non-empty list of positive widths"):
+            check_sizes("hidden_sizes", bad)
+    with pytest.raises(ValueError, match=r"^latent_dim must be an integer, got 1.5"):
+        SegmentVAE(3, 8, latent_dim=1.5)
+    with pytest.raises(ValueError, match=r"^length must be in \[1, inf\), got 0"):
+        PreferenceDataset(0, 3, 1)
+    with pytest.raises(ValueError, match=r"^hidden_sizes must be a non-empty list of positive widths, got \[0\]"):
+        RewardModel(3, 1, hidden_sizes=[0])
