@@ -7,7 +7,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, cli, zoo
-from sb3_sequel.augment.registry import AUGMENTATIONS, Augmentation, AugmentationPart, register, unregister
+from sb3_sequel.augment.registry import AUGMENTATIONS, PARTS, Augmentation, AugmentationPart, register, unregister
 from sb3_sequel.trainer import PairTensors
 
 
@@ -52,6 +52,7 @@ def test_the_built_in_methods_are_registry_entries():
         register(Augmentation("surf"))
     with pytest.raises(ValueError, match="is no part"):
         Augmentation("typo", parts=("pseudo_label",))
+    assert Augmentation("crop", parts=(PARTS["temporal_crop"],)).parts == ("temporal_crop",)  # its switch applies
 
 
 def test_a_registered_augmentation_trains_with_its_own_part(swap, tmp_path):

@@ -221,6 +221,9 @@ class Augmentation:
         for part in self.parts:
             if not (isinstance(part, AugmentationPart) or part in PARTS):
                 raise ValueError(f"augmentation {self.name!r}: {part!r} is no part (built-in parts: {list(PARTS)})")
+        # a built-in part given as its object is named, so that its switch applies to it
+        named = tuple(p.name if isinstance(p, AugmentationPart) and PARTS.get(p.name) is p else p for p in self.parts)
+        object.__setattr__(self, "parts", named)
 
     @property
     def method_name(self) -> str:
