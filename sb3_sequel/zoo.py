@@ -45,8 +45,10 @@ from typing import Any
 import gymnasium as gym
 import yaml
 
-from sb3_sequel.callback import AUGMENTATION_SWITCHES, PreferenceCallback
+from sb3_sequel.augment import registry
+from sb3_sequel.callback import PreferenceCallback
 from sb3_sequel.checkpoint import checkpoint_file, read_manifest, read_run
+from sb3_sequel.config import check_settings
 from sb3_sequel.utils import atomic_write_bytes, atomic_write_json
 from sb3_sequel.version import __version__
 from sb3_sequel.wrapper import PreferenceRewardWrapper
@@ -55,8 +57,9 @@ from sb3_sequel.wrapper import PreferenceRewardWrapper
 PREFERENCE_KEY = "preference"
 #: The Meta-World tasks of the paper, registered as ``MetaWorld-<task>`` (see :func:`register_envs`).
 METAWORLD_TASKS = ("door-close-v3", "drawer-close-v3", "window-close-v3", "reach-v3")
-#: Method names used by the CLI, ``run_info.json`` and the plots, by the callback's ``augmentation``.
-METHOD_OF_AUGMENTATION = {"sequel": "sequel", "surf": "surf", "none": "pref"}
+#: Method names used by the CLI, ``run_info.json`` and the plots, by the callback's ``augmentation`` (derived from the
+#: augmentation registry).
+METHOD_OF_AUGMENTATION = registry.METHOD_OF_AUGMENTATION
 #: What optuna may change, by PreferenceCallback setting: ("float", low, high), ("log", low, high) or
 #: ("categorical", choices). τ and λ are drawn only when pseudo-labels or interpolation are on, δ only for SEQUEL.
 SEARCH_SPACE: dict[str, tuple[Any, ...]] = {
@@ -164,7 +167,7 @@ def resolve_hyperparams(
     """Check and complete the sb3-sequel part of one RL Zoo hyperparameter entry; returns a new entry.
 
     The ``preference`` overrides are merged into the PreferenceCallback's settings (and removed), its ``seed``
-    defaults to ``seed``, every setting is checked by building the callback once, and with ``run_dir`` the
+    defaults to ``seed``, every setting is checked (:func:`sb3_sequel.config.check_settings`), and with ``run_dir`` the
     wrapper is pointed at the reward model the callback will save there (what ``rl_zoo3.enjoy`` needs).
     ``vec_env_wrapper``/``callback`` keys set to None are dropped (``enjoy`` expects them absent).
 
@@ -199,16 +202,11 @@ def resolve_hyperparams(
             kwargs.setdefault("seed", int(seed))
         label = f"{where}callback {name}"
         _check_keys(cls, kwargs, label, skip=())
+        limit = gym.spec(env_id).max_episode_steps if env_id is not None and env_id in gym.registry else None
         try:
-            callback = cls(**kwargs)
+            check_settings(kwargs).check_episode_limit(limit, env_id)
         except (ValueError, TypeError) as exc:
             raise PreferenceConfigError(f"{label}: {exc}") from None
-        limit = gym.spec(env_id).max_episode_steps if env_id is not None and env_id in gym.registry else None
-        if limit is not None and callback.stored_length > limit:
-            raise PreferenceConfigError(
-                f"{label}: segment_length + 2 * crop_window = {callback.stored_length} is longer than an episode of "
-                f"{env_id} ({limit} steps); choose segment_length <= {limit - 2 * callback.crop_window}"
-            )
         save_paths.append(kwargs.get("save_path", "auto"))
         callbacks[i] = (name, kwargs)
     if overrides:
@@ -248,24 +246,15 @@ def resolve_hyperparams(
 
 
 def method_of(hyperparams: dict[str, Any]) -> str:
-    """``sequel``, ``surf``, ``pref``, ``reuse`` (a fixed saved reward model) or ``true`` for a resolved entry.
+    """``sequel``, ``surf``, ``pref`` (the method name of a registered augmentation,
+    :mod:`sb3_sequel.augment.registry`), ``reuse`` (a fixed saved reward model) or ``true`` for a resolved entry.
 
     Switches set against the ``augmentation`` (e.g. temporal cropping on for SEQUEL) are appended: ``sequel+crop``.
     """
     for name, kwargs in _items(hyperparams.get("callback"), "callback", ""):
         cls = _resolve_class(name)
         if cls is not None and issubclass(cls, PreferenceCallback):
-            kwargs = kwargs or {}
-            augmentation = kwargs.get("augmentation", "none")
-            method = METHOD_OF_AUGMENTATION.get(augmentation, str(augmentation))
-            defaults = AUGMENTATION_SWITCHES.get(augmentation, (False, False, False))
-            for key, short, default in zip(
-                ("pseudo_labels", "temporal_crop", "latent_interpolation"), ("pl", "crop", "interp"), defaults, strict=True
-            ):
-                value = kwargs.get(key)
-                if value is not None and bool(value) != default:
-                    method += ("+" if value else "-") + short
-            return method
+            return registry.method_of(kwargs or {})
     for name, _ in _items(hyperparams.get("vec_env_wrapper"), "vec_env_wrapper", ""):
         cls = _resolve_class(name)
         if cls is not None and issubclass(cls, PreferenceRewardWrapper):
@@ -565,11 +554,12 @@ def continue_monitor_files(run_dir: str | os.PathLike, until: float, now: float 
 # ------------------------------------------------------------------------------------------------- optuna
 def suggest_preference_params(trial: Any, kwargs: dict[str, Any]) -> dict[str, Any]:
     """Draw the :data:`SEARCH_SPACE` settings that matter for this callback's method from an optuna trial."""
-    callback = PreferenceCallback(**kwargs)
+    config = check_settings(kwargs)
+    parts = config.augmentation
     wanted = ["queries_per_session"]
-    if callback.use_pseudo_labels or callback.use_latent_interpolation:
+    if parts.use_pseudo_labels or parts.use_latent_interpolation:
         wanted += ["tau", "lambda_u"]
-    if callback.use_latent_interpolation:
+    if parts.use_latent_interpolation:
         wanted.append("delta")
     params: dict[str, Any] = {}
     for name in wanted:
@@ -577,7 +567,8 @@ def suggest_preference_params(trial: Any, kwargs: dict[str, Any]) -> dict[str, A
         if kind == "categorical":
             choices = tuple(bounds[0])
             if name == "queries_per_session":
-                choices = tuple(c for c in choices if c <= callback.max_feedback) or (callback.max_feedback,)
+                budget = config.schedule.max_feedback
+                choices = tuple(c for c in choices if c <= budget) or (budget,)
             params[name] = trial.suggest_categorical(name, choices)
         else:
             params[name] = trial.suggest_float(name, bounds[0], bounds[1], log=kind == "log")
