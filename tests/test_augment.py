@@ -328,3 +328,45 @@ def test_a_real_vae_and_a_model_that_fitted_the_labels_walk_more_than_one_zeta_s
         gap = (walked.f0 - walked.f1).pow(2).mean(dim=(1, 2)).numpy()
         assert gap[-1] < 0.1 * gap[0], gap
         assert (np.diff(gap[::3]) < 0).all(), gap
+
+
+def test_crops_are_drawn_from_their_own_generator_over_every_length_and_offset():
+    l, w = 10, 3
+    s = l + 2 * w
+    shape = (2, 4000)
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    a = TemporalCrop(l, w, torch.Generator().manual_seed(7)).draw(shape)
+    b = TemporalCrop(l, w, torch.Generator().manual_seed(7)).draw(shape)
+    assert torch.equal(torch.get_rng_state(), before)  # the global torch RNG is not touched
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)  # the same generator state, the same crops
+    lengths, start0, start1 = a
+    assert set(lengths.unique().tolist()) == set(range(l - w, l + w + 1))
+    for start in (start0, start1):
+        # every offset where the crop fits is drawn, and none where it does not
+        assert (start + lengths <= s).all() and start.min() == 0
+        assert ((start + lengths) == s).any()
+        assert len(start[lengths == l - w].unique()) == s - (l - w) + 1
+
+
+def test_a_crop_keeps_the_pair_weights_and_labels():
+    l, w = 10, 3
+    s = l + 2 * w
+    f = torch.randn(1, 8, s, 2)
+    m = torch.ones(1, 8, s)
+    weights = torch.rand(1, 8)
+    labels = torch.randint(0, 2, (1, 8)).float()
+    out = TemporalCrop(l, w, torch.Generator().manual_seed(0))(PairBatch(f, m, f.clone(), m.clone(), labels, weights))
+    assert torch.equal(out.weights, weights) and torch.equal(out.labels, labels)
+    with pytest.raises(ValueError, match=r"^cropping needs segments stored with length 16, got 10$"):
+        TemporalCrop(l, w, torch.Generator())(PairBatch(f[..., :10, :], m[..., :10], f[..., :10, :], m[..., :10], labels))
+
+
+def test_a_pseudo_label_is_kept_at_confidence_exactly_tau():
+    from sb3_sequel.augment.pseudo_label import pseudo_labels
+
+    p = torch.tensor([0.75, 0.25, 0.74, 0.5, 0.9])
+    labels, weights = pseudo_labels(p, 0.75)
+    assert labels.tolist() == [1.0, 0.0, 1.0, 0.0, 1.0]
+    assert weights.tolist() == [1.0, 1.0, 0.0, 0.0, 1.0]
