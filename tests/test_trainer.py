@@ -143,3 +143,26 @@ def test_the_unlabeled_loss_trains_the_model_with_weight_lambda_u(lambda_u):
         assert effect > 0.25, effect
     else:
         assert abs(effect) < 0.1, effect
+
+
+def test_concat_batches_joins_sources_along_the_batch_and_fills_missing_weights_with_ones():
+    from sb3_sequel.reward_model import PairBatch
+    from sb3_sequel.trainer import concat_batches
+
+    def batch(n, weights=None, valid=False):
+        f = torch.arange(2 * n * 4 * 3, dtype=torch.float32).view(2, n, 4, 3) + 100 * n
+        m = torch.ones(2, n, 4)
+        v = torch.full((2, n, 4), 0.5) if valid else None
+        return PairBatch(f, m, f + 1, m.clone(), torch.full((2, n), float(n % 2)), weights, v, v)
+
+    one = batch(3)
+    assert concat_batches([one]) is one
+    a, b = batch(3, weights=torch.full((2, 3), 0.25), valid=True), batch(2)
+    out = concat_batches([a, b])
+    assert out.f0.shape == (2, 5, 4, 3)
+    torch.testing.assert_close(out.f0, torch.cat([a.f0, b.f0], dim=1))
+    torch.testing.assert_close(out.f1, torch.cat([a.f1, b.f1], dim=1))
+    torch.testing.assert_close(out.labels, torch.cat([a.labels, b.labels], dim=1))
+    torch.testing.assert_close(out.weights, torch.cat([a.weights, torch.ones(2, 2)], dim=1))
+    torch.testing.assert_close(out.v0, torch.cat([a.v0, torch.ones(2, 2, 4)], dim=1))  # a mask-shaped fill
+    assert concat_batches([batch(3), batch(2)]).weights is None and concat_batches([batch(3), batch(2)]).v1 is None
