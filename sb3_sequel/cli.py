@@ -29,7 +29,6 @@ import importlib.util
 import os
 import sys
 import time
-import types
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -204,44 +203,12 @@ def _gym_packages(env_id: str, extra: Sequence[str] = ()) -> list[str]:
     return packages
 
 
-def _replaying_argparse(values: dict[str, Any]) -> types.ModuleType:
-    """``argparse`` as ``rl_zoo3.train`` sees it, whose parser returns ``values`` over RL Zoo's defaults."""
+def run_rl_zoo_train(argv: list[str]) -> str | None:
+    """Run ``python -m rl_zoo3.train *argv`` in this process with sb3-sequel's ExperimentManager
+    (:mod:`sb3_sequel.zoo_manager`); returns the run directory."""
+    from sb3_sequel import zoo_manager
 
-    class ReplayingParser(argparse.ArgumentParser):
-        def parse_args(self, args: Any = None, namespace: Any = None) -> Any:
-            parsed = super().parse_args([], namespace)
-            for key, value in values.items():
-                if hasattr(parsed, key):  # args.yml of another rl_zoo3 version may have more
-                    setattr(parsed, key, value)
-            return parsed
-
-    module = types.ModuleType("argparse")
-    module.__dict__.update(vars(argparse))
-    module.ArgumentParser = ReplayingParser  # type: ignore[attr-defined]
-    return module
-
-
-def run_rl_zoo_train(argv: list[str], stored_args: dict[str, Any] | None = None) -> str | None:
-    """Run ``python -m rl_zoo3.train *argv`` in this process, with the sb3-sequel hooks; returns the run directory.
-
-    :param stored_args: ``rl_zoo3.train``'s parsed arguments (a run's ``args.yml``), used instead of ``argv``, so that
-        a resumed run gets every argument it was started with, passed-through ones included
-    """
-    from rl_zoo3 import train as rl_zoo_train
-
-    from sb3_sequel import zoo
-
-    zoo.install()
-    saved, saved_argparse = sys.argv, rl_zoo_train.argparse
-    sys.argv = ["rl_zoo3.train", *argv]
-    if stored_args is not None:
-        rl_zoo_train.argparse = _replaying_argparse(stored_args)
-    try:
-        rl_zoo_train.train()
-    finally:
-        sys.argv = saved
-        rl_zoo_train.argparse = saved_argparse
-    return zoo.last_run_dir()
+    return zoo_manager.train(argv)
 
 
 def _print_summary(run_dir: str, seconds: float) -> None:
@@ -475,9 +442,9 @@ def resume(args: argparse.Namespace) -> int:
     }
     print(f"sb3-sequel: resuming {plan.run_dir} at {plan.done} of {plan.n_timesteps} timesteps")
     started = time.perf_counter()
-    with zoo.resuming(plan):
-        run_dir = run_rl_zoo_train([], stored_args=stored)
-    assert run_dir is not None
+    from sb3_sequel import zoo_manager
+
+    run_dir = zoo_manager.run_experiment(stored, resume=plan)
     _print_summary(run_dir, time.perf_counter() - started)
     _print_run(run_dir, plan.algo, plan.env, log_folder, gym_packages)
     return 0

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_sequel.zoo import run_info
+from sb3_sequel.runinfo import run_info
 
 #: Line order, names and colours of the methods; other methods follow in matplotlib's colour cycle.
 METHOD_STYLE: dict[str, tuple[str, str]] = {

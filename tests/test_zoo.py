@@ -179,17 +179,77 @@ def test_method_of(callback, method):
 
 def test_load_trial_routes_preference_params_to_the_callback(tmp_path):
     optuna = pytest.importorskip("optuna")
-    from rl_zoo3.exp_manager import ExperimentManager
+    from sb3_sequel.zoo_manager import SequelExperimentManager
 
-    zoo.install()
     storage = f"sqlite:///{tmp_path / 'study.db'}"
     study = optuna.create_study(storage=storage, study_name="s", direction="maximize")
-    study.enqueue_trial({"tau": 0.8, "queries_per_session": 25})
-    study.optimize(lambda t: t.suggest_float("tau", 0.7, 0.99) + t.suggest_categorical("queries_per_session", [10, 25]), 1)
-    loaded = ExperimentManager.load_trial(SimpleNamespace(algo="ppo"), storage, "s", 0)
-    assert loaded == {"preference": {"tau": 0.8, "queries_per_session": 25}}
+    study.enqueue_trial({"tau": 0.8, "queries_per_session": 25, "gamma": 0.99})
+    study.optimize(lambda t: t.suggest_float("tau", 0.7, 0.99) + t.suggest_categorical("queries_per_session", [10, 25])
+                   + t.suggest_float("gamma", 0.9, 0.999), 1)  # fmt: skip
+    manager = SequelExperimentManager(SimpleNamespace(), "ppo", "Pendulum-v1", str(tmp_path))
+    loaded = manager.load_trial(storage, "s", 0, convert=False)
+    assert loaded == {"gamma": 0.99, "preference": {"tau": 0.8, "queries_per_session": 25}}
     resolved = zoo.resolve_hyperparams({**entry(augmentation="sequel"), **loaded})
     assert zoo.preference_settings(resolved) == {"augmentation": "sequel", "tau": 0.8, "queries_per_session": 25}
+    assert resolved["gamma"] == 0.99
+
+
+def test_rl_zoo_is_left_as_it_is_but_for_two_hooks_of_plain_rl_zoo_runs():
+    """``sb3-sequel train`` changes nothing on RL Zoo; ``--gym-packages sb3_sequel.zoo`` adds the YAML check and the
+    saving of the run's files, and nothing else."""
+    code = (
+        "import sys, inspect\n"
+        "from rl_zoo3 import exp_manager, hyperparams_opt, train\n"
+        "before = dict(vars(exp_manager.ExperimentManager)); samplers = dict(hyperparams_opt.HYPERPARAMS_SAMPLER)\n"
+        "functions = dict(vars(exp_manager)); mains = dict(vars(train))\n"
+        "import importlib; importlib.import_module(sys.argv[1])\n"
+        "changed = sorted(k for k, v in vars(exp_manager.ExperimentManager).items() if before.get(k) is not v)\n"
+        "changed += sorted(k for k, v in vars(exp_manager).items() if functions.get(k) is not v)\n"
+        "changed += sorted(k for k, v in vars(train).items() if mains.get(k) is not v)\n"
+        "changed += sorted(k for k, v in hyperparams_opt.HYPERPARAMS_SAMPLER.items() if samplers.get(k) is not v)\n"
+        "print(changed)\n"
+    )
+    for module in ("sb3_sequel.zoo_manager", "sb3_sequel.zoo", "sb3_sequel"):
+        result = subprocess.run([sys.executable, "-c", code, module], capture_output=True, text=True, timeout=120)
+        assert result.returncode == 0, result.stderr[-2000:]
+        assert result.stdout.strip().splitlines()[-1] == "['_preprocess_hyperparams', '_save_config', '_sb3_sequel_hooks']"
+
+
+def test_the_plain_rl_zoo_hooks_let_the_sb3_sequel_manager_check_its_entry_once(tmp_path, monkeypatch):
+    from sb3_sequel.zoo_manager import SequelExperimentManager
+
+    zoo.install()
+    checked = []
+    original = zoo.checked_hyperparams
+    monkeypatch.setattr(zoo, "checked_hyperparams", lambda m, h: checked.append(h) or original(m, h))
+    manager = SequelExperimentManager(SimpleNamespace(), "ppo", "Pendulum-v1", str(tmp_path), seed=3)
+    hyperparams = {**entry(augmentation="surf"), "policy": "MlpPolicy", "n_envs": 1}
+    processed, _, callbacks, vec_env_wrapper = manager._preprocess_hyperparams(hyperparams)
+    assert len(checked) == 1
+    (callback,) = callbacks
+    assert callback.config.augmentation.use_pseudo_labels and callback.seed == 3  # the run's seed reached it
+    with pytest.raises(SystemExit, match=r"sb3-sequel: error: .*\[Pendulum-v1\]: callback .* has no setting 'tua'"):
+        manager._preprocess_hyperparams({**entry(augmentation="surf", tua=0.9), "policy": "MlpPolicy", "n_envs": 1})
+
+
+def test_the_train_call_puts_rl_zoo_back_as_it_found_it(tmp_path, monkeypatch):
+    from rl_zoo3 import exp_manager
+    from rl_zoo3 import train as rl_zoo_train
+
+    from sb3_sequel import zoo_manager
+
+    seen = []
+
+    def fake_train():
+        seen.append((rl_zoo_train.ExperimentManager, list(sys.argv)))
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(rl_zoo_train, "train", fake_train)
+    with pytest.raises(RuntimeError, match="stop"):
+        zoo_manager.train(["--algo", "ppo"])
+    ((manager_class, argv),) = seen
+    assert issubclass(manager_class, zoo_manager.SequelExperimentManager) and argv == ["rl_zoo3.train", "--algo", "ppo"]
+    assert rl_zoo_train.ExperimentManager is exp_manager.ExperimentManager and sys.argv[0] != "rl_zoo3.train"
 
 
 def test_auto_save_path_is_next_to_the_monitor_files(tmp_path):
@@ -276,11 +336,15 @@ def test_a_wrong_yaml_key_stops_rl_zoo_with_one_clear_line(tmp_path):
 
 
 def test_optimize_tunes_preference_params_in_a_shared_storage(tmp_path):
+    """``sb3-sequel train -- -optimize``: the preference settings are drawn per trial, the algorithm keeps its own."""
     optuna = pytest.importorskip("optuna")
     storage = f"sqlite:///{tmp_path / 'study.db'}"
-    result = zoo_train(tmp_path, PENDULUM_YAML.replace("n_timesteps: 1536", "n_timesteps: 512"), extra=[
+    conf = tmp_path / "conf.yml"
+    conf.write_text(PENDULUM_YAML.replace("n_timesteps: 1536", "n_timesteps: 512"))
+    result = run(["-m", "sb3_sequel.cli", "train", "--env", "Pendulum-v1", "--conf-file", str(conf), "--seed", "1",
+        "--num-threads", "1", "-f", "logs", "--eval-freq", "-1", "--no-progress", "--",
         "-optimize", "--n-trials", "2", "--storage", storage, "--study-name", "pref", "--n-evaluations", "1",
-        "--pruner", "none", "--sampler", "random", "--no-optim-plots", "--eval-episodes", "1"])  # fmt: skip
+        "--pruner", "none", "--sampler", "random", "--no-optim-plots", "--eval-episodes", "1"], tmp_path)  # fmt: skip
     assert result.returncode == 0, result.stderr[-3000:]
     trials = optuna.load_study(study_name="pref", storage=storage).trials
     assert len(trials) == 2 and all(t.state == optuna.trial.TrialState.COMPLETE for t in trials)
