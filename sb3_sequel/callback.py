@@ -2,51 +2,56 @@
 
 from __future__ import annotations
 
-import operator
 import os
 import sys
 import time
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
 from sb3_sequel import rundir
-from sb3_sequel.checkpoint import check_resumable, read_run, resume_arguments, write_checkpoint
-from sb3_sequel.config import NOT_SETTINGS, PreferenceConfig, add_setting_attributes, check_episode_limit
+from sb3_sequel.checkpoint import check_resumable, resume_arguments, write_checkpoint
+from sb3_sequel.config import (
+    NOT_SETTINGS,
+    PreferenceConfig,
+    add_forwarded_attributes,
+    add_setting_attributes,
+    check_episode_limit,
+)
 from sb3_sequel.learner import PreferenceLearner
+from sb3_sequel.relabel import relabel_replay_buffer
 from sb3_sequel.schedule import BackgroundTraining, Schedule
 from sb3_sequel.segments import SegmentRecorder, Segments
 from sb3_sequel.session import Session
 from sb3_sequel.teachers import Teacher
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
+#: the learner's attributes that are the callback's too (``callback.dataset`` is ``callback.learner.dataset``)
+LEARNER_ATTRIBUTES = ("teacher", "oracle", "rng", "torch_generator", "reward_model", "buffer", "dataset", "holdout",
+                      "vae", "synthesized", "labels_used", "n_sessions", "last_session_serial")  # fmt: skip
+
 
 class PreferenceCallback(BaseCallback):
     """Runs preference-based reward learning alongside any SB3 algorithm.
 
-    Schedule: a first feedback session as soon as ``min_segments`` segments exist (at the end of the first rollout),
+    Schedule (:class:`~sb3_sequel.schedule.Schedule`): a first session as soon as ``min_segments`` segments exist,
     then one every ``feedback_freq`` timesteps, each asking ``queries_per_session`` queries, until ``max_feedback``
-    queries have been asked (skipped queries count against the budget: they cost the teacher's time too).
+    (skipped queries count: they cost the teacher's time too). On-policy algorithms run sessions at rollout end;
+    off-policy ones end a "rollout" every ``train_freq`` steps, so the same hook serves both.
 
-    A session (:class:`~sb3_sequel.learner.PreferenceLearner` runs its steps): (1) measure the current reward model's
-    accuracy on ``eval_queries`` fresh pairs judged by the noiseless oracle (the paper's Fig. 3); (2) select queries
-    from the most recent segments and ask the teacher; (3) let the augmentation's parts add unlabeled pairs
-    (SURF's pseudo-labels, SEQUEL's synthesized queries, :mod:`sb3_sequel.augment.registry`); (4) train the reward
-    ensemble on Eq. 4, from the second session on in the background; (5) relabel the replay buffer of off-policy
-    algorithms; (6) write the reward model, VAE, preference data, progress and a checkpoint to ``save_path``.
-    With on-policy algorithms sessions run at rollout end; off-policy algorithms end a "rollout" every
-    ``train_freq`` steps, so the same hook serves both.
+    A session is the learner's (:class:`~sb3_sequel.learner.PreferenceLearner`: evaluate on fresh oracle-judged
+    pairs, query, augment, train Eq. 4, from the second session on in the background); this adapter publishes the
+    new reward to the wrapper, relabels an off-policy replay buffer (:mod:`sb3_sequel.relabel`), logs, and writes
+    the run directory and a checkpoint (:mod:`sb3_sequel.rundir`, :mod:`sb3_sequel.checkpoint`).
 
     The keyword arguments are the settings of :class:`~sb3_sequel.config.PreferenceConfig`, documented there by group
     (each is an attribute of the callback too; assigning one replaces the config with a checked copy), plus:
 
-    :param teacher: who answers the queries: a :class:`Teacher`, the name of a ScriptedTeacher preset (``"oracle"``,
-        ``"mistake"``, ...) or a dict of ScriptedTeacher arguments (both as written in an RL Zoo YAML file, seeded
-        with ``seed`` unless the dict sets one); default: the noiseless oracle
+    :param teacher: a :class:`Teacher`, the name of a ScriptedTeacher preset (``"oracle"``, ``"mistake"``, ...) or a
+        dict of ScriptedTeacher arguments (seeded with ``seed`` unless it sets one); default: the noiseless oracle
     :param resume_from: a run directory whose checkpoint this callback continues (see :meth:`load`)
     """
 
@@ -236,24 +241,8 @@ class PreferenceCallback(BaseCallback):
 
     def relabel_replay_buffer(self) -> int:
         """Recompute every stored reward of the off-policy replay buffer with the current reward model."""
-        model = self.learner.reward_model
-        assert self.wrapper is not None and model is not None
-        rb = getattr(self.model, "replay_buffer", None)
-        if rb is None or (rb.buffer_size if rb.full else rb.pos) == 0:
-            return 0
-        n = rb.buffer_size if rb.full else rb.pos
-        rows, fl, obs = n * rb.n_envs, self.wrapper.flattener, rb.observations
-        if isinstance(obs, dict):
-            flat_obs = fl.flatten_obs({k: v[:n].reshape(rows, *v.shape[2:]) for k, v in obs.items()}, rows)
-        else:
-            flat_obs = fl.flatten_obs(obs[:n].reshape(rows, *obs.shape[2:]), rows)
-        actions = rb.actions[:n].reshape(rows, -1)
-        if isinstance(self.wrapper.action_space, spaces.Box):
-            # SB3 stores off-policy actions scaled to [-1, 1]; the reward model saw the env's actions.
-            actions = self.model.policy.unscale_action(actions)  # type: ignore[union-attr]
-        flat_act = fl.flatten_actions(actions, rows)
-        rb.rewards[:n] = model.predict_reward_chunked(flat_obs, flat_act).reshape(n, rb.n_envs)
-        return rows
+        assert self.wrapper is not None and self.learner.reward_model is not None
+        return relabel_replay_buffer(self.model, self.wrapper, self.learner.reward_model)
 
     # ------------------------------------------------------------------------------------------- run directory
     def _progress(self) -> dict[str, Any]:
@@ -294,14 +283,8 @@ class PreferenceCallback(BaseCallback):
 
     def _restore(self, run_dir: str) -> None:
         assert self.wrapper is not None
-        # every file is read and checked first (read_run); the callback changes only once all of them are fine
-        data = read_run(run_dir, device=self.config.run.device)
-        if data.manifest.get("fallback"):
-            print(f"sb3-sequel: {data.manifest['fallback']}", file=sys.stderr)
-        progress, learner = data.state["progress"], self.learner
-        position = rundir.resumed_position(progress, data.progress, [data.dataset, data.holdout], self.config.schedule)
-        learner.load_state(data.state, dataset=data.dataset, holdout=data.holdout, reward_model=data.reward_model,
-                           vae=data.vae, progress=position, source=f"the checkpoint in {run_dir}")  # fmt: skip
+        progress, position = rundir.restore(self.learner, run_dir)
+        learner = self.learner
         self.schedule.next_session_at = position["next_session_at"]
         self.history = list(progress["history"])
         assert learner.reward_model is not None
@@ -325,21 +308,8 @@ class PreferenceCallback(BaseCallback):
         return cls(**resume_arguments(run_dir, teacher, **overrides))
 
 
-def _forward(path: str, settable: bool = True) -> property:
-    """An attribute of the callback that is the learner's (or the config's): ``path`` is where it lives."""
-    owner, _, name = path.rpartition(".")
-
-    def put(self: PreferenceCallback, value: Any) -> None:
-        setattr(operator.attrgetter(owner)(self), name, value)
-
-    return property(operator.attrgetter(path), put if settable else None, doc=f"``callback.{path}``.")
-
-
 add_setting_attributes(PreferenceCallback, skip=("verbose", "save_path"))  # BaseCallback's; the resolved folder
-for _name in ("teacher", "oracle", "rng", "torch_generator", "reward_model", "buffer", "dataset", "holdout", "vae",
-              "synthesized", "labels_used", "n_sessions", "last_session_serial"):  # fmt: skip
-    setattr(PreferenceCallback, _name, _forward(f"learner.{_name}"))
-for _path in ("learner.labels_left", "learner.stored_length", "learner.parts",
-              "config.augmentation.use_pseudo_labels", "config.augmentation.use_temporal_crop",
-              "config.augmentation.use_latent_interpolation"):  # fmt: skip
-    setattr(PreferenceCallback, _path.rpartition(".")[2], _forward(_path, settable=False))
+add_forwarded_attributes(PreferenceCallback, [f"learner.{name}" for name in LEARNER_ATTRIBUTES])
+add_forwarded_attributes(PreferenceCallback, ["learner.labels_left", "learner.stored_length", "learner.parts",
+    "config.augmentation.use_pseudo_labels", "config.augmentation.use_temporal_crop",
+    "config.augmentation.use_latent_interpolation"], settable=False)  # fmt: skip

@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import operator
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -454,6 +454,18 @@ def add_setting_attributes(cls: type, skip: tuple[str, ...] = ()) -> None:
     for name in GROUP_OF:
         if name not in skip:
             setattr(cls, name, _setting_attribute(name))
+
+
+def add_forwarded_attributes(cls: type, paths: Iterable[str], settable: bool = True) -> None:
+    """Give ``cls`` an attribute per dotted ``path`` (``"learner.dataset"``): read from, and assigned to, where
+    the path leads; the attribute is named after the path's last part."""
+    for path in paths:
+        owner, _, name = path.rpartition(".")
+
+        def put(self: Any, value: Any, owner: str = owner, name: str = name) -> None:
+            setattr(operator.attrgetter(owner)(self), name, value)
+
+        setattr(cls, name, property(operator.attrgetter(path), put if settable else None, doc=f"``self.{path}``."))
 
 
 def check_settings(settings: Mapping[str, Any]) -> PreferenceConfig:

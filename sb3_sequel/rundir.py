@@ -140,6 +140,27 @@ def resumed_position(
     return position
 
 
+def restore(learner: Any, run_dir: str) -> tuple[dict[str, Any], dict[str, int]]:
+    """Load the run saved in ``run_dir`` into a built :class:`~sb3_sequel.learner.PreferenceLearner`; returns the
+    checkpoint's progress and the position the run continues from (:func:`resumed_position`).
+
+    Every file is read and checked first (:func:`~sb3_sequel.checkpoint.read_run`): the learner changes only once
+    all of them are fine. A fallback to the checkpoint's previous generation is said on stderr.
+    """
+    import sys
+
+    from sb3_sequel.checkpoint import read_run
+
+    data = read_run(run_dir, device=learner.config.run.device)
+    if data.manifest.get("fallback"):
+        print(f"sb3-sequel: {data.manifest['fallback']}", file=sys.stderr)
+    progress = data.state["progress"]
+    position = resumed_position(progress, data.progress, [data.dataset, data.holdout], learner.config.schedule)
+    learner.load_state(data.state, dataset=data.dataset, holdout=data.holdout, reward_model=data.reward_model,
+                       vae=data.vae, progress=position, source=f"the checkpoint in {run_dir}")  # fmt: skip
+    return progress, position
+
+
 # ------------------------------------------------------------------------------------------------ save_path="auto"
 def monitor_dir(venv: Any) -> str | None:
     """Folder of the first training env's Monitor file: RL Zoo's run directory (only for envs in this process)."""
