@@ -455,3 +455,95 @@ def test_infinite_answer_times_are_refused_when_added():
     with pytest.raises(ValueError, match=r"times must be finite unix times, got \[inf\]"):
         ds.add(seg, seg, np.array([0.0, 1.0]), times=np.array([1.0, np.inf]))
     assert len(ds) == 0
+
+
+# ------------------------------------------------------------------------ facts the mutation run found untested
+def test_an_empty_dataset_holds_arrays_of_the_canonical_dtypes_and_shapes():
+    arrays = PreferenceDataset(5, 3, 2, SPACES).arrays()
+    for s in ("seg0_", "seg1_"):
+        assert (arrays[s + "obs"].dtype, arrays[s + "obs"].shape) == (np.float32, (0, 5, 3))
+        assert (arrays[s + "actions"].dtype, arrays[s + "actions"].shape) == (np.float32, (0, 5, 2))
+        assert (arrays[s + "rewards"].dtype, arrays[s + "rewards"].shape) == (np.float32, (0, 5))
+        assert (arrays[s + "mask"].dtype, arrays[s + "mask"].shape) == (np.bool_, (0, 5))
+
+
+def test_subset_takes_negative_indices_down_to_minus_n_and_any_index_shape():
+    ds = make_dataset(4)
+    np.testing.assert_array_equal(ds.subset([-4, -1]).labels, ds.labels[[0, 3]])
+    np.testing.assert_array_equal(ds.subset(np.array([[3], [0]])).segments(0).obs, ds.segments(0).obs[[3, 0]])
+    with pytest.raises(ValueError, match=r"indices must be in \[0, 4\), got values from -5 to -5"):
+        ds.subset([-5])
+
+
+def test_split_defaults_hold_out_a_fifth_with_seed_0_and_the_seed_is_checked():
+    ds = make_dataset(50)
+    ds.arrays()["timesteps"][:] = np.arange(50)
+    train, held = ds.split()
+    assert (len(train), len(held)) == (40, 10)
+    np.testing.assert_array_equal(held.arrays()["timesteps"], ds.split(0.2, seed=0)[1].arrays()["timesteps"])
+    assert not np.array_equal(held.arrays()["timesteps"], ds.split(0.2, seed=1)[1].arrays()["timesteps"])
+    with pytest.raises(ValueError, match=r"^seed must be"):
+        ds.split(seed=-1)
+
+
+def test_merge_counts_every_non_empty_part_and_drops_render_states_of_different_sizes():
+    one, empty = make_dataset(1), PreferenceDataset(5, 3, 2, SPACES)
+    assert len(PreferenceDataset.merge(one, make_dataset(2, seed=1))) == 3  # a one-query part counts
+    assert len(PreferenceDataset.merge(empty, one, make_dataset(2, seed=1))) == 3  # an empty part is passed over
+    with pytest.raises(ValueError, match=r"^merge needs at least one PreferenceDataset$"):
+        PreferenceDataset.merge()
+    assert PreferenceDataset.merge(make_dataset(2, spaces=None), make_dataset(1, spaces=None)).spaces is None
+    rng = np.random.default_rng(1)
+    s0, s1 = make_segments(rng, 2), make_segments(rng, 2)
+    big = PreferenceDataset(5, 3, 2, SPACES)  # render states of 6 values per step instead of 4
+    s0.states, s1.states = np.zeros((2, 5, 6)), np.ones((2, 5, 6))
+    big.add(s0, s1, np.zeros(2, np.float32))
+    merged = PreferenceDataset.merge(make_dataset(2, states=True), big)
+    assert len(merged) == 4 and "seg0_states" not in merged.arrays() and "seg1_states" not in merged.arrays()
+    np.testing.assert_array_equal(merged.segments(1).obs[2:], big.segments(1).obs)
+
+
+def test_from_state_keeps_spaces_and_crop_window_and_trusts_its_arrays_for_the_count():
+    ds = make_dataset(3, crop_window=1, length=7)
+    back = PreferenceDataset.from_state(ds.state())
+    assert (back.spaces, back.crop_window, len(back)) == (SPACES, 1, 3)
+    state = ds.state()
+    state["metadata"] = {k: v for k, v in state["metadata"].items() if k != "crop_window"}
+    assert PreferenceDataset.from_state(state).crop_window == 0  # a state of the first format had none
+    state = ds.state()
+    state["metadata"] = {**state["metadata"], "n_queries": 99}  # the arrays say how many queries there are
+    assert len(PreferenceDataset.from_state(state)) == 3
+    state = ds.state()
+    state["arrays"] = {k: v for k, v in state["arrays"].items() if k != "seg1_mask"}
+    with pytest.raises(ValueError, match=r"^the dataset state\.npz has no array 'seg1_mask'"):
+        PreferenceDataset.from_state(state)
+
+
+def test_export_csv_is_exactly_the_documented_table(tmp_path):
+    ds = PreferenceDataset.merge(make_dataset(2, seed=1), make_dataset(1, seed=2, teacher="human"))
+    raw = Path(ds.export(tmp_path / "labels.csv")).read_bytes().decode()
+    assert "\r" not in raw and raw.endswith("\n")
+    lines = raw.splitlines()
+    assert lines[0] == ("query,label,preferred,teacher,timestep,session,time,time_utc,seg0_return,seg1_return,"
+                        "seg0_steps,seg1_steps")  # fmt: skip
+    a = ds.arrays()
+    for i, line in enumerate(lines[1:]):
+        r0, r1 = (float(a[f"seg{j}_rewards"][i].sum(dtype=np.float64)) for j in (0, 1))
+        y = float(a["labels"][i])
+        expected = [str(i), repr(y), {0.0: "seg0", 1.0: "seg1", 0.5: "equal"}[y], ds.query_teachers()[i],
+                    str(int(a["timesteps"][i])), str(int(a["sessions"][i])), repr(float(a["times"][i])),
+                    ("2023-11-14T22:13:20Z", "2023-11-14T22:13:21Z", "2023-11-14T22:13:20Z")[i], repr(r0), repr(r1),
+                    "5", "5"]  # fmt: skip
+        assert line.split(",") == expected
+    assert len(lines) == 4
+
+
+def test_export_jsonl_names_every_field_and_ends_each_line(tmp_path):
+    ds = make_dataset(2, seed=3)
+    raw = Path(ds.export(tmp_path / "q.jsonl")).read_text()
+    assert raw.endswith("}\n") and raw.count("\n") == 2
+    row = json.loads(raw.splitlines()[1])
+    assert sorted(row) == ["label", "query", "seg0", "seg1", "session", "teacher", "time", "timestep"]
+    assert (row["timestep"], row["session"], row["time"]) == (300, 3, 1.7e9 + 1)
+    assert sorted(row["seg0"]) == ["actions", "mask", "obs", "rewards"]
+    assert Path(PreferenceDataset(5, 3, 2, SPACES).export(tmp_path / "none.jsonl")).read_text() == ""
