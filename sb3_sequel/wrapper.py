@@ -202,6 +202,8 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         state = safe_torch_load(path, "wrapper file")
         if not isinstance(state, dict) or state.get("format") != "sb3_sequel.wrapper":
             raise ValueError(f"{path} is not an sb3-sequel wrapper file")
+        if state.get("version") != 1:
+            raise ValueError(f"{path} is a wrapper file of version {state.get('version')!r}; this sb3-sequel reads version 1")
         model = None if state["reward_model"] is None else RewardModel.from_state(state["reward_model"])
         return cls(venv, reward_model=model, training=state["training"], check_finite=state["check_finite"])
 

@@ -370,3 +370,19 @@ def test_a_pseudo_label_is_kept_at_confidence_exactly_tau():
     labels, weights = pseudo_labels(p, 0.75)
     assert labels.tolist() == [1.0, 0.0, 1.0, 0.0, 1.0]
     assert weights.tolist() == [1.0, 1.0, 0.0, 0.0, 1.0]
+
+
+def test_a_synthesized_pool_state_round_trips_its_capacity_and_every_tensor():
+    g = torch.Generator().manual_seed(0)
+    pairs = PairTensors(torch.randn(5, 4, 3, generator=g), torch.rand(5, 4, generator=g), torch.randn(5, 4, 3, generator=g),
+                        torch.rand(5, 4, generator=g), torch.rand(5, generator=g))  # fmt: skip
+    pool = SynthesizedPool(capacity=7)
+    pool.add(pairs)
+    back = SynthesizedPool(capacity=100)
+    back.load_state(pool.state())
+    assert back.capacity == 7 and len(back) == 5
+    for name in ("f0", "m0", "f1", "m1", "labels"):
+        assert torch.equal(getattr(back.pairs, name), getattr(pool.pairs, name)), name
+    empty = SynthesizedPool(capacity=3)
+    back.load_state(empty.state())
+    assert back.pairs is None and len(back) == 0 and back.capacity == 3

@@ -96,3 +96,10 @@ def test_resume_arguments_need_a_teacher_when_the_run_s_had_no_config(sac_run, m
     with pytest.raises(ValueError, match=r"^the run in .* used a teacher without a config: pass teacher=\.\.\. to load it"):
         resume_arguments(run)
     assert resume_arguments(run, teacher="oracle")["teacher"] == "oracle"
+
+
+def test_callback_load_takes_the_teacher_it_is_given(sac_run):
+    run, _, _, _ = sac_run
+    teacher = ScriptedTeacher(seed=5, eps_mistake=0.2)
+    assert PreferenceCallback.load(run, teacher=teacher).teacher is teacher
+    assert isinstance(PreferenceCallback.load(run).teacher, ScriptedTeacher)

@@ -73,3 +73,28 @@ def test_a_registered_augmentation_trains_with_its_own_part(swap, tmp_path):
         assert h["swapped_batches"] == h["reward_steps"] and h["swapped_pairs"] == h["labels_answered"]
     assert cb.dataset.segments(0).obs.shape[1] == 26  # stored with the crop margin its temporal_crop part needs
     assert np.isfinite(cb.history[-1]["loss_unlabeled"])
+
+
+def test_method_names_say_which_switches_are_set_against_the_augmentation():
+    from sb3_sequel.augment.registry import method_of
+
+    assert method_of({}) == "pref"  # augmentation "none" by default
+    assert method_of({"augmentation": "sequel", "temporal_crop": True}) == "sequel+crop"
+    assert method_of({"augmentation": "surf", "temporal_crop": False, "pseudo_labels": None}) == "surf-crop"
+    assert method_of({"augmentation": "surf", "temporal_crop": True}) == "surf"  # set as the augmentation sets it
+    assert method_of({"augmentation": "none", "pseudo_labels": 1, "latent_interpolation": 0}) == "pref+pl"
+    # an augmentation nobody registered keeps its name, and every switch it is given shows
+    assert method_of({"augmentation": "mine", "temporal_crop": True, "pseudo_labels": False}) == "mine+crop"
+    assert method_of({"augmentation": 3}) == "3"
+
+
+def test_registering_needs_an_augmentation_with_a_name_and_a_free_method_name():
+    for bad in ("", None):
+        with pytest.raises(ValueError, match=rf"^an augmentation needs a name, got {bad!r}$"):
+            Augmentation(bad)
+    with pytest.raises(ValueError, match=r"^register takes an Augmentation, got str$"):
+        register("surf")
+    with pytest.raises(ValueError, match=r"^the method name 'surf' is 'surf''s$"):
+        register(Augmentation("surf2", method="surf"))
+    unregister("never-registered")  # nothing to remove is fine
+    assert list(AUGMENTATIONS) == ["none", "surf", "sequel"]

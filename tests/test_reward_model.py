@@ -158,3 +158,15 @@ def test_state_names_its_format_and_version_and_restores_on_the_default_device()
     assert (state["format"], state["version"]) == ("sb3_sequel.reward_model", 1)
     again = RewardModel.from_state(state)
     assert str(again.device) == "cpu" and again.n_updates == model.n_updates
+
+
+def test_chunked_prediction_covers_every_row_once_whatever_the_chunk(tmp_path):
+    model = RewardModel(3, 1, n_members=2, hidden_sizes=(8,), seed=0)
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(23, 3)).astype(np.float32), rng.normal(size=(23, 1)).astype(np.float32)
+    whole = model.predict_reward(obs, act)
+    for chunk in (1, 5, 23, 100):
+        np.testing.assert_allclose(model.predict_reward_chunked(obs, act, chunk=chunk), whole, rtol=1e-6, atol=1e-7)
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match=r"junk\.pt is not a readable sb3-sequel reward model"):
+        RewardModel.load(tmp_path / "junk.pt")

@@ -74,3 +74,43 @@ def test_bad_buffer_arguments():
         SegmentBuffer(1, 5, 2, 1)
     with pytest.raises(ValueError, match="length"):
         SegmentBuffer(10, 0, 2, 1)
+
+
+def test_concatenate_keeps_every_array_and_states_only_when_all_parts_have_them():
+    rng = np.random.default_rng(0)
+
+    def part(n, states):
+        return Segments(rng.normal(size=(n, 4, 2)).astype(np.float32), rng.normal(size=(n, 4, 1)).astype(np.float32),
+                        rng.normal(size=(n, 4)).astype(np.float32), rng.random((n, 4)) > 0.3,
+                        rng.normal(size=(n, 4, 5)) if states else None)  # fmt: skip
+
+    a, b = part(2, True), part(3, True)
+    joined = Segments.concatenate([a, b])
+    for name in ("obs", "actions", "rewards", "mask", "states"):
+        np.testing.assert_array_equal(getattr(joined, name), np.concatenate([getattr(a, name), getattr(b, name)]))
+    assert Segments.concatenate([a, part(1, False)]).states is None
+
+
+def test_a_buffer_state_round_trips_with_render_states_and_wrong_states_are_named():
+    rng = np.random.default_rng(1)
+    buf = SegmentBuffer(capacity=4, length=3, obs_dim=2, act_dim=1)
+    segs = Segments(rng.normal(size=(3, 3, 2)).astype(np.float32), rng.normal(size=(3, 3, 1)).astype(np.float32),
+                    rng.normal(size=(3, 3)).astype(np.float32), np.ones((3, 3), bool), rng.normal(size=(3, 3, 6)))  # fmt: skip
+    buf.add(segs)
+    state = buf.state()
+    other = SegmentBuffer(capacity=10, length=3, obs_dim=2, act_dim=1)
+    other.load_state(state)
+    assert other.capacity == 4 and len(other) == 3 and other.total_added == 3
+    np.testing.assert_array_equal(other.states, buf.states)
+    np.testing.assert_array_equal(other.all().obs, buf.all().obs)
+    np.testing.assert_array_equal(other.indices(most_recent=2), buf.indices(most_recent=2))
+    with pytest.raises(ValueError, match=r"^the state holds segments of shape \(3, 2\) with \(3, 1\) actions, this "
+                                         r"buffer stores \(3, 5\) with \(3, 1\)$"):  # fmt: skip
+        SegmentBuffer(capacity=4, length=3, obs_dim=5, act_dim=1).load_state(state)
+    with pytest.raises(ValueError, match=r"^the state's rewards has 2 rows, its obs 4$"):
+        other.load_state({**state, "rewards": state["rewards"][:2]})
+    small = {k: (v[:2] if isinstance(v, np.ndarray) else v) for k, v in state.items()}
+    other.load_state(small)  # two segments are enough
+    assert other.capacity == 2
+    with pytest.raises(ValueError, match=r"^capacity must be at least 2 segments, got 1$"):
+        other.load_state({k: (v[:1] if isinstance(v, np.ndarray) else v) for k, v in state.items()})

@@ -247,3 +247,32 @@ def test_a_time_limit_is_recorded_as_truncation_and_a_fall_as_termination():
     # a terminated window: its real steps, then absorbing steps to the end (never a real step after padding)
     ends = padded.sum(axis=1)
     np.testing.assert_array_equal(padded, np.arange(50)[None, :] < ends[:, None])
+
+
+def test_save_and_load_keep_the_settings_and_the_reward_and_refuse_other_files(tmp_path):
+    import io
+
+    import torch
+
+    model = RewardModel(3, 1, n_members=2, hidden_sizes=(8,), seed=0)
+    wrapper = PreferenceRewardWrapper("Pendulum-v1", reward_model=model, training=False, check_finite=False)
+    wrapper.save(tmp_path / "w.pt")
+    back = PreferenceRewardWrapper.load(tmp_path / "w.pt", "Pendulum-v1")
+    assert (back.training, back.check_finite) == (False, False)
+    obs, act = np.ones((4, 3), np.float32), np.zeros((4, 1), np.float32)
+    np.testing.assert_array_equal(back.reward_model.predict_reward(obs, act), model.predict_reward(obs, act))
+    PreferenceRewardWrapper("Pendulum-v1").save(tmp_path / "none.pt")
+    assert PreferenceRewardWrapper.load(tmp_path / "none.pt", "Pendulum-v1").reward_model is None
+    for name, state in [("list", [1, 2]), ("other", {"format": "something else"}),
+                        ("v2", {**torch.load(tmp_path / "w.pt", weights_only=False), "version": 2})]:  # fmt: skip
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        (tmp_path / f"{name}.pt").write_bytes(buf.getvalue())
+    for name in ("list", "other"):
+        with pytest.raises(ValueError, match=rf"{name}\.pt is not an sb3-sequel wrapper file$"):
+            PreferenceRewardWrapper.load(tmp_path / f"{name}.pt", "Pendulum-v1")
+    with pytest.raises(ValueError, match=r"v2\.pt is a wrapper file of version 2; this sb3-sequel reads version 1"):
+        PreferenceRewardWrapper.load(tmp_path / "v2.pt", "Pendulum-v1")
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match=r"junk\.pt is not a readable sb3-sequel wrapper file"):
+        PreferenceRewardWrapper.load(tmp_path / "junk.pt", "Pendulum-v1")
