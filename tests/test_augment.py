@@ -386,3 +386,33 @@ def test_a_synthesized_pool_state_round_trips_its_capacity_and_every_tensor():
     empty = SynthesizedPool(capacity=3)
     back.load_state(empty.state())
     assert back.pairs is None and len(back) == 0 and back.capacity == 3
+
+
+def test_pseudo_label_agreement_counts_only_accepted_pairs_with_a_true_label():
+    """Pairs of two identical segments: every member predicts p = 0.5 exactly, so ŷ = 0 and the pair is accepted
+    at τ = 0.5 and rejected at any τ above."""
+    model = RewardModel(2, 1, n_members=2, hidden_sizes=(8,), seed=0)
+    f = torch.randn(6, 4, 3, generator=torch.Generator().manual_seed(0))
+    m = torch.ones(6, 4)
+    pool = PairTensors(f, m, f.clone(), m.clone(), torch.zeros(6))
+
+    def labeler(truth, tau=0.5):
+        return PseudoLabeler(pool, tau, segment_length=4, crop_window=0, true_labels=truth)
+
+    fresh = labeler(np.zeros(6))
+    assert math.isnan(fresh.stats()["pseudo_label_agreement"]) and math.isnan(fresh.stats()["pseudo_label_acceptance"])
+    agree = labeler(np.zeros(6))
+    agree.batch(model, 4)
+    assert agree.stats()["pseudo_label_agreement"] == 1.0 and agree.stats()["pseudo_label_acceptance"] == 1.0
+    disagree = labeler(np.ones(6))
+    disagree.batch(model, 4)
+    assert disagree.stats()["pseudo_label_agreement"] == 0.0
+    ties = labeler(np.full(6, np.nan))
+    ties.batch(model, 4)
+    assert math.isnan(ties.stats()["pseudo_label_agreement"])
+    rejected = labeler(np.zeros(6), tau=0.9)
+    batch = rejected.batch(model, 4)
+    assert float(batch.weights.sum()) == 0.0 and math.isnan(rejected.stats()["pseudo_label_agreement"])
+    assert rejected.stats()["pseudo_label_acceptance"] == 0.0
+    one = PseudoLabeler(PairTensors(f[:1], m[:1], f[:1].clone(), m[:1], torch.zeros(1)), 0.5, 4, 0)
+    assert one.batch(model, 3).labels.shape == (2, 3)  # a pool of one pair still gives every member a batch

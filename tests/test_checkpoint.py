@@ -103,3 +103,30 @@ def test_callback_load_takes_the_teacher_it_is_given(sac_run):
     teacher = ScriptedTeacher(seed=5, eps_mistake=0.2)
     assert PreferenceCallback.load(run, teacher=teacher).teacher is teacher
     assert isinstance(PreferenceCallback.load(run).teacher, ScriptedTeacher)
+
+
+def test_read_run_restores_the_checkpoint_s_vae_and_names_the_state_file_of_a_bad_reward_model(tmp_path, monkeypatch):
+    import torch
+    from stable_baselines3 import PPO
+
+    import sb3_sequel.checkpoint as checkpoint
+    from sb3_sequel.vae import SegmentVAE
+
+    run = tmp_path / "run"
+    env = _base_env()
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=1, seed=0, policy_kwargs=dict(net_arch=[8]))
+    cb = PreferenceCallback(augmentation="sequel", max_feedback=20, queries_per_session=10, feedback_freq=256,
+                            segment_length=20, hidden_sizes=[8], min_segments=5, max_reward_steps=5, vae_epochs=1,
+                            vae_max_steps=3, eval_queries=20, save_path=run, verbose=0)  # fmt: skip
+    model.learn(512, callback=cb)
+    manifest = read_manifest(str(run / "checkpoint"))
+    saved = SegmentVAE.load(str(run / "checkpoint" / manifest["files"]["vae"]))
+    data = checkpoint.read_run(run)
+    assert data.vae is not None
+    for (name, a), (_, b) in zip(data.vae.state_dict().items(), saved.state_dict().items()):
+        assert torch.equal(a, b), name
+    state = checkpoint.read_state(str(run / "checkpoint"), manifest)
+    monkeypatch.setattr(checkpoint, "read_state", lambda folder, manifest=None: {**state, "reward_model": {"bad": 1}})
+    state_file = os.path.join(run, "checkpoint", manifest["files"]["state"])
+    with pytest.raises(ValueError, match=rf"^{state_file}: the reward model in it cannot be restored: "):
+        checkpoint.read_run(run)
