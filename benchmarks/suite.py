@@ -16,8 +16,10 @@ Tiers (the same script, sized for the machine):
 - ``quick``: Hopper-v5, Walker2d-v5, HalfCheetah-v5; methods true / pref / surf / sequel; 3 seeds; 1e5 steps;
   a feedback session every 10k steps with 40 queries (400 labels); reward ensemble 3 × 3×64 (see ``CPU_PROFILE``).
   Sized to finish on a 2-core machine within a working session.
-- ``full``: every paper environment that runs here (MuJoCo, Meta-World), 5 seeds, 1e6 steps, the YAML's settings
-  (paper schedule: a session every 20k steps).
+- ``full``: the paper's budget on its locomotion tasks: Hopper, Walker2d, HalfCheetah, Swimmer, Reacher (v5) × true /
+  pref / SURF / SEQUEL × 5 seeds, 1e6 steps, a session every 20k steps with 50 queries (1,000 labels; Reacher 500),
+  ``hyperparams/ppo_fast.yml``; whole seeds first. Too long for one sitting: run it in chunks (a killed run resumes)
+  or on a cluster (``--executor slurm``).
 - ``ablation``: Hopper-v5, 3 seeds, quick-tier budget: SEQUEL with temporal cropping, SEQUEL with τ = 0.8 and
   0.95, δ = 0.05, and SURF with τ = 0.9 (against the quick tier's τ = 0.99 runs).
 - ``socialnav``: the paper's Table I protocol on SocialNav-v0: PPO pre-trained on the default reward for 5e5 steps
@@ -28,7 +30,8 @@ Tiers (the same script, sized for the machine):
 
 Every preference method of one environment gets the same PPO settings (the YAML entry), query selection
 (disagreement), feedback schedule and label budget. A run that finished is skipped when the suite is started
-again, so a suite can be resumed; each run records its command, seed, package versions and wall time in
+again, and one that was killed is continued from its last checkpoint (``train --resume``), so a suite can be
+run in chunks; each run records its command, seed, package versions and wall time in
 ``<out>/status/<run>.json`` (with its CPU time, user + system, which parallel jobs do not inflate).
 
     python benchmarks/suite.py --tier quick --jobs 2
@@ -55,17 +58,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MUJOCO = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 #: envs of the ``vae`` tier (the SEQUEL issue's targets, then the others reported)
 VAE_ENVS = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "SocialNav-v0", "Swimmer-v5", "Reacher-v5", "MetaWorld-reach-v3")
+#: envs of the ``full`` tier: the paper's locomotion tasks
+FULL_ENVS = (*MUJOCO, "Swimmer-v5", "Reacher-v5")
 #: envs of the ``first`` tier: the README's first command, and the two locomotion tasks it was chosen against
 FIRST_ENVS = ("InvertedPendulum-v5", "Hopper-v5", "HalfCheetah-v5")
-ALL_ENVS = (
-    *MUJOCO,
-    "Swimmer-v5",
-    "Reacher-v5",
-    "MetaWorld-door-close-v3",
-    "MetaWorld-drawer-close-v3",
-    "MetaWorld-window-close-v3",
-    "MetaWorld-reach-v3",
-)
 
 #: Reward-model settings for a 2-core CPU, the same for every preference method: SURF's 3-layer ensemble at width 64
 #: (3×256 costs ~0.5 s per step on one core, ~5× that with μ = 4), batch 64, at most 50 steps per session.
@@ -134,10 +130,16 @@ def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
             runs.append(dict(env=env, method="sequel", seed=0, n=200_000, pref=pref, extra=["--max-feedback", "500"],
                              tag="vae"))  # fmt: skip
     elif tier == "full":
-        for env in ALL_ENVS:
-            for method in METHODS:
-                for seed in range(5):
-                    runs.append(dict(env=env, method=method, seed=seed, n=1_000_000, pref=[], extra=[], tag=method))
+        # the paper's budget: 1e6 steps, a session every 20k steps with 50 queries (1,000 labels for locomotion,
+        # the YAML's 500 for Reacher), hyperparams/ppo_fast.yml for every arm, 5 seeds, whole seeds first
+        conf = ["--conf-file", os.path.join(ROOT, "hyperparams", "ppo_fast.yml")]
+        schedule = ["feedback_freq:20000", "queries_per_session:50"]
+        for seed in range(5):
+            for env in envs or FULL_ENVS:
+                budget = ["--max-feedback", "500" if env == "Reacher-v5" else "1000"]
+                for method in METHODS:
+                    pref, extra = ([], conf) if method == "true" else (schedule, [*conf, *budget])
+                    runs.append(dict(env=env, method=method, seed=seed, n=1_000_000, pref=pref, extra=extra, tag=method))
     elif tier == "ablation":
         variants = {
             "sequel_crop": ("sequel", ["temporal_crop:True"]),
@@ -184,7 +186,7 @@ def run_name(run: dict[str, Any]) -> str:
 
 
 def command(run: dict[str, Any], out: str) -> list[str]:
-    folder = os.path.join(out, "logs", run["env"], run["tag"], f"seed{run['seed']}")
+    folder = run_folder(run, out)
     cmd = [
         "sb3-sequel",
         "train",
@@ -220,20 +222,56 @@ def versions() -> dict[str, str]:
     return out
 
 
+def run_folder(run: dict[str, Any], out: str) -> str:
+    """The ``-f`` log folder of a run (RL Zoo makes ``<folder>/<algo>/<env>_1`` inside)."""
+    return os.path.join(out, "logs", run["env"], run["tag"], f"seed{run['seed']}")
+
+
+def killed_run_dir(folder: str) -> str | None:
+    """The RL Zoo run directory of a run that was killed after its first checkpoint (``train --resume`` continues
+    it), else None. A run directory without a checkpoint, or whose agent was saved at the end, is not one."""
+    for manifest in sorted(glob.glob(os.path.join(folder, "*", "*_*", "preference", "checkpoint", "manifest.json"))):
+        run_dir = os.path.dirname(os.path.dirname(os.path.dirname(manifest)))
+        env_folder = os.path.basename(run_dir).rsplit("_", 1)[0]
+        if not os.path.isfile(os.path.join(run_dir, env_folder + ".zip")):
+            return run_dir
+    return None
+
+
+def set_aside_unfinished(folder: str) -> str | None:
+    """Move a run's folder that holds no finished run and nothing to resume out of the way (renamed, never deleted:
+    it may hold answers); returns its new name."""
+    if not os.path.isdir(folder) or killed_run_dir(folder) is not None:
+        return None
+    aside = f"{folder}.unfinished-{time.strftime('%Y%m%dT%H%M%S')}"
+    os.rename(folder, aside)
+    return aside
+
+
 def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
+    """Run one ``sb3-sequel train`` command to its end and record it; a run killed after a checkpoint is continued
+    with ``train --resume``, one killed before any checkpoint is set aside and started again."""
     status_path = os.path.join(out, "status", run_name(run) + ".json")
     cmd = command(run, out)
+    folder = run_folder(run, out)
+    resumed_from = killed_run_dir(folder)
+    if resumed_from is not None:
+        cmd = ["sb3-sequel", "train", "--resume", resumed_from, "--no-progress", "--num-threads", "1"]
+    else:
+        set_aside_unfinished(folder)
     log_path = os.path.join(out, "stdout", run_name(run) + ".log")
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     start = time.time()
-    with open(log_path, "w") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": "osmesa"})
+    with open(log_path, "a" if resumed_from else "w") as log:
+        # the CLI of this interpreter's sb3-sequel (a job's PATH need not hold the console script)
+        argv = [sys.executable, "-m", "sb3_sequel.cli", *cmd[1:]]
+        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": "osmesa"})
         # wait4 gives this run's own CPU time, which other jobs on the machine do not inflate as they do wall time
         _, status, usage = os.wait4(proc.pid, 0)
         proc.returncode = os.waitstatus_to_exitcode(status)
     record = {
         **run,
-        "command": " ".join(cmd),
+        "command": " ".join(command(run, out)),
         "returncode": proc.returncode,
         "wall_seconds": round(time.time() - start, 1),
         "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 1),
@@ -241,11 +279,49 @@ def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
         "versions": versions(),
         "machine": {"processor": platform.processor() or platform.machine(), "cores": os.cpu_count()},
     }
+    if resumed_from is not None:
+        record["resumed"] = " ".join(cmd)  # wall and CPU time are this sitting's only
     if proc.returncode == 0:
         os.makedirs(os.path.dirname(status_path), exist_ok=True)
         with open(status_path, "w") as f:
             json.dump(record, f, indent=2)
     return record
+
+
+#: where the runs of a suite execute: here (``local``, ``--jobs`` at a time), on Slurm through submitit
+#: (``slurm``), or in submitit's local executor (``submitit-local``: the same job function and result files as on
+#: Slurm, in subprocesses of this machine; what the tests use)
+EXECUTORS = ("local", "slurm", "submitit-local")
+
+
+def dispatch(runs: list[dict[str, Any]], out: str, executor: str = "local", jobs: int = 1,
+             slurm: dict[str, Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """Execute ``runs`` and return their records, in the order given.
+
+    ``slurm``: submitit parameters for ``executor="slurm"`` (e.g. ``slurm_partition``, ``timeout_min``,
+    ``cpus_per_task``); each run is one Slurm job of a job array, at most ``jobs`` running at once.
+    """
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor must be one of {list(EXECUTORS)}, got {executor!r}")
+    if executor == "local":
+        with concurrent.futures.ThreadPoolExecutor(jobs) as pool:
+            return list(pool.map(lambda r: execute(r, out), runs))
+    import cloudpickle
+    import submitit
+
+    if __name__ != "__main__":  # benchmarks/ is no package: the jobs get this module's code, not its name
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    folder = os.path.join(out, "submitit")
+    if executor == "slurm":
+        engine: Any = submitit.AutoExecutor(folder=folder, cluster="slurm")
+        engine.update_parameters(name="sb3-sequel", slurm_array_parallelism=jobs, **(slurm or {}))
+    else:
+        engine = submitit.LocalExecutor(folder=folder)
+        engine.update_parameters(timeout_min=int((slurm or {}).get("timeout_min", 24 * 60)))
+    submitted = engine.map_array(execute, runs, [out] * len(runs))
+    for run, job in zip(runs, submitted):
+        print(f"submitted {run_name(run)} as job {job.job_id}", flush=True)
+    return [job.result() for job in submitted]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -256,10 +332,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="*", default=None, help="only runs whose name contains one of these strings")
     parser.add_argument("--envs", nargs="+", default=None, help="quick and first tiers: these envs instead of the default")
     parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
+    parser.add_argument("--executor", default="local", choices=EXECUTORS, help="where the runs execute (see EXECUTORS)")
+    parser.add_argument("--slurm-partition", default=None, help="--executor slurm: the partition")
+    parser.add_argument("--slurm-timeout-min", type=int, default=240, help="--executor slurm: minutes per run")
+    parser.add_argument("--slurm-cpus", type=int, default=2, help="--executor slurm: CPUs per run")
+    parser.add_argument("--slurm-mem-gb", type=int, default=8, help="--executor slurm: memory per run")
     args = parser.parse_args(argv)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "runs", args.tier)
-    if args.envs and args.tier not in ("quick", "first", "vae", "sequel", "agreement"):
-        parser.error("--envs applies to --tier quick, first, vae, sequel and agreement only")
+    if args.envs and args.tier not in ("quick", "first", "vae", "sequel", "agreement", "full"):
+        parser.error("--envs applies to --tier quick, first, vae, sequel, agreement and full only")
     runs = tier_runs(args.tier, args.envs)
     if args.only:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
@@ -267,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     # the slowest runs first, so that the last ones to finish are short
     todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
     # whole seeds first: an interrupted suite still compares every arm on the same seeds
-    if args.tier in ("sequel", "agreement"):
+    if args.tier in ("sequel", "agreement", "full"):
         todo.sort(key=lambda r: r["seed"])
     # SocialNav: the mistake teacher's runs, then the reference, then the other teachers
     rank = {"mistake": 0, "true": 1, **{t: 2 + k for k, t in enumerate(SOCIALNAV_TEACHERS[1:])}}
@@ -281,16 +362,19 @@ def main(argv: list[str] | None = None) -> int:
             print(" ".join(command(r, out)))
         return 0
     failed = 0
+    slurm = {"timeout_min": args.slurm_timeout_min, "cpus_per_task": args.slurm_cpus, "mem_gb": args.slurm_mem_gb}
+    if args.slurm_partition:
+        slurm["slurm_partition"] = args.slurm_partition
     # runs that others start from (the SocialNav pre-training) go first, alone
     first = [r for r in todo if r["tag"] == "pretrain"]
     for batch in (first, [r for r in todo if r["tag"] != "pretrain"]):
-        if failed:
-            break
-        with concurrent.futures.ThreadPoolExecutor(args.jobs) as pool:
-            for record in pool.map(lambda r: execute(r, out), batch):
-                ok = record["returncode"] == 0
-                failed += not ok
-                print(f"{'done' if ok else 'FAILED'} {run_name(record)} in {record['wall_seconds']} s", flush=True)
+        if failed or not batch:
+            continue
+        for record in dispatch(batch, out, args.executor, args.jobs, slurm):
+            ok = record["returncode"] == 0
+            failed += not ok
+            resumed = " (resumed)" if "resumed" in record else ""
+            print(f"{'done' if ok else 'FAILED'} {run_name(record)}{resumed} in {record['wall_seconds']} s", flush=True)
     return 1 if failed else 0
 
 

@@ -81,3 +81,44 @@ InvertedPendulum-v5:
     - sb3_sequel.PreferenceCallback:
         <<: *preference
         max_feedback: 500
+
+# The full tier (benchmarks/suite.py --tier full) runs every locomotion task from this file. Swimmer and Reacher keep
+# RL Zoo's tuned settings (hyperparams/ppo.yml): they were not part of the throughput comparison, and Swimmer's
+# already runs 4 envs with 1,024-step rollouts and 256-sample minibatches.
+Swimmer-v5:                    # RL Zoo Swimmer-v4 (tuned)
+  normalize: true
+  n_envs: 4
+  policy: 'MlpPolicy'
+  n_timesteps: !!float 1e6
+  gamma: 0.9999
+  n_steps: 1024
+  batch_size: 256
+  learning_rate: !!float 6e-4
+  gae_lambda: 0.98
+  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        max_feedback: 1000
+
+Reacher-v5:                    # RL Zoo Reacher-v2 (tuned)
+  normalize: true
+  n_envs: 1
+  policy: 'MlpPolicy'
+  n_timesteps: !!float 1e6
+  batch_size: 32
+  n_steps: 512
+  gamma: 0.9
+  learning_rate: 0.000104019
+  ent_coef: 7.52585e-08
+  clip_range: 0.3
+  n_epochs: 5
+  gae_lambda: 1.0
+  max_grad_norm: 0.9
+  vf_coef: 0.950368
+  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        segment_length: 25     # an episode is 50 steps; SURF's crop stores 25 + 2*5 = 35
+        max_feedback: 500

@@ -1,0 +1,70 @@
+"""The benchmark suite runs in chunks: finished runs are skipped, killed ones resume, runs go to an executor."""
+
+import json
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+
+import suite  # noqa: E402
+
+
+def _fake_run_dir(folder, env="Hopper-v5", n=1, checkpoint=True, finished=False):
+    run_dir = os.path.join(folder, "ppo", f"{env}_{n}")
+    os.makedirs(os.path.join(run_dir, env))
+    if checkpoint:
+        os.makedirs(os.path.join(run_dir, "preference", "checkpoint"))
+        with open(os.path.join(run_dir, "preference", "checkpoint", "manifest.json"), "w") as f:
+            json.dump({"num_timesteps": 40960}, f)
+    if finished:
+        open(os.path.join(run_dir, f"{env}.zip"), "wb").close()
+    return run_dir
+
+
+def test_a_killed_run_is_found_by_its_checkpoint_and_a_finished_or_empty_one_is_not(tmp_path):
+    assert suite.killed_run_dir(str(tmp_path / "missing")) is None
+    killed = _fake_run_dir(str(tmp_path / "a"))
+    assert suite.killed_run_dir(str(tmp_path / "a")) == killed
+    _fake_run_dir(str(tmp_path / "b"), finished=True)
+    assert suite.killed_run_dir(str(tmp_path / "b")) is None
+    _fake_run_dir(str(tmp_path / "c"), checkpoint=False)
+    assert suite.killed_run_dir(str(tmp_path / "c")) is None
+
+
+def test_an_unfinished_run_without_a_checkpoint_is_set_aside_not_deleted(tmp_path):
+    folder = str(tmp_path / "run")
+    run_dir = _fake_run_dir(folder, checkpoint=False)
+    open(os.path.join(run_dir, "answers.jsonl"), "w").write("{}\n")
+    aside = suite.set_aside_unfinished(folder)
+    assert aside is not None and aside.startswith(folder + ".unfinished-") and not os.path.exists(folder)
+    assert os.path.isfile(os.path.join(aside, "ppo", "Hopper-v5_1", "answers.jsonl"))
+    killed = str(tmp_path / "killed")
+    _fake_run_dir(killed)
+    assert suite.set_aside_unfinished(killed) is None and os.path.isdir(killed)  # it resumes instead
+
+
+def test_the_full_tier_is_the_paper_budget_on_five_envs_with_whole_seeds_first():
+    runs = suite.tier_runs("full")
+    assert len(runs) == 5 * 4 * 5
+    assert {r["env"] for r in runs} == {"Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Swimmer-v5", "Reacher-v5"}
+    assert {r["n"] for r in runs} == {1_000_000}
+    cmd = " ".join(suite.command(next(r for r in runs if r["env"] == "Reacher-v5" and r["method"] == "sequel"), "o"))
+    assert "--max-feedback 500" in cmd and "feedback_freq:20000 queries_per_session:50" in cmd
+    assert "ppo_fast.yml" in cmd
+
+
+def test_runs_dispatched_to_submitit_s_local_executor_finish_and_record_their_status(tmp_path, capsys):
+    pytest.importorskip("submitit")
+    runs = [dict(env="Pendulum-v1", method="true", seed=s, n=256, pref=[], extra=[], tag="true") for s in (0, 1)]
+    records = suite.dispatch(runs, str(tmp_path), executor="submitit-local", jobs=2)
+    assert [r["returncode"] for r in records] == [0, 0] and [r["seed"] for r in records] == [0, 1]
+    for run in runs:
+        status = json.loads((tmp_path / "status" / f"{suite.run_name(run)}.json").read_text())
+        assert status["returncode"] == 0 and status["cpu_seconds"] > 0
+        assert os.path.isfile(os.path.join(suite.run_folder(run, str(tmp_path)), "ppo", "Pendulum-v1_1", "Pendulum-v1.zip"))
+    assert "submitted Pendulum-v1__true__seed0 as job" in capsys.readouterr().out
+    assert (tmp_path / "submitit").is_dir()  # submitit's own job files
+    with pytest.raises(ValueError, match=r"executor must be one of \['local', 'slurm', 'submitit-local'\], got 'ray'"):
+        suite.dispatch(runs, str(tmp_path), executor="ray")
