@@ -21,6 +21,7 @@ from sb3_sequel.config import (
     add_setting_attributes,
     check_episode_limit,
 )
+from sb3_sequel.exploration import StateEntropyReward, reset_critic
 from sb3_sequel.learner import PreferenceLearner
 from sb3_sequel.relabel import relabel_replay_buffer
 from sb3_sequel.schedule import BackgroundTraining, Schedule
@@ -95,6 +96,8 @@ class PreferenceCallback(BaseCallback):
         relabel_buffer: bool = True,
         background_training: bool = True,
         background_lag: int | None = None,
+        pretrain_steps: int = 0,
+        pretrain_k: int = 5,
         save_path: str | os.PathLike | None = "auto",
         resume_from: str | os.PathLike | None = None,
         seed: int = 0,
@@ -113,6 +116,8 @@ class PreferenceCallback(BaseCallback):
         self.schedule = Schedule()
         self.background = BackgroundTraining()
         self.history: list[dict[str, float]] = []
+        #: what the unsupervised pre-training did (``pretrain_steps``), once it ended
+        self.pretraining: dict[str, float] | None = None
         self._training_ended = False
         self._resumed = False
         #: True until the run of resume_from is restored: nothing may be written over it before (see save())
@@ -163,6 +168,10 @@ class PreferenceCallback(BaseCallback):
             rundir.refuse_foreign_answers(self.save_path, len(learner.dataset))  # a learn() called again has its own
         if self.resume_from is not None and not self._resumed:
             self._restore(self.resume_from)
+        pretrain = self.config.schedule.pretrain_steps
+        if self.num_timesteps < pretrain and learner.labels_used == 0:  # PEBBLE's unsupervised phase first
+            wrapper.exploration = StateEntropyReward(fl.obs_dim, self.config.schedule.pretrain_k)
+            self.schedule.next_session_at = max(self.schedule.next_session_at, pretrain)
         self._training_ended = False
 
     def _on_step(self) -> bool:
@@ -172,6 +181,8 @@ class PreferenceCallback(BaseCallback):
         assert self.wrapper is not None and self.learner.buffer is not None
         if self.wrapper.true_episode_returns:
             self.logger.record("preference/true_return", float(np.mean(self.wrapper.true_episode_returns)))
+        if self.wrapper.exploration is not None and self.num_timesteps >= self.config.schedule.pretrain_steps:
+            self._end_pretraining()
         if self.background.due(self.num_timesteps):
             self._join_background()
         n_segments, labels_left = len(self.learner.buffer), self.learner.labels_left
@@ -189,6 +200,18 @@ class PreferenceCallback(BaseCallback):
             self._join_background()
         self.save()
         self.learner.teacher.close()
+
+    def _end_pretraining(self) -> None:
+        """The state-entropy phase is over: the critic is re-initialized (PEBBLE) and the first session may run."""
+        assert self.wrapper is not None and self.wrapper.exploration is not None
+        exploration, self.wrapper.exploration = self.wrapper.exploration, None
+        reset = reset_critic(self.model)
+        self.pretraining = {"pretrain_steps": float(exploration.paid), "pretrain_critic_reset": float(reset),
+                            "pretrain_entropy_std": exploration.std}  # fmt: skip
+        for key, value in self.pretraining.items():
+            self.logger.record(f"preference/{key}", value)
+        if self.verbose:
+            print(f"[sb3-sequel] pre-training done after {exploration.paid} steps" + (", critic reset" if reset else ""))
 
     # -------------------------------------------------------------------------------------------------- session
     def run_session(self) -> dict[str, float]:

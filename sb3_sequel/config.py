@@ -55,6 +55,10 @@ class ScheduleConfig:
         training is not done), so runs stay deterministic. The first session always trains in the foreground.
     :param background_lag: timesteps between a session and the switch to its reward model (None: half of
         ``feedback_freq``; must be at most ``feedback_freq``)
+    :param pretrain_steps: PEBBLE's unsupervised pre-training: for the first ``pretrain_steps`` timesteps the env
+        pays a k-nearest-neighbour state-entropy reward (:mod:`sb3_sequel.exploration`) and no session runs; then an
+        off-policy agent's critic is re-initialized and the first session starts (0: off)
+    :param pretrain_k: the neighbour of the state-entropy estimate (PEBBLE: 5)
     """
 
     max_feedback: int = 1000
@@ -63,6 +67,8 @@ class ScheduleConfig:
     min_segments: int = 20
     background_training: bool = True
     background_lag: int | None = None
+    pretrain_steps: int = 0
+    pretrain_k: int = 5
 
     def __post_init__(self) -> None:
         check_range("max_feedback", self.max_feedback, 1, None, integer=True)
@@ -78,7 +84,9 @@ class ScheduleConfig:
         if self.background_lag is not None:
             check_range("background_lag", self.background_lag, 0, self.feedback_freq, integer=True)
             _set(self, "background_lag", int(self.background_lag))
-        for name in ("max_feedback", "queries_per_session", "feedback_freq", "min_segments"):
+        check_range("pretrain_steps", self.pretrain_steps, 0, None, integer=True)
+        check_range("pretrain_k", self.pretrain_k, 1, None, integer=True)
+        for name in ("max_feedback", "queries_per_session", "feedback_freq", "min_segments", "pretrain_steps", "pretrain_k"):
             _set(self, name, int(getattr(self, name)))
         _set(self, "background_training", bool(self.background_training))
 

@@ -13,6 +13,7 @@ import torch
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
+from sb3_sequel.exploration import StateEntropyReward
 from sb3_sequel.reward_model import RewardModel, RewardSnapshot
 from sb3_sequel.segments import SegmentRecorder
 from sb3_sequel.spaces import SpaceFlattener
@@ -36,6 +37,8 @@ class PreferenceRewardWrapper(VecEnvWrapper):
       absorbing state after termination is worth 0);
     - **before any reward model exists** (no model given and no feedback session has run yet) the reward is 0.0
       for every step, so the first rollout is pure exploration guided by the policy's entropy;
+    - during the callback's unsupervised pre-training (``pretrain_steps``), PEBBLE's state-entropy reward of
+      s_{t+1} (:attr:`exploration`, :mod:`sb3_sequel.exploration`);
     - ``info["true_reward"]`` holds the environment's own reward, and finished episodes' true returns are kept in
       :attr:`true_episode_returns` (also without Monitor).
 
@@ -99,6 +102,8 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         self.training = training
         self.check_finite = check_finite
         self.recorder: SegmentRecorder | None = None
+        #: while set (the callback's ``pretrain_steps``), the env pays this intrinsic reward instead of the learned one
+        self.exploration: StateEntropyReward | None = None
         n = self.num_envs
         self._last_obs = np.zeros((n, self.flattener.obs_dim), dtype=np.float32)
         self._actions = np.zeros((n, self.flattener.act_dim), dtype=np.float32)
@@ -131,13 +136,15 @@ class PreferenceRewardWrapper(VecEnvWrapper):
                 f"({type(exc).__name__}); the preference data on disk is complete up to the last feedback session"
             ) from exc
         n = self.num_envs
-        if self.reward_snapshot is not None:
+        flat_obs = self.flattener.flatten_obs(obs, n)
+        if self.exploration is not None:  # unsupervised pre-training: the state-entropy reward of s_{t+1}
+            rewards = self.exploration(flat_obs)
+        elif self.reward_snapshot is not None:
             rewards = self.reward_snapshot.predict(self._last_obs, self._actions)
         elif self.reward_model is None:
             rewards = self._zeros.copy()
         else:
             rewards = self.reward_model.predict_reward(self._last_obs, self._actions)
-        flat_obs = self.flattener.flatten_obs(obs, n)
         if self.check_finite:
             self._check_finite(flat_obs, true_rewards)
         for i in range(n):
@@ -212,10 +219,11 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         del state["venv"]
         del state["class_attributes"]
         state["recorder"] = None
+        state["exploration"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
+        self.__dict__.update({"exploration": None, **state})
         assert "venv" not in state
         self.venv = None  # type: ignore[assignment]
 

@@ -36,7 +36,8 @@ def test_a_killed_run_is_found_by_its_checkpoint_and_a_finished_or_empty_one_is_
 def test_an_unfinished_run_without_a_checkpoint_is_set_aside_not_deleted(tmp_path):
     folder = str(tmp_path / "run")
     run_dir = _fake_run_dir(folder, checkpoint=False)
-    open(os.path.join(run_dir, "answers.jsonl"), "w").write("{}\n")
+    with open(os.path.join(run_dir, "answers.jsonl"), "w") as f:
+        f.write("{}\n")
     aside = suite.set_aside_unfinished(folder)
     assert aside is not None and aside.startswith(folder + ".unfinished-") and not os.path.exists(folder)
     assert os.path.isfile(os.path.join(aside, "ppo", "Hopper-v5_1", "answers.jsonl"))
