@@ -7,7 +7,8 @@
 # callback relabels the whole buffer with the new reward model (relabel_buffer, as PEBBLE does).
 # Where the numbers come from:
 # - SAC: RL Zoo's v4 MuJoCo settings (rl_zoo3 2.9.2 hyperparams/sac.yml: SB3 defaults + learning_starts 10000);
-#   Meta-World after PEBBLE/SURF's SAC (3x256 networks, batch 512, initial temperature 0.1); FetchReach after
+#   Meta-World after PEBBLE/SURF's SAC (3x256 networks, batch 512, initial temperature 0.1, 1,000 random steps
+#   first, then 9,000 steps of unsupervised state-entropy pre-training: PEBBLE); FetchReach after
 #   RL Zoo's FetchReach-v1 without HER (see there).
 # - Preference loop and budgets: as ppo.yml (paper, SURF/B-Pref, Christiano et al.).
 
@@ -80,6 +81,8 @@ MetaWorld-door-close-v3: &metaworld
         <<: *preference
         max_feedback: 10000    # PEBBLE/SURF: 10k-20k on Meta-World
         queries_per_session: 200
+        pretrain_steps: 9000   # PEBBLE's unsupervised state-entropy phase (B-Pref/SURF scripts: num_unsup_steps=9000)
+        pretrain_k: 5          # PEBBLE: k = 5
 
 MetaWorld-drawer-close-v3:
   <<: *metaworld

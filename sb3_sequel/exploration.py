@@ -4,12 +4,13 @@ PEBBLE (Lee, Smith & Abbeel, ICML 2021, Sec. 4.1) starts preference learning onl
 maximizes the entropy of its state visitation, so that the first queries compare diverse behaviour instead of a
 motionless robot. The entropy is estimated with a k-nearest-neighbour (particle) estimator
 (Kozachenko & Leonenko 1987; Singh et al. 2003): a state far from its k-th nearest neighbour among the states visited
-lies in a sparsely visited region, and the intrinsic reward is that distance,
+lies in a sparsely visited region, and the intrinsic reward grows with that distance,
 
-    r_int(s) = ||s − s^(k)|| / σ,
+    r_int(s) = log(1 + ||s − s^(k)||) / σ,
 
-with s^(k) the k-th nearest neighbour of s among recently visited states and σ a running standard deviation of the
-rewards paid so far (PEBBLE normalizes the same way). :class:`StateEntropyReward` computes it for a batch of states at
+in PEBBLE's Eq. 3 form r_int(s) = log(c + ||s − s^(k)||) with c = 1, divided by the running standard deviation σ of
+the values paid so far (PEBBLE normalizes the same way); s^(k) is the k-th nearest neighbour of s among recently
+visited states. :class:`StateEntropyReward` computes it for a batch of states at
 once against a FIFO of the last ``capacity`` states, in chunks, which costs O(n × capacity × d) per step: cheap on a
 CPU for the sizes used here (8 envs × 10,000 states × 39 dims).
 
@@ -71,8 +72,8 @@ def _digamma(n: int) -> float:
 class StateEntropyReward:
     """PEBBLE's intrinsic reward for a batch of visited states (see the module docstring).
 
-    Each call pays ``distance to the k-th nearest of the last capacity states / running std`` and then adds the
-    states to that memory. Until ``k`` states are remembered the reward is 0.
+    Each call pays ``log(1 + distance to the k-th nearest of the last capacity states) / running std`` and then adds
+    the states to that memory. Until ``k`` states are remembered the reward is 0.
 
     :param obs_dim: size of a (flattened) state
     :param k: the neighbour (PEBBLE: 5)
@@ -85,13 +86,13 @@ class StateEntropyReward:
         self.memory = np.zeros((self.capacity, check_int("obs_dim", obs_dim, 1)), np.float32)
         self.size = 0
         self.pos = 0
-        self._count, self._mean, self._m2 = 0, 0.0, 0.0  # Welford's running moments of the distances
+        self._count, self._mean, self._m2 = 0, 0.0, 0.0  # Welford's running moments of log(1 + distance)
         self.paid = 0
 
     def __call__(self, states: np.ndarray) -> np.ndarray:
         states = np.asarray(states, np.float32)
         if self.size >= self.k:
-            dist = knn_distances(states, self.memory[: self.size], self.k)
+            dist = np.log1p(knn_distances(states, self.memory[: self.size], self.k))
             for value in dist:
                 self._count += 1
                 delta = value - self._mean
@@ -110,7 +111,7 @@ class StateEntropyReward:
 
     @property
     def std(self) -> float:
-        """The running standard deviation the distances are divided by."""
+        """The running standard deviation that log(1 + distance) is divided by."""
         return math.sqrt(self._m2 / self._count) if self._count > 1 else 0.0
 
 

@@ -58,13 +58,17 @@ def test_the_state_entropy_reward_pays_rare_states_more_and_is_normalized():
     for _ in range(100):
         reward(rng.normal(0.0, 0.1, size=(4, 2)))
     assert reward.size == 500 and reward.pos == 804 % 500  # the memory keeps only the last 500 states
-    scaled = StateEntropyReward(2, k=3, capacity=500)  # the same states 100 times wider: the same rewards
-    plain = StateEntropyReward(2, k=3, capacity=500)
-    for _ in range(50):
-        x = rng.normal(0.0, 0.1, size=(4, 2))
-        paid, paid_wide = plain(x), scaled(100 * x)
-    np.testing.assert_allclose(paid_wide, paid, rtol=1e-4)
-    assert scaled.std == pytest.approx(100 * plain.std, rel=1e-4) and 0.3 < float(np.mean(paid)) < 3.0
+    # PEBBLE's Eq. 3 reward, log(1 + d_k), over the running std of what was paid: recomputed here by hand
+    plain, history = StateEntropyReward(2, k=3, capacity=500), []
+    memory = rng.normal(0.0, 1.0, size=(3, 2))
+    plain(memory)
+    for _ in range(20):
+        x = rng.normal(0.0, 1.0, size=(4, 2))
+        values = np.log1p(np.sort(np.linalg.norm(x[:, None] - memory[None], axis=2), axis=1)[:, 2])
+        history.extend(values.tolist())
+        np.testing.assert_allclose(plain(x), values / np.std(history), rtol=1e-4)
+        memory = np.concatenate([memory, x])
+    assert plain.std == pytest.approx(np.std(history), rel=1e-6)
 
 
 def test_reset_critic_reinitializes_the_critic_and_its_target_but_not_the_actor():
