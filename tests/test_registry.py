@@ -98,3 +98,10 @@ def test_registering_needs_an_augmentation_with_a_name_and_a_free_method_name():
         register(Augmentation("surf2", method="surf"))
     unregister("never-registered")  # nothing to remove is fine
     assert list(AUGMENTATIONS) == ["none", "surf", "sequel"]
+
+
+def test_unregister_removes_exactly_the_named_augmentation():
+    register(Augmentation("temporary", method="temp"))
+    assert "temporary" in AUGMENTATIONS and cli.METHODS["temp"] == "temporary"
+    unregister("temporary")
+    assert list(AUGMENTATIONS) == ["none", "surf", "sequel"] and "temp" not in cli.METHODS
