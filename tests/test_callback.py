@@ -13,6 +13,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, RewardModel, ScriptedTeacher, plotting
+from sb3_sequel.relabel import relabel_replay_buffer
 
 SMALL = dict(hidden_sizes=(32, 32), eval_queries=100, segment_length=20, min_segments=10, verbose=0)
 
@@ -331,9 +332,6 @@ def test_both_synthesis_judges_fit_the_vae_and_fill_d_u(judge, tmp_path):
 
 
 # ---------------------------------------------------------------------- relabelling (sb3_sequel.relabel)
-from sb3_sequel.relabel import relabel_replay_buffer  # noqa: E402
-
-
 def _relabel_model(wrapper):
     fl = wrapper.flattener
     return RewardModel(fl.obs_dim, fl.act_dim, n_members=2, hidden_sizes=(8,), seed=0, space_description=fl.describe())
