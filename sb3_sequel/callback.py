@@ -21,7 +21,7 @@ from sb3_sequel.config import (
     add_setting_attributes,
     check_episode_limit,
 )
-from sb3_sequel.exploration import StateEntropyReward, reset_critic
+from sb3_sequel.exploration import StateEntropyReward, end_pretraining
 from sb3_sequel.learner import PreferenceLearner
 from sb3_sequel.relabel import relabel_replay_buffer
 from sb3_sequel.schedule import BackgroundTraining, Schedule
@@ -182,7 +182,9 @@ class PreferenceCallback(BaseCallback):
         if self.wrapper.true_episode_returns:
             self.logger.record("preference/true_return", float(np.mean(self.wrapper.true_episode_returns)))
         if self.wrapper.exploration is not None and self.num_timesteps >= self.config.schedule.pretrain_steps:
-            self._end_pretraining()
+            self.pretraining = end_pretraining(self.wrapper, self.model)  # PEBBLE: then the first session runs
+            for key, value in self.pretraining.items():
+                self.logger.record(f"preference/{key}", value)
         if self.background.due(self.num_timesteps):
             self._join_background()
         n_segments, labels_left = len(self.learner.buffer), self.learner.labels_left
@@ -200,18 +202,6 @@ class PreferenceCallback(BaseCallback):
             self._join_background()
         self.save()
         self.learner.teacher.close()
-
-    def _end_pretraining(self) -> None:
-        """The state-entropy phase is over: the critic is re-initialized (PEBBLE) and the first session may run."""
-        assert self.wrapper is not None and self.wrapper.exploration is not None
-        exploration, self.wrapper.exploration = self.wrapper.exploration, None
-        reset = reset_critic(self.model)
-        self.pretraining = {"pretrain_steps": float(exploration.paid), "pretrain_critic_reset": float(reset),
-                            "pretrain_entropy_std": exploration.std}  # fmt: skip
-        for key, value in self.pretraining.items():
-            self.logger.record(f"preference/{key}", value)
-        if self.verbose:
-            print(f"[sb3-sequel] pre-training done after {exploration.paid} steps" + (", critic reset" if reset else ""))
 
     # -------------------------------------------------------------------------------------------------- session
     def run_session(self) -> dict[str, float]:

@@ -135,3 +135,15 @@ def reset_critic(algorithm: Any) -> bool:
     if optimizer is not None:
         optimizer.state.clear()
     return True
+
+
+def end_pretraining(wrapper: Any, algorithm: Any) -> dict[str, float]:
+    """End the state-entropy phase of ``wrapper`` (a :class:`~sb3_sequel.PreferenceRewardWrapper`): it stops paying
+    the intrinsic reward and the critic of ``algorithm`` is re-initialized (:func:`reset_critic`). Returns what the
+    phase did: ``pretrain_steps`` (transitions paid), ``pretrain_critic_reset`` (1 or 0), ``pretrain_entropy_std``."""
+    exploration, wrapper.exploration = wrapper.exploration, None
+    if exploration is None:
+        raise ValueError("end_pretraining needs a wrapper whose exploration reward is set")
+    reset = reset_critic(algorithm)
+    return {"pretrain_steps": float(exploration.paid), "pretrain_critic_reset": float(reset),
+            "pretrain_entropy_std": exploration.std}  # fmt: skip

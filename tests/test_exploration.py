@@ -11,7 +11,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper
-from sb3_sequel.exploration import StateEntropyReward, knn_distances, knn_entropy, reset_critic
+from sb3_sequel.exploration import StateEntropyReward, end_pretraining, knn_distances, knn_entropy, reset_critic
 
 
 def test_knn_distances_are_the_brute_force_ones_in_every_chunk():
@@ -138,3 +138,5 @@ def test_pretraining_settings_are_checked():
         PreferenceCallback(pretrain_steps=-1)
     with pytest.raises(ValueError, match=r"^pretrain_k must be"):
         PreferenceCallback(pretrain_k=0)
+    with pytest.raises(ValueError, match=r"^end_pretraining needs a wrapper whose exploration reward is set$"):
+        end_pretraining(PreferenceRewardWrapper("Pendulum-v1"), None)
