@@ -86,3 +86,17 @@ def test_agreement_splits_confident_pairs_from_stopping_pairs_by_their_counts():
     # confident: 50 pairs at 1.0 and 250 at 0.92; stopping: 50 at 0.8 and 50 at 0.8
     assert stats["agreement_confident"] == pytest.approx((50 * 1.0 + 250 * 0.92) / 300, abs=1e-3)
     assert stats["agreement_below_tau"] == pytest.approx(0.8, abs=1e-3)
+
+
+def test_the_mutation_table_scores_killed_over_run_mutants_by_module():
+    from mutation_table import module_of, table
+
+    assert module_of("sb3_sequel.augment.pseudo_label.xǁPseudoLabelerǁbatch__mutmut_2") == "augment/pseudo_label.py"
+    assert module_of("sb3_sequel.dataset.x__checked_arrays__mutmut_7") == "dataset.py"
+    states = {"sb3_sequel.segments.x_a__mutmut_1": "killed", "sb3_sequel.segments.x_a__mutmut_2": "killed",
+              "sb3_sequel.segments.x_a__mutmut_3": "survived", "sb3_sequel.segments.x_a__mutmut_4": "no tests",
+              "sb3_sequel.segments.x_a__mutmut_5": "not checked", "sb3_sequel.wrapper.x_b__mutmut_1": "timeout"}  # fmt: skip
+    assert table(states) == [
+        {"module": "segments.py", "mutants": 5, "killed": 2, "survived": 1, "no tests": 1, "not run": 1, "score": 50.0},
+        {"module": "wrapper.py", "mutants": 1, "killed": 1, "survived": 0, "no tests": 0, "not run": 0, "score": 100.0},
+    ]
