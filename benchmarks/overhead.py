@@ -1,19 +1,25 @@
 """Wall-clock overhead of preference learning against plain SB3 PPO, measured in one run on one machine.
 
-Configurations, all PPO (SB3 defaults, MlpPolicy, seed 0, one torch thread) on Hopper-v5 for the same timesteps:
+Configurations, all PPO (seed 0, one torch thread) on Hopper-v5 for the same timesteps:
 
 - ``plain``: PPO on the true reward;
-- ``wrapper``: PPO through PreferenceRewardWrapper with a fixed, trained reward model (no sessions);
-- ``loop_none``: the whole loop with sessions (scripted teacher, no augmentation);
+- ``wrapper``: PPO through PreferenceRewardWrapper with a fixed, trained reward model (no sessions): the cost of
+  per-step reward inference;
+- ``loop_none``: the whole loop with sessions (scripted teacher, no augmentation: plain preference PPO);
 - ``loop_surf``: the whole loop with SURF (pseudo-labels + temporal cropping);
 - ``loop_sequel``: the whole loop with SEQUEL (VAE + latent interpolation).
 
-The callback keeps the paper's schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with the reward
-ensemble of ``--profile``: ``cpu`` (3 × 3×64, batch 64, ≤ 50 steps per session: hyperparams/*.yml and the
-benchmark suites) or ``surf`` (the library defaults, SURF's 3 × 3×256, batch 128, ≤ 100 steps per session).
-Writes ``benchmarks/results/overhead/overhead.csv`` and ``overhead.md``.
+``--ppo sb3`` is SB3's PPO defaults (one env, n_steps 2048, batch 64, 10 epochs), ``--ppo fast`` the settings of
+``hyperparams/ppo_fast.yml`` (8 envs × 256 steps, batch 256, lin_3e-4, VecNormalize). The callback keeps the
+paper's schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with the reward ensemble of
+``--profile``: ``default`` (the library's: SURF's 3 × 3×256, batch 128, ≤ 100 steps per session) or ``cpu``
+(3 × 3×64, batch 64, ≤ 50 steps: hyperparams/*.yml and the benchmark suites). Every configuration runs
+``--repeats`` times, interleaved (plain, loop_none, ..., plain, loop_none, ...), and the table reports the median
+wall time and its ratio to plain PPO's median, with the loop's own accounting summed over its sessions: time the
+agent waited for a session (``session``), evaluation on fresh queries (``eval``), reward training (``train``: in
+the background from the second session on) and the VAE fit and synthesis after it (``deferred``).
 
-    python benchmarks/overhead.py --timesteps 100000 --profile cpu
+    python benchmarks/overhead.py --timesteps 40960 --ppo sb3 --profile default cpu --repeats 2
 """
 
 from __future__ import annotations
@@ -22,11 +28,12 @@ import argparse
 import csv
 import os
 import platform
+import statistics
 import sys
 import tempfile
 import time
+from typing import Any
 
-import gymnasium as gym
 import torch
 from stable_baselines3 import PPO
 
@@ -35,12 +42,29 @@ from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, ScriptedTeac
 CONFIGS = ("plain", "wrapper", "loop_none", "loop_surf", "loop_sequel")
 PROFILES = {
     "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
-    "surf": {},
+    "default": {},
 }
+#: PPO settings: SB3's defaults, or hyperparams/ppo_fast.yml's
+PPO_SETTINGS = {
+    "sb3": {"n_envs": 1, "normalize": False, "kwargs": {}},
+    "fast": {"n_envs": 8, "normalize": True,
+             "kwargs": {"n_steps": 256, "batch_size": 256, "n_epochs": 10, "learning_rate": "lin_3e-4"}},
+}  # fmt: skip
+#: the loop's own accounting, summed over its sessions
+PARTS = ("session_seconds", "eval_seconds", "train_seconds", "deferred_seconds")
 
 
-def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_dir: str, profile: dict) -> tuple[float, dict]:
-    env: gym.Env | PreferenceRewardWrapper = gym.make(env_id)
+def _linear(start: float):
+    return lambda progress: progress * start
+
+
+def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_dir: str, profile: dict,
+        ppo: str = "sb3") -> tuple[float, dict]:  # fmt: skip
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    settings = PPO_SETTINGS[ppo]
+    env: Any = make_vec_env(env_id, n_envs=settings["n_envs"], seed=0)
     callback = None
     if config == "wrapper":
         env = PreferenceRewardWrapper(env, reward_model=reward_model_path)
@@ -49,17 +73,20 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
         callback = PreferenceCallback(
             ScriptedTeacher(), max_feedback=1000, augmentation=config[5:], save_path=run_dir, seed=0, verbose=0, **profile
         )
-    model = PPO("MlpPolicy", env, seed=0, verbose=0)
+    if settings["normalize"]:
+        env = VecNormalize(env)
+    kwargs = dict(settings["kwargs"])
+    if isinstance(kwargs.get("learning_rate"), str):
+        kwargs["learning_rate"] = _linear(float(kwargs["learning_rate"].split("_")[1]))
+    model = PPO("MlpPolicy", env, seed=0, verbose=0, **kwargs)
     start = time.perf_counter()
     model.learn(timesteps, callback=callback)
     seconds = time.perf_counter() - start
-    extra = {}
+    extra: dict[str, Any] = {}
     if callback is not None:
-        extra = {
-            "sessions": callback.n_sessions,
-            "labels": callback.labels_used,
-            "session_seconds": sum(h["session_seconds"] for h in callback.history),
-        }
+        extra = {"sessions": callback.n_sessions, "labels": callback.labels_used}
+        for part in PARTS:
+            extra[part] = sum(h.get(part, 0.0) for h in callback.history)
         if config == "loop_none":
             callback.reward_model.save(reward_model_path)
     return seconds, extra
@@ -67,46 +94,63 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--timesteps", type=int, default=100_000)
+    parser.add_argument("--timesteps", type=int, default=40_960)
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=CONFIGS)
-    parser.add_argument("--profile", default="cpu", choices=list(PROFILES))
+    parser.add_argument("--profile", nargs="+", default=["default", "cpu"], choices=list(PROFILES))
+    parser.add_argument("--ppo", default="sb3", choices=list(PPO_SETTINGS))
+    parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "overhead"))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix="overhead-")
     rm_path = os.path.join(tmp, "reward_model.pt")
-    order = sorted(args.configs, key=lambda c: (c != "loop_none", CONFIGS.index(c)))  # loop_none trains the fixed model
+    # loop_none first: its reward model is the wrapper's fixed one
+    order = sorted(args.configs, key=lambda c: (c != "loop_none", CONFIGS.index(c)))
+    jobs = [("", "plain")] if "plain" in args.configs else []
+    jobs += [(p, c) for p in args.profile for c in order if c != "plain"]
+    runs: dict[tuple[str, str], list[tuple[float, dict]]] = {}
+    for repeat in range(args.repeats):
+        for profile, config in jobs:
+            folder = os.path.join(tmp, f"{profile}-{config}-{repeat}")
+            seconds, extra = run(config, args.timesteps, args.env, rm_path, folder, PROFILES.get(profile, {}), args.ppo)
+            runs.setdefault((profile, config), []).append((seconds, extra))
+            print({"repeat": repeat, "profile": profile, "config": config, "seconds": round(seconds, 2), **extra},
+                  flush=True)  # fmt: skip
     rows = []
-    for config in order:
-        seconds, extra = run(config, args.timesteps, args.env, rm_path, os.path.join(tmp, config), PROFILES[args.profile])
-        rows.append(
-            {"config": config, "seconds": round(seconds, 2), "steps_per_second": round(args.timesteps / seconds, 1), **extra}
-        )
-        print(rows[-1], flush=True)
+    for (profile, config), results in runs.items():
+        seconds = sorted(r[0] for r in results)
+        row: dict[str, Any] = {"profile": profile or "-", "config": config, "seconds": round(statistics.median(seconds), 2),
+                               "runs": " / ".join(f"{x:.1f}" for x in seconds)}  # fmt: skip
+        row["steps_per_second"] = round(args.timesteps / row["seconds"], 1)
+        for key in ("sessions", "labels", *PARTS):
+            if key in results[0][1]:
+                row[key] = round(statistics.median(r[1][key] for r in results), 2)
+        rows.append(row)
     base = next((r["seconds"] for r in rows if r["config"] == "plain"), None)
     for r in rows:
         r["ratio_vs_plain"] = round(r["seconds"] / base, 3) if base else ""
-    rows.sort(key=lambda r: CONFIGS.index(r["config"]))
-    keys = ["config", "seconds", "steps_per_second", "ratio_vs_plain", "sessions", "labels", "session_seconds"]
-    with open(os.path.join(args.out, "overhead.csv"), "w", newline="") as f:
+    keys = ["profile", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", "sessions", "labels", *PARTS]
+    name = f"overhead_{args.ppo}"
+    with open(os.path.join(args.out, name + ".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
     cmd = "python benchmarks/overhead.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    with open(os.path.join(args.out, "overhead.md"), "w") as f:
+    with open(os.path.join(args.out, name + ".md"), "w") as f:
         f.write(
             f"Command: `{cmd.strip()}`  \nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-            f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps, "
-            f"reward profile {args.profile}\n\n"
+            f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps, PPO settings "
+            f"{args.ppo}, median of {args.repeats} interleaved runs\n\n"
         )
-        f.write("| config | seconds | steps/s | × plain PPO | sessions | session seconds |\n|---|---|---|---|---|---|\n")
+        f.write("| reward profile | config | seconds (median) | runs | steps/s | × plain PPO | sessions | agent waited "
+                "for sessions (s) | eval (s) | reward training (s) | VAE + synthesis (s) |\n"
+                "|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
         for r in rows:
-            f.write(
-                f"| {r['config']} | {r['seconds']} | {r['steps_per_second']} | {r['ratio_vs_plain']} | "
-                f"{r.get('sessions', '')} | {round(r['session_seconds'], 1) if 'session_seconds' in r else ''} |\n"
-            )
+            cells = [r.get(k, "") for k in ("profile", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain",
+                                            "sessions", *PARTS)]  # fmt: skip
+            f.write("| " + " | ".join(str(c) for c in cells) + " |\n")
 
 
 if __name__ == "__main__":

@@ -329,6 +329,7 @@ class PreferenceLearner:
         session.stats["timesteps"] = float(timestep)
         if config.queries.eval_queries and model.n_updates > 0:
             session.stats["eval_accuracy"] = self.evaluate(self.fresh_segments())
+            session.stats["eval_seconds"] = time.perf_counter() - session.started
         judged = pool.window(self.margin, self.segment_length)
         self.teacher.set_margin(float(np.mean(judged.returns())))
         self.teacher.set_progress(self.labels_used, config.schedule.max_feedback)
@@ -451,9 +452,12 @@ class PreferenceLearner:
         """The session's reward training, then the work the parts deferred until after it (SEQUEL's VAE fit and
         synthesis judged by the trained model). It touches only the learner's models: the callback runs it on a
         background thread while the env pays the last published reward."""
+        start = time.perf_counter()
         out = self.train(session.sources, labeled=session.labeled)
+        out["train_seconds"] = time.perf_counter() - start
         for work in session.deferred:
             out.update(work())
+        out["deferred_seconds"] = time.perf_counter() - start - out["train_seconds"]
         return out
 
     def synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:
