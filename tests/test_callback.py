@@ -351,11 +351,16 @@ def test_a_full_buffer_of_two_envs_is_relabelled_row_by_row_with_unscaled_action
     expected = model.predict_reward(obs, actions).reshape(20, 2)
     np.testing.assert_allclose(rb.rewards, expected, rtol=1e-5, atol=1e-6)
     assert not np.allclose(expected, model.predict_reward(obs, rb.actions.reshape(40, 1)).reshape(20, 2))
+    exact = SAC("MlpPolicy", wrapper, buffer_size=40, learning_starts=10, batch_size=8, seed=0,
+                policy_kwargs=dict(net_arch=[8]))  # fmt: skip
+    exact.learn(40)  # exactly full: the next write goes to slot 0 again
+    assert exact.replay_buffer.full and exact.replay_buffer.pos == 0
+    assert relabel_replay_buffer(exact, wrapper, model) == 40
 
 
 class _DictEnv(gym.Env):
     observation_space = spaces.Dict({"a": spaces.Box(-1, 1, (2,)), "b": spaces.Box(-1, 1, (3,))})
-    action_space = spaces.Box(-1, 1, (1,))
+    action_space = spaces.Box(-1, 1, (2,))
 
     def reset(self, seed=None, options=None):
         return self.observation_space.sample(), {}
@@ -370,7 +375,7 @@ def test_dict_observations_are_flattened_as_the_wrapper_flattens_them():
     rng = np.random.default_rng(0)
     for _ in range(6):
         obs = {"a": rng.uniform(-1, 1, (1, 2)).astype(np.float32), "b": rng.uniform(-1, 1, (1, 3)).astype(np.float32)}
-        rb.add(obs, obs, rng.uniform(-1, 1, (1, 1)).astype(np.float32), np.zeros(1), np.zeros(1), [{}])
+        rb.add(obs, obs, rng.uniform(-1, 1, (1, 2)).astype(np.float32), np.zeros(1), np.zeros(1), [{}])
     algorithm = SimpleNamespace(replay_buffer=rb, policy=SimpleNamespace(unscale_action=lambda a: a))
     model = _relabel_model(wrapper)
     assert relabel_replay_buffer(algorithm, wrapper, model) == 6

@@ -105,3 +105,71 @@ def test_unregister_removes_exactly_the_named_augmentation():
     assert "temporary" in AUGMENTATIONS and cli.METHODS["temp"] == "temporary"
     unregister("temporary")
     assert list(AUGMENTATIONS) == ["none", "surf", "sequel"] and "temp" not in cli.METHODS
+
+
+class _Host:
+    """What LatentInterpolationPart asks of its host, recorded: a VAE whose fit reports ``error``."""
+
+    def __init__(self, judge, error, vae=True):
+        from sb3_sequel.config import PreferenceConfig
+
+        self.config = PreferenceConfig.from_flat(augmentation="sequel", synthesis_judge=judge, vae_max_error=0.25)
+        self.vae, self.error, self.calls = (object() if vae else None), error, []
+        self.synthesized = type("Pool", (), {"last_stats": None})()
+
+    def vae_segments(self):
+        return ("train", "heldout")
+
+    def fit_vae(self, *data):
+        self.calls.append(("fit", data))
+        return {"vae_reconstruction_error": self.error}
+
+    def synthesize(self, seg0, seg1, labels):
+        self.calls.append(("synthesize", len(labels)))
+        return {"synthesized_pairs": 3.0}
+
+
+def _session(n_answers):
+    from sb3_sequel.session import Answers, Session
+
+    session = Session(0, 0, 0.0, None, 5)
+    labels = np.zeros(n_answers, np.float32)
+    session.answers = Answers(np.zeros((n_answers, 1)), np.zeros((n_answers, 1)), labels)
+    return session
+
+
+@pytest.mark.parametrize(("error", "synthesized"), [(0.25, True), (0.2500001, False)])
+def test_the_paper_judge_fits_before_the_queries_and_synthesizes_up_to_the_error_bound(error, synthesized):
+    part, host, session = PARTS["latent_interpolation"], _Host("paper", error), _session(4)
+    part.before_queries(host, session)
+    assert host.calls == [("fit", ("train", "heldout"))] and session.notes["latent_interpolation"]["ready"] is synthesized
+    part.after_answers(host, session)
+    assert (("synthesize", 4) in host.calls) is synthesized and session.deferred == []
+    assert session.stats["synthesis_skipped"] == (0.0 if synthesized else 1.0) and host.synthesized in session.sources
+    assert host.synthesized.last_stats == {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0}
+
+
+@pytest.mark.parametrize(("error", "synthesized"), [(0.25, True), (0.2500001, False)])
+def test_the_trained_judge_defers_fit_and_synthesis_until_after_the_training(error, synthesized):
+    part, host, session = PARTS["latent_interpolation"], _Host("trained", error), _session(4)
+    part.before_queries(host, session)
+    assert host.calls == [] and session.notes["latent_interpolation"] == {"vae_data": ("train", "heldout"), "ready": False}
+    part.after_answers(host, session)
+    assert host.calls == [] and len(session.deferred) == 1
+    out = session.deferred[0]()
+    assert host.calls[0] == ("fit", ("train", "heldout")) and (("synthesize", 4) in host.calls) is synthesized
+    assert out.get("synthesis_skipped", 0.0) == (0.0 if synthesized else 1.0)
+
+
+def test_without_answers_or_a_vae_nothing_is_synthesized():
+    part = PARTS["latent_interpolation"]
+    host, session = _Host("paper", 0.1), _session(0)  # every query skipped
+    part.before_queries(host, session)
+    part.after_answers(host, session)
+    assert ("synthesize", 0) not in host.calls and session.stats["synthesis_skipped"] == 0.0
+    out = session.deferred[0]()  # the VAE is still fitted on the new segments
+    assert "synthesis_skipped" not in out and [c[0] for c in host.calls] == ["fit", "fit"]
+    host, session = _Host("trained", 0.1, vae=False), _session(3)
+    part.before_queries(host, session)
+    part.after_answers(host, session)
+    assert session.notes["latent_interpolation"]["vae_data"] is None and session.deferred == [] and host.calls == []
