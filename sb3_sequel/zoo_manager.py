@@ -66,8 +66,8 @@ class SequelExperimentManager(ExperimentManager):
 
     #: marks the instances that :func:`sb3_sequel.zoo.install`'s hooks pass through
     sb3_sequel_manager = True
-    #: the run directories of the experiments this class (or a :meth:`bound` copy of it) set up, oldest first
-    run_dirs: list[str] = []
+    #: the run directories of the experiments a :meth:`bound` class set up, oldest first (the base class keeps none)
+    run_dirs: tuple[str, ...] | list[str] = ()
     #: the run a :meth:`bound` class continues
     resume_plan: zoo.ResumePlan | None = None
 
@@ -89,7 +89,9 @@ class SequelExperimentManager(ExperimentManager):
         return super()._preprocess_hyperparams(zoo.checked_hyperparams(self, hyperparams))
 
     def _save_config(self, saved_hyperparams: dict[str, Any]) -> None:
-        type(self).run_dirs.append(self.save_path)
+        run_dirs = type(self).run_dirs
+        if isinstance(run_dirs, list):
+            run_dirs.append(self.save_path)
         if self.resume is None:
             zoo.save_run_files(self, saved_hyperparams, super()._save_config)
         else:  # a resumed run keeps the files it was started with
@@ -249,7 +251,7 @@ def run_experiment(arguments: dict[str, Any], resume: zoo.ResumePlan | None = No
         if hasattr(args, argument):
             kwargs[name] = getattr(args, argument)
     kwargs["uuid_str"] = ""
-    manager = SequelExperimentManager(args, resume=resume, **kwargs)
+    manager = SequelExperimentManager.bound(resume)(args, **kwargs)
     results = manager.setup_experiment()
     if results is None:
         raise ValueError("run_experiment runs one experiment; a hyperparameter search (-optimize) is not resumed")
