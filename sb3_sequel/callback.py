@@ -1,4 +1,10 @@
-"""PreferenceCallback: the SB3 side of the feedback loop (hooks, replay relabelling, logging, run files)."""
+"""PreferenceCallback: the SB3 side of the feedback loop (hooks, replay relabelling, logging, run files).
+
+The sessions themselves are :class:`~sb3_sequel.learner.PreferenceLearner`'s; the settings are
+:class:`~sb3_sequel.config.PreferenceConfig`'s. The constructor keeps every setting as an explicit keyword argument
+(about a sixth of this module) rather than ``**settings``: type checkers and editors then know each one, and
+``tests/test_config.py`` checks that its defaults are the config's.
+"""
 
 from __future__ import annotations
 
