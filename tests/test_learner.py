@@ -49,6 +49,9 @@ def test_a_learner_driven_by_hand_with_numpy_segments_learns_the_reward():
         learner.add_segments(_segments(rng, 100, learner.stored_length))
         stats = learner.run_session(timestep=2000)
     assert learner.labels_left == 0 and learner.n_sessions == 3 and stats["eval_accuracy"] > 0.8
+    # the session's own accounting: evaluation, then training, then the deferred work (none for SURF)
+    assert 0 < stats["eval_seconds"] and 0 < stats["train_seconds"] and 0 <= stats["deferred_seconds"] < 0.05
+    assert "eval_seconds" not in first and first["train_seconds"] > 0
     assert learner.dataset.arrays()["timesteps"].tolist() == [1000] * 50 + [2000] * 100
     # the published reward follows the true one (the first observation coordinate)
     obs = rng.normal(size=(500, 3)).astype(np.float32)
