@@ -547,3 +547,33 @@ def test_export_jsonl_names_every_field_and_ends_each_line(tmp_path):
     assert (row["timestep"], row["session"], row["time"]) == (300, 3, 1.7e9 + 1)
     assert sorted(row["seg0"]) == ["actions", "mask", "obs", "rewards"]
     assert Path(PreferenceDataset(5, 3, 2, SPACES).export(tmp_path / "none.jsonl")).read_text() == ""
+
+
+def test_info_counts_labels_teachers_sessions_and_the_time_span():
+    rng = np.random.default_rng(3)
+    ds = PreferenceDataset(5, 3, 2, SPACES, crop_window=1)
+    empty = ds.info()
+    assert empty["n_queries"] == 0 and empty["labels"] == {"seg0_preferred": 0, "seg1_preferred": 0, "equal": 0}
+    assert (empty["first_answer"], empty["last_answer"], empty["sessions"], empty["teachers"]) == (None, None, [], {})
+    ds.add(make_segments(rng, 3), make_segments(rng, 3), np.array([0.0, 1.0, 1.0]), teacher="human:web",
+           timestep=10, session=4, times=np.array([20.0, 30.0, 25.0]))  # fmt: skip
+    ds.add(make_segments(rng, 4), make_segments(rng, 4), np.array([0.5, 0.0, 0.0, 0.0]), teacher="scripted:oracle",
+           timestep=20, session=2, times=np.array([12.0, 40.0, 13.0, 14.0]))  # fmt: skip
+    info = ds.info()
+    assert info == {
+        "n_queries": 7,
+        "segment_length": 3,
+        "stored_length": 5,
+        "crop_window": 1,
+        "obs_dim": 3,
+        "act_dim": 2,
+        "labels": {"seg0_preferred": 4, "seg1_preferred": 2, "equal": 1},
+        "teachers": {"human:web": 3, "scripted:oracle": 4},
+        "sessions": [2, 4],
+        "first_answer": 12.0,
+        "last_answer": 40.0,
+        "has_render_states": False,
+        "spaces": SPACES,
+    }
+    json.dumps(info)  # JSON-able as documented
+    assert make_dataset(4, states=True).info()["has_render_states"] is True

@@ -152,8 +152,10 @@ def test_concat_batches_joins_sources_along_the_batch_and_fills_missing_weights_
     def batch(n, weights=None, valid=False):
         f = torch.arange(2 * n * 4 * 3, dtype=torch.float32).view(2, n, 4, 3) + 100 * n
         m = torch.ones(2, n, 4)
-        v = torch.full((2, n, 4), 0.5) if valid else None
-        return PairBatch(f, m, f + 1, m.clone(), torch.full((2, n), float(n % 2)), weights, v, v)
+        m[:, :, -1] = 0.0 if n == 3 else 0.75  # masks that differ between sources and between σ0 and σ1
+        v0 = torch.full((2, n, 4), 0.5) if valid else None
+        v1 = torch.full((2, n, 4), 0.25) if valid else None
+        return PairBatch(f, m, f + 1, m * 0.5, torch.full((2, n), float(n % 2)), weights, v0, v1)
 
     one = batch(3)
     assert concat_batches([one]) is one
@@ -164,5 +166,8 @@ def test_concat_batches_joins_sources_along_the_batch_and_fills_missing_weights_
     torch.testing.assert_close(out.f1, torch.cat([a.f1, b.f1], dim=1))
     torch.testing.assert_close(out.labels, torch.cat([a.labels, b.labels], dim=1))
     torch.testing.assert_close(out.weights, torch.cat([a.weights, torch.ones(2, 2)], dim=1))
+    torch.testing.assert_close(out.m0, torch.cat([a.m0, b.m0], dim=1))
+    torch.testing.assert_close(out.m1, torch.cat([a.m1, b.m1], dim=1))
     torch.testing.assert_close(out.v0, torch.cat([a.v0, torch.ones(2, 2, 4)], dim=1))  # a mask-shaped fill
+    torch.testing.assert_close(out.v1, torch.cat([a.v1, torch.ones(2, 2, 4)], dim=1))
     assert concat_batches([batch(3), batch(2)]).weights is None and concat_batches([batch(3), batch(2)]).v1 is None

@@ -1,0 +1,175 @@
+"""Does a smaller reward ensemble predict fresh preferences as well? A paired comparison inside one run.
+
+One PPO run per (env, seed) learns from preferences (scripted oracle, plain preference PPO, the paper's schedule:
+50 queries every 20,000 steps). Its reward model (the *driver*, which the env pays) is one ensemble profile; a
+*shadow* model of the other profile is trained after every session on exactly the same D_l, with the same session
+budget rule. At the start of every session both are judged on the same ``--eval-queries`` pairs drawn uniformly from
+the segments recorded since the previous session (queries no model has seen: the loop's ``eval_accuracy``), so the
+difference of the two accuracies is paired: same data, same pairs, same labels. The driver alternates with the seed
+(even seeds: ``default`` drives) so that neither profile is measured only on the behaviour it produced.
+
+Profiles: ``default`` = SURF's 3 × 3×256, batch 128, ≤ 100 steps per session; ``cpu`` = 3 × 3×64, batch 64, ≤ 50
+steps. Also reported: the seconds each profile's training took, and its per-step inference cost for one row.
+
+    python benchmarks/ensemble_size.py --envs Hopper-v5 Walker2d-v5 HalfCheetah-v5 --seeds 0 1 2 --timesteps 120000
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import statistics
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, RewardModel
+from sb3_sequel.selection import random_pairs
+from sb3_sequel.trainer import RewardTrainer
+
+PROFILES: dict[str, dict[str, Any]] = {
+    "default": {"hidden_sizes": (256, 256, 256), "reward_batch_size": 128, "max_reward_steps": 100},
+    "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
+}
+
+
+class ShadowCallback(PreferenceCallback):
+    """The loop, plus a shadow reward model of another profile trained on the same D_l after every session."""
+
+    def __init__(self, shadow_profile: dict[str, Any], eval_pairs: int, rows: list[dict[str, Any]], **kwargs: Any):
+        super().__init__(**kwargs)
+        self.shadow_profile = shadow_profile
+        self.eval_pairs = eval_pairs
+        self.rows = rows
+        self.shadow: RewardModel | None = None
+        self.shadow_seconds = 0.0
+        self.rng = np.random.default_rng(12345)
+
+    def run_session(self) -> dict[str, float]:
+        learner = self.learner
+        driver = learner.reward_model
+        row: dict[str, Any] = {"timesteps": self.num_timesteps, "labels": learner.labels_used}
+        if driver is not None and driver.n_updates > 0 and self.shadow is not None:
+            segments = learner.fresh_segments().window(learner.margin, learner.segment_length)
+            i, j = random_pairs(len(segments), self.eval_pairs, self.rng)
+            labels = learner.oracle.label(segments[i], segments[j])
+            row["driver_accuracy"] = driver.accuracy(segments[i], segments[j], labels)
+            row["shadow_accuracy"] = self.shadow.accuracy(segments[i], segments[j], labels)
+            row["fresh_segments"] = len(segments)
+            self.rows.append(row)
+        start = time.perf_counter()
+        stats = super().run_session()
+        row["driver_seconds"] = time.perf_counter() - start
+        self._train_shadow()
+        return stats
+
+    def _train_shadow(self) -> None:
+        learner = self.learner
+        driver = learner.reward_model
+        assert driver is not None
+        profile = self.shadow_profile
+        if self.shadow is None:
+            self.shadow = RewardModel(driver.obs_dim, driver.act_dim, n_members=driver.n_members,
+                                      hidden_sizes=profile["hidden_sizes"], batch_size=profile["reward_batch_size"],
+                                      lr=self.config.reward.reward_lr, seed=self.config.run.seed + 1)  # fmt: skip
+        trainer = RewardTrainer(self.shadow, learner.segment_length, learner.margin, self.config.reward.reward_epochs,
+                                max_steps=profile["max_reward_steps"])  # fmt: skip
+        start = time.perf_counter()
+        trainer.train(learner.labeled_pairs(), [])
+        self.shadow_seconds += time.perf_counter() - start
+
+
+def inference_us(profile: dict[str, Any], obs_dim: int, act_dim: int, repeats: int = 2000) -> float:
+    snapshot = RewardModel(obs_dim, act_dim, hidden_sizes=profile["hidden_sizes"], seed=0).publish()
+    obs, act = np.zeros((1, obs_dim), np.float32), np.zeros((1, act_dim), np.float32)
+    for _ in range(100):
+        snapshot.predict(obs, act)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        snapshot.predict(obs, act)
+    return (time.perf_counter() - start) / repeats * 1e6
+
+
+def run(env_id: str, seed: int, timesteps: int, eval_pairs: int, folder: str) -> list[dict[str, Any]]:
+    driver_name = "default" if seed % 2 == 0 else "cpu"
+    shadow_name = "cpu" if driver_name == "default" else "default"
+    rows: list[dict[str, Any]] = []
+    env = VecNormalize(PreferenceRewardWrapper(make_vec_env(env_id, n_envs=8, seed=seed)))
+    callback = ShadowCallback(PROFILES[shadow_name], eval_pairs, rows, teacher="oracle", seed=seed, verbose=0,
+                              background_training=False, save_path=folder, **PROFILES[driver_name])  # fmt: skip
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=256, seed=seed, verbose=0,
+                learning_rate=lambda progress: 3e-4 * progress)  # fmt: skip
+    model.learn(timesteps, callback=callback)
+    for row in rows:
+        row.update(env=env_id, seed=seed, driver=driver_name, shadow=shadow_name)
+        row["default_accuracy"] = row["driver_accuracy"] if driver_name == "default" else row["shadow_accuracy"]
+        row["cpu_accuracy"] = row["driver_accuracy"] if driver_name == "cpu" else row["shadow_accuracy"]
+    driver_train = sum(h.get("train_seconds", 0.0) for h in callback.history)
+    for row in rows:
+        row[f"{driver_name}_train_seconds_total"] = round(driver_train, 2)
+        row[f"{shadow_name}_train_seconds_total"] = round(callback.shadow_seconds, 2)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", nargs="+", default=["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--timesteps", type=int, default=120_000)
+    parser.add_argument("--eval-queries", type=int, default=1000)
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "ensemble_size"))
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    os.makedirs(args.out, exist_ok=True)
+    all_rows: list[dict[str, Any]] = []
+    keys = ["env", "seed", "driver", "shadow", "timesteps", "labels", "fresh_segments", "default_accuracy",
+            "cpu_accuracy", "default_train_seconds_total", "cpu_train_seconds_total"]  # fmt: skip
+    for env_id in args.envs:
+        for seed in args.seeds:
+            folder = os.path.join(args.out, "runs", f"{env_id}-{seed}")
+            rows = run(env_id, seed, args.timesteps, args.eval_queries, folder)
+            all_rows += rows
+            print({k: rows[-1].get(k) for k in keys} if rows else (env_id, seed, "no evaluated session"), flush=True)
+            with open(os.path.join(args.out, "ensemble_size.csv"), "w", newline="") as f:
+                w = csv.DictWriter(f, keys, extrasaction="ignore")
+                w.writeheader()
+                w.writerows(all_rows)
+    env0 = make_vec_env(args.envs[0], n_envs=1)
+    obs_dim, act_dim = env0.observation_space.shape[0], env0.action_space.shape[0]
+    lines = [
+        "Command: `python benchmarks/ensemble_size.py " + " ".join(argv if argv is not None else sys.argv[1:]) + "`",
+        "",
+        "Accuracy on fresh uniformly drawn pairs (ties left out), both profiles on the same pairs; difference = cpu - default.",
+        "",
+        "| env | sessions judged | default accuracy (mean) | cpu accuracy (mean) | difference: mean [min, max] over sessions |",
+        "|---|---|---|---|---|",
+    ]
+    for env_id in args.envs:
+        rows = [r for r in all_rows if r["env"] == env_id]
+        if not rows:
+            continue
+        d = [r["cpu_accuracy"] - r["default_accuracy"] for r in rows]
+        lines.append(
+            f"| {env_id} | {len(rows)} ({len(args.seeds)} seeds) | {statistics.mean(r['default_accuracy'] for r in rows):.3f} "
+            f"| {statistics.mean(r['cpu_accuracy'] for r in rows):.3f} | {statistics.mean(d):+.3f} [{min(d):+.3f}, {max(d):+.3f}] |"
+        )
+    d_all = [r["cpu_accuracy"] - r["default_accuracy"] for r in all_rows]
+    if d_all:
+        lines += ["", f"All sessions: mean difference {statistics.mean(d_all):+.4f} over {len(d_all)} paired sessions."]
+    lines += ["", f"Per-step inference, one row ({args.envs[0]}, obs {obs_dim} + act {act_dim}):"]
+    for name, profile in PROFILES.items():
+        lines.append(f"- {name} ({'x'.join(map(str, profile['hidden_sizes']))}): {inference_us(profile, obs_dim, act_dim):.1f} us")
+    with open(os.path.join(args.out, "ensemble_size.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
