@@ -18,11 +18,12 @@ what YAML files, ``--pref`` and checkpoints hold::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import operator
 import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from sb3_sequel.augment.registry import AUGMENTATIONS, SWITCHES, AugmentationPart, default_tau, resolve_parts
 from sb3_sequel.selection import SELECTION_METHODS
@@ -235,39 +236,79 @@ class AugmentationConfig:
         return self.crop_window if any(part.needs_margin for part in self.parts) else 0
 
 
+#: The reward ensemble's sizes, by ``reward_profile``: SURF's (and PEBBLE's / B-Pref's) ensemble, and one sized for
+#: CPUs whose accuracy on fresh queries matches it (``benchmarks/ensemble_size.py``, README "Choosing the reward
+#: ensemble") at a fifth of the per-step inference and a seventh of the training time on a CPU core.
+REWARD_PROFILES: dict[str, dict[str, Any]] = {
+    "surf": {"hidden_sizes": (256, 256, 256), "reward_batch_size": 128, "max_reward_steps": 100},
+    "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
+}
+
+
 @dataclass(frozen=True)
 class RewardConfig:
     """The reward ensemble and its training per session.
 
     :param n_members: reward ensemble size
-    :param hidden_sizes: hidden widths of each reward network
+    :param reward_profile: the sizes ``hidden_sizes``, ``reward_batch_size`` and ``max_reward_steps`` take when they
+        are None: ``"surf"`` (SURF's 3 × 3×256, batch 128, ≤ 100 steps a session), ``"cpu"`` (3 × 3×64, batch 64,
+        ≤ 50 steps) or ``"auto"``: ``"surf"`` when ``device`` is a GPU, ``"cpu"`` on a CPU (the default
+        ``device="cpu"``). The env pays the reward model at every step, where a 3×256 ensemble costs a CPU ~5× the
+        time of a 3×64 one, with the same accuracy on fresh queries (see :data:`REWARD_PROFILES`)
+    :param hidden_sizes: hidden widths of each reward network (None: the profile's)
     :param reward_lr: Adam learning rate of the reward model
-    :param reward_batch_size: labeled pairs per reward gradient step
+    :param reward_batch_size: labeled pairs per reward gradient step (None: the profile's)
     :param reward_epochs: passes over D_l per session (SURF/PEBBLE: 50), stopped early once the training accuracy
         reaches 97%
     :param max_reward_steps: cap on reward gradient steps per session: it bounds the wall-clock cost of a session
-        (one step of the default 3 × 3×256 ensemble on 128 pairs of 50 steps takes ~0.5 s on one CPU core, ~5× that
-        with μ = 4 unlabeled pairs per labeled one)
+        (one step of a 3 × 3×256 ensemble on 128 pairs of 50 steps takes ~0.5 s on one CPU core, ~5× that with μ = 4
+        unlabeled pairs per labeled one); None: the profile's
     """
 
     n_members: int = 3
-    hidden_sizes: tuple[int, ...] = (256, 256, 256)
+    reward_profile: str = "auto"
+    hidden_sizes: tuple[int, ...] | None = None
     reward_lr: float = 3e-4
-    reward_batch_size: int = 128
+    reward_batch_size: int | None = None
     reward_epochs: float = 50.0
-    max_reward_steps: int = 100
+    max_reward_steps: int | None = None
 
     def __post_init__(self) -> None:
         check_range("n_members", self.n_members, 1, None, integer=True)
+        check_choice("reward_profile", self.reward_profile, ["auto", *REWARD_PROFILES])
         check_range("reward_lr", self.reward_lr, 0.0, None, low_inclusive=False, finite=True)
-        check_range("reward_batch_size", self.reward_batch_size, 1, None, integer=True)
         check_range("reward_epochs", self.reward_epochs, 0.0, None, low_inclusive=False, finite=True)
-        check_range("max_reward_steps", self.max_reward_steps, 1, None, integer=True)
-        _set(self, "hidden_sizes", check_sizes("hidden_sizes", self.hidden_sizes))
-        for name in ("n_members", "reward_batch_size", "max_reward_steps"):
-            _set(self, name, int(getattr(self, name)))
+        for name in ("reward_batch_size", "max_reward_steps"):
+            if getattr(self, name) is not None:
+                check_range(name, getattr(self, name), 1, None, integer=True)
+                _set(self, name, int(getattr(self, name)))
+        if self.hidden_sizes is not None:
+            _set(self, "hidden_sizes", check_sizes("hidden_sizes", self.hidden_sizes))
+        _set(self, "n_members", int(self.n_members))
         _set(self, "reward_lr", float(self.reward_lr))
         _set(self, "reward_epochs", float(self.reward_epochs))
+
+    def profile_for(self, device: Any) -> str:
+        """The profile ``reward_profile`` names on ``device`` (``"auto"``: ``"surf"`` on a GPU, ``"cpu"`` on a CPU)."""
+        if self.reward_profile != "auto":
+            return self.reward_profile
+        return "cpu" if resolve_device(device).type == "cpu" else "surf"
+
+    def sizes_for(self, device: Any) -> RewardSizes:
+        """``hidden_sizes``, ``reward_batch_size`` and ``max_reward_steps`` as used on ``device``: each as given,
+        or the profile's where None."""
+        name = self.profile_for(device)
+        profile = REWARD_PROFILES[name]
+        return RewardSizes(name, **{k: profile[k] if getattr(self, k) is None else getattr(self, k) for k in profile})
+
+
+class RewardSizes(NamedTuple):
+    """The reward ensemble's sizes as used (:meth:`RewardConfig.sizes_for`)."""
+
+    profile: str
+    hidden_sizes: tuple[int, ...]
+    reward_batch_size: int
+    max_reward_steps: int
 
 
 @dataclass(frozen=True)
@@ -410,6 +451,12 @@ class PreferenceConfig:
             raise KeyError(f"{name!r} is no setting of a preference run")
         return getattr(getattr(self, GROUP_OF[name]), name)
 
+    @functools.cached_property
+    def reward_sizes(self) -> RewardSizes:
+        """``hidden_sizes``, ``reward_batch_size`` and ``max_reward_steps`` as the reward model uses them on
+        ``device`` (:meth:`RewardConfig.sizes_for`)."""
+        return self.reward.sizes_for(self.run.device)
+
     def check_episode_limit(self, limit: int | None, env_id: str | None) -> None:
         """Refuse stored segments longer than an episode of the env (see :func:`check_episode_limit`)."""
         check_episode_limit(self.stored_length, self.stored_margin, limit, env_id)
@@ -440,7 +487,11 @@ def check_episode_limit(stored_length: int, margin: int, limit: int | None, env_
 
 #: settings read back as they are used, where they differ from the value given: τ's default resolved, the crop
 #: margin 0 while no part needs one
-RESOLVED = {"tau": "augmentation.effective_tau", "crop_window": "stored_margin"}
+RESOLVED = {
+    "tau": "augmentation.effective_tau",
+    "crop_window": "stored_margin",
+    **{name: f"reward_sizes.{name}" for name in REWARD_PROFILES["surf"]},
+}
 
 
 def _setting_attribute(name: str) -> property:

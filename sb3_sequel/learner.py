@@ -203,14 +203,14 @@ class PreferenceLearner:
             self.holdout = dataset._like()
         if self.reward_model is None:
             if reward_model is None:
-                reward = config.reward
+                reward, sizes = config.reward, config.reward_sizes
                 reward_model = RewardModel(
                     self.obs_dim,  # type: ignore[arg-type]
                     self.act_dim,  # type: ignore[arg-type]
                     reward.n_members,
-                    reward.hidden_sizes,
+                    sizes.hidden_sizes,
                     reward.reward_lr,
-                    reward.reward_batch_size,
+                    sizes.reward_batch_size,
                     seed=config.run.seed,
                     device=config.run.device,
                     space_description=space_description,
@@ -438,7 +438,7 @@ class PreferenceLearner:
         mu, lambda_u = config.augmentation.mu, config.augmentation.lambda_u
         l, w = self.segment_length, self.margin
         if epochs is None:
-            epochs_cap = (config.reward.reward_epochs, config.reward.max_reward_steps)
+            epochs_cap = (config.reward.reward_epochs, config.reward_sizes.max_reward_steps)
             trainer = RewardTrainer(model, l, w, *epochs_cap, mu=mu, lambda_u=lambda_u)
         else:
             batch = model.batch_size if sources else min(model.batch_size, len(labeled))

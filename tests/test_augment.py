@@ -205,6 +205,30 @@ def test_interpolation_stores_pairs_up_to_the_first_below_tau_in_the_labels_dire
     assert stats["zeta_reached"] == pytest.approx((0.1 + 0.0) / 2)
 
 
+def test_only_equal_preferences_synthesize_nothing_with_the_shapes_of_the_input():
+    f0, f1 = np.zeros((2, 3, 4), np.float32), np.ones((2, 3, 4), np.float32)
+    m = np.ones((2, 3), np.float32)
+    pairs, stats, confidence = synthesize(_LineVAE(), _KnownModel(), f0, m, f1, m, [0.5, 0.5], tau=0.9, delta=0.025,
+                                          return_confidence=True)  # fmt: skip
+    assert len(pairs) == 0 and len(confidence) == 0
+    assert [tuple(t.shape) for t in (pairs.f0, pairs.m0, pairs.f1, pairs.m1, pairs.labels)] == [
+        (0, 3, 4), (0, 3), (0, 3, 4), (0, 3), (0,)
+    ]  # fmt: skip
+    assert stats == {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0}
+
+
+def test_the_block_and_chunk_sizes_change_only_how_the_steps_are_batched():
+    f0, f1 = np.zeros((3, 3, 1), np.float32), np.ones((3, 3, 1), np.float32)
+    m = np.ones((3, 3), np.float32)
+    labels = np.array([1.0, 0.0, 1.0], np.float32)
+    ref, _ = synthesize(_LineVAE(), _KnownModel(), f0, m, f1, m, labels, tau=0.9, delta=0.025)
+    for block, chunk in ((1, 1), (3, 2), (19, 4096)):
+        other, _ = synthesize(_LineVAE(), _KnownModel(), f0, m, f1, m, labels, tau=0.9, delta=0.025, block=block,
+                              chunk=chunk)  # fmt: skip
+        key = lambda p: sorted(zip(p.labels.tolist(), p.f0[:, 0, 0].tolist()))  # noqa: E731
+        assert key(other) == key(ref), (block, chunk)
+
+
 def test_interpolation_never_reaches_one_half_when_always_confident():
     conf = np.full((2, 19), 0.99)
     assert steps_to_keep(conf, 0.9).tolist() == [19, 19]
@@ -218,6 +242,27 @@ def test_synthesized_pool_is_a_bounded_fifo():
         pool.add(PairTensors(f, torch.ones(2, 3), f.clone(), torch.ones(2, 3), torch.ones(2)))
     assert len(pool) == 5
     assert pool.pairs.f0[:, 0, 0].tolist() == [0.0, 1.0, 1.0, 2.0, 2.0]
+    # every tensor is cut the same way (f1 was built as a copy of f0)
+    for name in ("f1", "m0", "m1", "labels"):
+        assert getattr(pool.pairs, name).shape[0] == 5, name
+    assert pool.pairs.f1[:, 0, 0].tolist() == [0.0, 1.0, 1.0, 2.0, 2.0]
+    # one pair at a time: into an empty pool, then beside a single one; an empty batch changes nothing
+    single = SynthesizedPool(capacity=5)
+    for k in (7.0, 8.0):
+        f = torch.full((1, 3, 1), k)
+        single.add(PairTensors(f, torch.ones(1, 3), f + 1, torch.ones(1, 3), torch.zeros(1)))
+        assert single.pairs.f0[:, 0, 0].tolist() == [7.0, 8.0][: int(k) - 6]
+    single.add(PairTensors(torch.zeros(0, 3, 1), torch.ones(0, 3), torch.zeros(0, 3, 1), torch.ones(0, 3), torch.zeros(0)))
+    assert single.pairs.f1[:, 0, 0].tolist() == [8.0, 9.0]
+    # a pool of one pair still gives batches (of that pair)
+    from sb3_sequel import RewardModel
+
+    one = SynthesizedPool(capacity=5)
+    f = torch.full((1, 3, 1), 4.0)
+    one.add(PairTensors(f, torch.ones(1, 3), f + 1, torch.ones(1, 3), torch.ones(1)))
+    batch = one.batch(RewardModel(1, 0, hidden_sizes=[4], seed=0), 6)
+    assert tuple(batch.f0.shape) == (3, 6, 3, 1) and (batch.f0 == 4.0).all() and (batch.f1 == 5.0).all()
+    assert SynthesizedPool(capacity=5).batch(RewardModel(1, 0, hidden_sizes=[4], seed=0), 6) is None
 
 
 @pytest.mark.parametrize("augmentation", ["surf", "sequel"])

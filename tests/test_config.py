@@ -100,3 +100,29 @@ def test_zoo_checks_entries_without_building_a_callback(monkeypatch):
         "lambda_u",
         "delta",
     }
+
+
+def test_the_reward_ensemble_is_sized_by_its_profile_and_auto_follows_the_device(monkeypatch):
+    import torch
+
+    import sb3_sequel.config as config_module
+
+    cpu = PreferenceConfig.from_flat()
+    assert cpu.reward.hidden_sizes is None and cpu.reward.reward_profile == "auto"  # held as given
+    assert tuple(cpu.reward_sizes) == ("cpu", (64, 64, 64), 64, 50)
+    surf = PreferenceConfig.from_flat(reward_profile="surf")
+    assert tuple(surf.reward_sizes) == ("surf", (256, 256, 256), 128, 100)
+    # a size given explicitly wins over the profile's, the others stay the profile's
+    mixed = PreferenceConfig.from_flat(reward_profile="surf", hidden_sizes=[32, 32], max_reward_steps=7)
+    assert tuple(mixed.reward_sizes) == ("surf", (32, 32), 128, 7)
+    # "auto" on a GPU is SURF's ensemble (the device check itself is what a CUDA machine would answer)
+    monkeypatch.setattr(config_module, "resolve_device", lambda device: torch.device("cuda", 0))
+    assert PreferenceConfig.from_flat().reward.sizes_for("cuda").profile == "surf"
+    monkeypatch.undo()
+    # the callback builds its reward model with the sizes in use, and reports them as its settings
+    cb = PreferenceCallback(save_path=None, verbose=0)
+    assert (cb.hidden_sizes, cb.reward_batch_size, cb.max_reward_steps) == ((64, 64, 64), 64, 50)
+    cb.learner.build(3, 2)
+    assert (cb.learner.reward_model.hidden_sizes, cb.learner.reward_model.batch_size) == ((64, 64, 64), 64)
+    with pytest.raises(ValueError, match=r"reward_profile must be one of \['auto', 'surf', 'cpu'\], got 'big'"):
+        PreferenceCallback(reward_profile="big", save_path=None)
