@@ -56,6 +56,7 @@ def _callback_run(algo, method, tmp_path):
     cb = PreferenceCallback(
         augmentation=method, max_feedback=60, queries_per_session=20, feedback_freq=256, segment_length=20,
         hidden_sizes=[16], eval_queries=50, min_segments=5, max_reward_steps=40, reward_lr=3e-3, reward_epochs=40,
+        reward_batch_size=128,  # the golden values were written with this batch (the default before reward_profile)
         vae_max_steps=8, vae_epochs=2,
         vae_max_error=1e9, background_training=False, save_path=tmp_path / method, seed=0, verbose=0,
     )  # fmt: skip
