@@ -12,8 +12,9 @@ Configurations, all PPO (seed 0, one torch thread) on Hopper-v5 for the same tim
 ``--ppo sb3`` is SB3's PPO defaults (one env, n_steps 2048, batch 64, 10 epochs), ``--ppo fast`` the settings of
 ``hyperparams/ppo_fast.yml`` (8 envs × 256 steps, batch 256, lin_3e-4, VecNormalize). The callback keeps the
 paper's schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with the reward ensemble of
-``--profile``: ``default`` (the library's: SURF's 3 × 3×256, batch 128, ≤ 100 steps per session) or ``cpu``
-(3 × 3×64, batch 64, ≤ 50 steps: hyperparams/*.yml and the benchmark suites). Every configuration runs
+``--profile``: ``default`` (the library's defaults: ``reward_profile="auto"``, i.e. ``cpu`` on a CPU), ``cpu``
+(3 × 3×64, batch 64, ≤ 50 steps: hyperparams/*.yml and the benchmark suites) or ``surf`` (SURF's 3 × 3×256,
+batch 128, ≤ 100 steps per session). Every configuration runs
 ``--repeats`` times, interleaved (plain, loop_none, ..., plain, loop_none, ...), and the table reports the median
 wall time and its ratio to plain PPO's median, with the loop's own accounting summed over its sessions: time the
 agent waited for a session (``session``), evaluation on fresh queries (``eval``), reward training (``train``: in
@@ -42,6 +43,7 @@ from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, ScriptedTeac
 CONFIGS = ("plain", "wrapper", "loop_none", "loop_surf", "loop_sequel")
 PROFILES = {
     "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
+    "surf": {"reward_profile": "surf"},
     "default": {},
 }
 #: PPO settings: SB3's defaults, or hyperparams/ppo_fast.yml's

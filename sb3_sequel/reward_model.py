@@ -15,6 +15,7 @@ reward, only by what the labels said about segments that end in a fall (REFERENC
 
 from __future__ import annotations
 
+import copy
 import io
 import math
 import os
@@ -378,9 +379,11 @@ class RewardModel:
 
     @classmethod
     def from_state(cls, state: dict[str, Any], device: str | torch.device = "cpu") -> RewardModel:
+        """The model :meth:`state` describes, sharing no tensor with it (Adam's ``load_state_dict`` keeps the moment
+        tensors it is given: a model built from a live model's state would otherwise move both models' moments)."""
         model = cls(**state["config"], device=device)
         model.ensemble.load_state_dict(state["ensemble"])
-        model.optimizer.load_state_dict(state["optimizer"])
+        model.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         model.generator.set_state(state["generator"])
         model.n_updates = int(state["n_updates"])
         model.publish()

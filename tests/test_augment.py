@@ -215,6 +215,8 @@ def test_only_equal_preferences_synthesize_nothing_with_the_shapes_of_the_input(
         (0, 3, 4), (0, 3), (0, 3, 4), (0, 3), (0,)
     ]  # fmt: skip
     assert stats == {"synthesized_pairs": 0.0, "synthesized_per_query": 0.0, "zeta_reached": 0.0}
+    two = synthesize(_LineVAE(), _KnownModel(), f0, m, f1, m, [0.5, 0.5], tau=0.9, delta=0.025)
+    assert len(two) == 2 and len(two[0]) == 0  # no confidence unless asked for
 
 
 def test_the_block_and_chunk_sizes_change_only_how_the_steps_are_batched():

@@ -170,3 +170,104 @@ def test_chunked_prediction_covers_every_row_once_whatever_the_chunk(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a torch file")
     with pytest.raises(ValueError, match=r"junk\.pt is not a readable sb3-sequel reward model"):
         RewardModel.load(tmp_path / "junk.pt")
+
+
+def test_members_start_from_uniform_weights_within_one_over_sqrt_fan_in():
+    model = RewardModel(30, 2, n_members=3, hidden_sizes=(64,), seed=0)
+    for layer, fan_in in zip(model.ensemble.layers, (32, 64)):
+        bound = 1 / math.sqrt(fan_in)
+        for p in (layer.weight.detach(), layer.bias.detach()):
+            assert float(p.abs().max()) <= bound
+            if p.numel() >= 100:  # the whole interval is used
+                assert float(p.max()) > 0.8 * bound and float(p.min()) < -0.8 * bound
+        assert abs(float(layer.weight.detach().mean())) < 0.1 * bound
+    assert torch.equal(model.ensemble.absorbing_logit, torch.zeros(3))  # absorbing reward 0 at the start
+
+
+def test_one_batch_for_all_members_and_one_batch_per_member_give_the_same_rewards():
+    model = RewardModel(3, 1, n_members=2, hidden_sizes=(8, 8), seed=0)
+    ens = model.ensemble
+    x = torch.randn(5, 4)
+    torch.testing.assert_close(ens(x), ens(x.expand(2, 5, 4).contiguous()))
+    # segment returns: (M, N, L, D) gives member m the returns of its own batch
+    f = torch.randn(2, 3, 6, 4)
+    mask = torch.ones(2, 3, 6)
+    mask[:, :, 4:] = 0.0
+    per_member = ens.segment_returns(f, mask)
+    for m in range(2):
+        torch.testing.assert_close(per_member[m], ens.segment_returns(f[m], mask[m])[m])
+    # steps outside a crop (valid = 0) count for nothing, absorbing ones included
+    valid = torch.ones(3, 6)
+    valid[:, :2] = 0.0
+    r = ens(f[0].reshape(18, 4)).reshape(2, 3, 6)
+    r_abs = ens.absorbing_reward().view(2, 1)
+    expected = r[:, :, 2:4].sum(-1) + 2 * r_abs
+    torch.testing.assert_close(ens.segment_returns(f[0], mask[0], valid), expected)
+
+
+def test_logits_ignore_crop_marks_unless_both_segments_have_them():
+    from sb3_sequel.reward_model import preference_logits
+
+    model = RewardModel(3, 1, n_members=2, hidden_sizes=(8,), seed=0)
+    f0, f1 = torch.randn(4, 6, 4), torch.randn(4, 6, 4)
+    m = torch.ones(4, 6)
+    v = torch.zeros(4, 6)
+    plain = preference_logits(model.ensemble, f0, m, f1, m)
+    torch.testing.assert_close(preference_logits(model.ensemble, f0, m, f1, m, v, None), plain)
+    torch.testing.assert_close(preference_logits(model.ensemble, f0, m, f1, m, None, v), plain)
+    torch.testing.assert_close(preference_logits(model.ensemble, f0, m, f1, m, v, v), torch.zeros(2, 4))
+    r = model.ensemble.segment_returns(torch.cat([f0, f1]), torch.cat([m, m]))
+    torch.testing.assert_close(plain, r[:, 4:] - r[:, :4])  # logit = R1 - R0, σ1 preferred when positive
+
+
+def test_accuracy_leaves_ties_out_and_an_indifferent_model_predicts_the_first_segment():
+    model = RewardModel(2, 1, n_members=2, hidden_sizes=(4,), seed=0)
+    with torch.no_grad():
+        for p in model.ensemble.parameters():
+            p.zero_()  # every return 0: P = 0.5 exactly
+    rng = np.random.default_rng(0)
+    s = Segments(rng.normal(size=(4, 3, 2)).astype(np.float32), np.zeros((4, 3, 1), np.float32),
+                 np.zeros((4, 3), np.float32), np.ones((4, 3), bool))  # fmt: skip
+    assert model.accuracy(s[[0, 1]], s[[2, 3]], np.array([0.0, 1.0])) == 0.5  # P = 0.5 is not "σ1 preferred"
+    assert model.accuracy(s[[0, 1]], s[[2, 3]], np.array([0.0, 0.5])) == 1.0  # the tie is left out
+    assert math.isnan(model.accuracy(s[[0, 1]], s[[2, 3]], np.array([0.5, 0.5])))
+    np.testing.assert_array_equal(model.segment_probs(s[[0, 1]], s[[2, 3]]), np.full((2, 2), 0.5, np.float32))
+
+
+def test_a_train_step_reports_accuracy_on_decided_labels_and_the_loss_per_member():
+    from sb3_sequel.reward_model import preference_logits
+
+    model = RewardModel(2, 1, n_members=2, hidden_sizes=(8,), seed=0, lr=1e-3)
+    f0, f1 = torch.randn(2, 4, 5, 3), torch.randn(2, 4, 5, 3)
+    m = torch.ones(2, 4, 5)
+    with torch.no_grad():
+        logits = preference_logits(model.ensemble, f0, m, f1, m)
+    agree = (logits > 0).float()  # labels that agree with the model where 1, disagree where 0
+    labels = torch.tensor([[1.0, 0.5, 0.0, 0.5]]).expand(2, 4).clone()
+    labels[:, 0] = agree[:, 0]  # pair 0 agrees, pair 2 disagrees, 1 and 3 are ties
+    labels[:, 2] = 1 - agree[:, 2]
+    batch = PairBatch(f0, m, f1, m.clone(), labels)
+    expected_loss = float(bradley_terry_loss(logits, labels).sum()) / 2
+    info = model.train_step(batch)
+    assert info["train_accuracy"] == 0.5  # 1 of the 2 decided pairs per member
+    assert info["loss"] == pytest.approx(expected_loss, rel=1e-5) and "loss_unlabeled" not in info
+    assert info["loss_labeled"] == pytest.approx(expected_loss, rel=1e-5) and model.n_updates == 1
+    ties = PairBatch(f0, m, f1, m.clone(), torch.full((2, 4), 0.5))
+    assert model.train_step(ties)["train_accuracy"] == 0.0  # no decided pair: 0, not NaN
+
+
+def test_from_state_restores_the_weights_optimizer_generator_and_update_count():
+    model = RewardModel(2, 1, n_members=2, hidden_sizes=(8,), seed=0, lr=1e-3, batch_size=4)
+    f = torch.randn(2, 4, 5, 3)
+    m = torch.ones(2, 4, 5)
+    batch = PairBatch(f, m, f.flip(1), m.clone(), torch.ones(2, 4))
+    model.train_step(batch)
+    model.member_indices(10, 4)
+    again = RewardModel.from_state(model.state())
+    assert again.n_updates == 1 and again.batch_size == 4 and again.lr == 1e-3
+    assert torch.equal(again.member_indices(10, 4), model.member_indices(10, 4))  # the draws go on identically
+    model.train_step(batch)
+    again.train_step(batch)  # the same Adam state: the same next step
+    for a, b in zip(model.ensemble.parameters(), again.ensemble.parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert again.snapshot.version == 1  # published as loaded, before the extra step
