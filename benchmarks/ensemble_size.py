@@ -37,6 +37,8 @@ from sb3_sequel.trainer import RewardTrainer
 PROFILES: dict[str, dict[str, Any]] = {
     "default": {"hidden_sizes": (256, 256, 256), "reward_batch_size": 128, "max_reward_steps": 100},
     "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
+    # the cpu width with SURF's batch and step budget: is a gap in accuracy the width's or the training budget's?
+    "cpu_surf_budget": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 128, "max_reward_steps": 100},
 }
 
 
@@ -97,9 +99,11 @@ def inference_us(profile: dict[str, Any], obs_dim: int, act_dim: int, repeats: i
     return (time.perf_counter() - start) / repeats * 1e6
 
 
-def run(env_id: str, seed: int, timesteps: int, eval_pairs: int, folder: str) -> list[dict[str, Any]]:
-    driver_name = "default" if seed % 2 == 0 else "cpu"
-    shadow_name = "cpu" if driver_name == "default" else "default"
+def run(env_id: str, seed: int, timesteps: int, eval_pairs: int, folder: str,
+        profiles: tuple[str, str] = ("default", "cpu")) -> list[dict[str, Any]]:  # fmt: skip
+    first, second = profiles
+    driver_name = first if seed % 2 == 0 else second
+    shadow_name = second if driver_name == first else first
     rows: list[dict[str, Any]] = []
     env = VecNormalize(PreferenceRewardWrapper(make_vec_env(env_id, n_envs=8, seed=seed)))
     callback = ShadowCallback(PROFILES[shadow_name], eval_pairs, rows, teacher="oracle", seed=seed, verbose=0,
@@ -109,13 +113,41 @@ def run(env_id: str, seed: int, timesteps: int, eval_pairs: int, folder: str) ->
     model.learn(timesteps, callback=callback)
     for row in rows:
         row.update(env=env_id, seed=seed, driver=driver_name, shadow=shadow_name)
-        row["default_accuracy"] = row["driver_accuracy"] if driver_name == "default" else row["shadow_accuracy"]
-        row["cpu_accuracy"] = row["driver_accuracy"] if driver_name == "cpu" else row["shadow_accuracy"]
+        # columns named by role: "default" is the first profile of --profiles, "cpu" the second
+        row["default_accuracy"] = row["driver_accuracy"] if driver_name == first else row["shadow_accuracy"]
+        row["cpu_accuracy"] = row["driver_accuracy"] if driver_name == second else row["shadow_accuracy"]
+        row["profiles"] = f"{first} vs {second}"
     driver_train = sum(h.get("train_seconds", 0.0) for h in callback.history)
     for row in rows:
-        row[f"{driver_name}_train_seconds_total"] = round(driver_train, 2)
-        row[f"{shadow_name}_train_seconds_total"] = round(callback.shadow_seconds, 2)
+        row["default_train_seconds_total" if driver_name == first else "cpu_train_seconds_total"] = round(driver_train, 2)
+        row["default_train_seconds_total" if shadow_name == first else "cpu_train_seconds_total"] = round(
+            callback.shadow_seconds, 2
+        )
     return rows
+
+
+def run_bootstrap(rows: list[dict[str, Any]], n: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile interval of the mean paired difference (cpu - default), resampling whole runs."""
+    runs: dict[tuple[str, int], list[float]] = {}
+    for r in rows:
+        runs.setdefault((r["env"], int(r["seed"])), []).append(float(r["cpu_accuracy"]) - float(r["default_accuracy"]))
+    groups = list(runs.values())
+    rng = np.random.default_rng(seed)
+    means = []
+    for _ in range(n):
+        pick = rng.integers(0, len(groups), len(groups))
+        means.append(float(np.mean(np.concatenate([groups[i] for i in pick]))))
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def summarize_csv(path: str) -> None:
+    """Print the overall paired difference of a (possibly partial) ensemble_size.csv."""
+    with open(path) as f:
+        rows = [{**r, "seed": int(r["seed"]), "cpu_accuracy": float(r["cpu_accuracy"]),
+                 "default_accuracy": float(r["default_accuracy"])} for r in csv.DictReader(f)]  # fmt: skip
+    d = [r["cpu_accuracy"] - r["default_accuracy"] for r in rows]
+    low, high = run_bootstrap(rows)
+    print(f"{len(d)} paired sessions, mean difference cpu - default {np.mean(d):+.4f}, 95% interval [{low:+.4f}, {high:+.4f}]")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -124,17 +156,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--timesteps", type=int, default=120_000)
     parser.add_argument("--eval-queries", type=int, default=1000)
+    parser.add_argument("--profiles", nargs=2, default=["default", "cpu"], choices=list(PROFILES),
+                        help="the two profiles compared (columns default_* and cpu_* hold the first and the second)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "ensemble_size"))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
     all_rows: list[dict[str, Any]] = []
-    keys = ["env", "seed", "driver", "shadow", "timesteps", "labels", "fresh_segments", "default_accuracy",
+    keys = ["profiles", "env", "seed", "driver", "shadow", "timesteps", "labels", "fresh_segments", "default_accuracy",
             "cpu_accuracy", "default_train_seconds_total", "cpu_train_seconds_total"]  # fmt: skip
     for env_id in args.envs:
         for seed in args.seeds:
             folder = os.path.join(args.out, "runs", f"{env_id}-{seed}")
-            rows = run(env_id, seed, args.timesteps, args.eval_queries, folder)
+            rows = run(env_id, seed, args.timesteps, args.eval_queries, folder, tuple(args.profiles))
             all_rows += rows
             print({k: rows[-1].get(k) for k in keys} if rows else (env_id, seed, "no evaluated session"), flush=True)
             with open(os.path.join(args.out, "ensemble_size.csv"), "w", newline="") as f:
@@ -146,9 +180,11 @@ def main(argv: list[str] | None = None) -> None:
     lines = [
         "Command: `python benchmarks/ensemble_size.py " + " ".join(argv if argv is not None else sys.argv[1:]) + "`",
         "",
-        "Accuracy on fresh uniformly drawn pairs (ties left out), both profiles on the same pairs; difference = cpu - default.",
+        f"Accuracy on fresh uniformly drawn pairs (ties left out), both profiles on the same pairs; difference = "
+        f"{args.profiles[1]} - {args.profiles[0]}.",
         "",
-        "| env | sessions judged | default accuracy (mean) | cpu accuracy (mean) | difference: mean [min, max] over sessions |",
+        f"| env | sessions judged | {args.profiles[0]} accuracy (mean) | {args.profiles[1]} accuracy (mean) | difference: "
+        "mean [min, max] over sessions |",
         "|---|---|---|---|---|",
     ]
     for env_id in args.envs:
@@ -162,9 +198,12 @@ def main(argv: list[str] | None = None) -> None:
         )
     d_all = [r["cpu_accuracy"] - r["default_accuracy"] for r in all_rows]
     if d_all:
-        lines += ["", f"All sessions: mean difference {statistics.mean(d_all):+.4f} over {len(d_all)} paired sessions."]
+        low, high = run_bootstrap(all_rows)
+        lines += ["", f"All sessions: mean difference {statistics.mean(d_all):+.4f} over {len(d_all)} paired sessions "
+                  f"of {len({(r['env'], r['seed']) for r in all_rows})} runs; 95% bootstrap interval over runs "
+                  f"[{low:+.4f}, {high:+.4f}] (runs resampled, since the sessions of one run are not independent)."]  # fmt: skip
     lines += ["", f"Per-step inference, one row ({args.envs[0]}, obs {obs_dim} + act {act_dim}):"]
-    for name, profile in PROFILES.items():
+    for name, profile in ((p, PROFILES[p]) for p in args.profiles):
         lines.append(f"- {name} ({'x'.join(map(str, profile['hidden_sizes']))}): {inference_us(profile, obs_dim, act_dim):.1f} us")
     with open(os.path.join(args.out, "ensemble_size.md"), "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -151,6 +151,9 @@ def test_zeta_schedule_stays_below_one_half():
     assert zeta_schedule(0.1).tolist() == pytest.approx([0.1, 0.2, 0.3, 0.4])
     with pytest.raises(ValueError, match="delta"):
         zeta_schedule(0.5)
+    with pytest.raises(ValueError, match=r"delta must be in \(0, 0.5\), got 0.0"):
+        zeta_schedule(0.0)
+    assert zeta_schedule(0.3).tolist() == [0.3]  # one step: the next, 0.6, would pass one half
 
 
 class _LineVAE:
@@ -171,6 +174,37 @@ class _KnownModel:
         zeta = np.asarray(f0[:, 0, 0])  # z0 = 0, z1 = 1 → decoded σ0 sits at ζ
         p1 = np.where(zeta <= 0.1 + 1e-6, 0.95, 0.6)
         return p1[None, :]
+
+
+class _ExactTauModel:
+    """P[σ1 ≻ σ0] = 0.75 (exactly τ below) while the decoded σ0 is at ζ ≤ ``until``, then 0.5."""
+
+    def __init__(self, until=0.1):
+        self.until = until
+
+    def preference_probs(self, f0, m0, f1, m1):
+        zeta = np.asarray(f0[:, 0, 0])
+        return np.where(zeta <= self.until + 1e-6, 0.75, 0.5).astype(np.float32)[None, :]
+
+
+@pytest.mark.parametrize("block", [1, 4])
+def test_a_confidence_of_exactly_tau_is_not_below_it(block):
+    f0, f1 = np.zeros((1, 3, 1), np.float32), np.ones((1, 3, 1), np.float32)
+    m = np.ones((1, 3), np.float32)
+    y = np.array([1.0], np.float32)
+    # confident (= τ) for ζ = 0.025 … 0.1, below at 0.125: the walk goes on through the τ steps and stops there
+    pairs, stats = synthesize(_LineVAE(), _ExactTauModel(), f0, m, f1, m, y, tau=0.75, delta=0.025, block=block)
+    np.testing.assert_allclose(pairs.f0[:, 0, 0].numpy(), [0.025, 0.05, 0.075, 0.1, 0.125], atol=1e-6)
+    assert stats["synthesized_below_tau"] == pytest.approx(1 / 5)
+    # at τ all the way: every ζ step is kept, also without the stopping pair (there is none), none below τ
+    for keep in (True, False):
+        pairs, stats = synthesize(_LineVAE(), _ExactTauModel(until=1.0), f0, m, f1, m, y, tau=0.75, delta=0.025,
+                                  block=block, keep_stopping_pair=keep)  # fmt: skip
+        assert len(pairs) == 19 and stats["synthesized_below_tau"] == 0.0, keep
+    # nothing kept (y = 0 is below τ at once and its stopping pair is dropped): the share below τ is 0, not NaN
+    none, stats = synthesize(_LineVAE(), _ExactTauModel(), f0, m, f1, m, np.array([0.0], np.float32), tau=0.75,
+                             delta=0.025, block=block, keep_stopping_pair=False)  # fmt: skip
+    assert len(none) == 0 and stats["synthesized_below_tau"] == 0.0 and stats["synthesized_per_query"] == 0.0
 
 
 def test_interpolation_stores_pairs_up_to_the_first_below_tau_in_the_labels_direction():
@@ -234,6 +268,9 @@ def test_the_block_and_chunk_sizes_change_only_how_the_steps_are_batched():
 def test_interpolation_never_reaches_one_half_when_always_confident():
     conf = np.full((2, 19), 0.99)
     assert steps_to_keep(conf, 0.9).tolist() == [19, 19]
+    # per query: one that drops below τ at its third step, one that never does; exactly τ is not below it
+    mixed = np.array([[0.99, 0.95, 0.5, 0.2], [0.99, 0.99, 0.99, 0.99], [0.9, 0.9, 0.89, 0.9]])
+    assert steps_to_keep(mixed, 0.9).tolist() == [3, 4, 3]
     assert 19 * 0.025 < 0.5
 
 
