@@ -159,13 +159,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--profiles", nargs=2, default=["default", "cpu"], choices=list(PROFILES),
                         help="the two profiles compared (columns default_* and cpu_* hold the first and the second)")
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "ensemble_size"))
+    parser.add_argument("--from-csv", action="store_true", help="no runs: rewrite the summary from --out's CSV")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
     all_rows: list[dict[str, Any]] = []
     keys = ["profiles", "env", "seed", "driver", "shadow", "timesteps", "labels", "fresh_segments", "default_accuracy",
             "cpu_accuracy", "default_train_seconds_total", "cpu_train_seconds_total"]  # fmt: skip
-    for env_id in args.envs:
+    if args.from_csv:
+        with open(os.path.join(args.out, "ensemble_size.csv")) as f:
+            all_rows = [{**r, "seed": int(r["seed"]), "default_accuracy": float(r["default_accuracy"]),
+                         "cpu_accuracy": float(r["cpu_accuracy"])} for r in csv.DictReader(f)]  # fmt: skip
+    for env_id in args.envs if not args.from_csv else []:
         for seed in args.seeds:
             folder = os.path.join(args.out, "runs", f"{env_id}-{seed}")
             rows = run(env_id, seed, args.timesteps, args.eval_queries, folder, tuple(args.profiles))
@@ -178,7 +183,9 @@ def main(argv: list[str] | None = None) -> None:
     env0 = make_vec_env(args.envs[0], n_envs=1)
     obs_dim, act_dim = env0.observation_space.shape[0], env0.action_space.shape[0]
     lines = [
-        "Command: `python benchmarks/ensemble_size.py " + " ".join(argv if argv is not None else sys.argv[1:]) + "`",
+        "Command: `python benchmarks/ensemble_size.py "
+        + " ".join(a for a in (argv if argv is not None else sys.argv[1:]) if a != "--from-csv")
+        + "`" + (" (this summary rewritten from its CSV with `--from-csv`)" if args.from_csv else ""),
         "",
         f"Accuracy on fresh uniformly drawn pairs (ties left out), both profiles on the same pairs; difference = "
         f"{args.profiles[1]} - {args.profiles[0]}.",
@@ -193,7 +200,7 @@ def main(argv: list[str] | None = None) -> None:
             continue
         d = [r["cpu_accuracy"] - r["default_accuracy"] for r in rows]
         lines.append(
-            f"| {env_id} | {len(rows)} ({len(args.seeds)} seeds) | {statistics.mean(r['default_accuracy'] for r in rows):.3f} "
+            f"| {env_id} | {len(rows)} ({len({r['seed'] for r in rows})} seeds) | {statistics.mean(r['default_accuracy'] for r in rows):.3f} "
             f"| {statistics.mean(r['cpu_accuracy'] for r in rows):.3f} | {statistics.mean(d):+.3f} [{min(d):+.3f}, {max(d):+.3f}] |"
         )
     d_all = [r["cpu_accuracy"] - r["default_accuracy"] for r in all_rows]
