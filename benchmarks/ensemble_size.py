@@ -37,7 +37,7 @@ from sb3_sequel.trainer import RewardTrainer
 PROFILES: dict[str, dict[str, Any]] = {
     "default": {"hidden_sizes": (256, 256, 256), "reward_batch_size": 128, "max_reward_steps": 100},
     "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
-    # the cpu width with SURF's batch and step budget: is a gap in accuracy the width's or the training budget's?
+    # the cpu width with SURF's batch and step budget, to tell a gap in accuracy of width from one of training budget
     "cpu_surf_budget": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 128, "max_reward_steps": 100},
 }
 

@@ -117,20 +117,24 @@ def preference_logits(
     return returns[:, n:] - returns[:, :n]
 
 
-def bradley_terry_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+def bradley_terry_loss(
+    logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None, n_total: int | None = None
+) -> torch.Tensor:
     """Eq. 2 per member: mean over the batch of −[y log p + (1 − y) log(1 − p)], p = sigmoid(logits).
 
     :param logits: (M, N)
     :param labels: (N,) or (M, N) in [0, 1]
     :param weights: optional (N,) or (M, N) per-pair weights (e.g. the pseudo-label confidence mask); the
         weighted sum is divided by N, the full batch size, not by the sum of weights
+    :param n_total: the batch size to divide by when the batch holds only its pairs of non-zero weight (see
+        :attr:`PairBatch.n_total`); None: N
     :return: (M,)
     """
     labels = labels.expand_as(logits)
     ce = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
     if weights is not None:
         ce = ce * weights.expand_as(logits)
-    return ce.mean(dim=-1)
+    return ce.mean(dim=-1) if n_total is None else ce.sum(dim=-1) / n_total
 
 
 @dataclass(frozen=True, eq=False)
@@ -188,7 +192,9 @@ class PairBatch:
     """Torch tensors of a batch of queries, per member: features (M, N, L, D), masks (M, N, L), labels (M, N).
 
     ``weights`` are per-pair loss weights (the pseudo-label confidence mask); ``v0``/``v1`` mark with 1 the steps
-    inside a temporal crop (None: all steps count).
+    inside a temporal crop (None: all steps count). ``n_total`` is the number of pairs the weighted loss averages over
+    when the batch keeps only the pairs of non-zero weight of a larger one (None: N): the loss is the same, and the
+    pairs of weight 0 cost no forward and backward pass.
     """
 
     f0: torch.Tensor
@@ -199,6 +205,7 @@ class PairBatch:
     weights: torch.Tensor | None = None
     v0: torch.Tensor | None = None
     v1: torch.Tensor | None = None
+    n_total: int | None = None
 
     def logits(self, model: RewardEnsemble) -> torch.Tensor:
         return preference_logits(model, self.f0, self.m0, self.f1, self.m1, self.v0, self.v1)
@@ -336,7 +343,7 @@ class RewardModel:
         info = {"loss_labeled": float(loss_l.detach().mean())}
         if unlabeled is not None:
             logits_u = unlabeled.logits(self.ensemble)
-            loss_u = bradley_terry_loss(logits_u, unlabeled.labels, unlabeled.weights)
+            loss_u = bradley_terry_loss(logits_u, unlabeled.labels, unlabeled.weights, unlabeled.n_total)
             loss = loss + lambda_u * loss_u.sum()
             info["loss_unlabeled"] = float(loss_u.detach().mean())
         self.optimizer.zero_grad(set_to_none=True)

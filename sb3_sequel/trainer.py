@@ -59,7 +59,8 @@ def central_window(batch: PairBatch, crop_window: int, segment_length: int) -> P
         return batch
     sl = slice(crop_window, crop_window + segment_length)
     return PairBatch(
-        batch.f0[..., sl, :], batch.m0[..., sl], batch.f1[..., sl, :], batch.m1[..., sl], batch.labels, batch.weights
+        batch.f0[..., sl, :], batch.m0[..., sl], batch.f1[..., sl, :], batch.m1[..., sl], batch.labels, batch.weights,
+        n_total=batch.n_total,
     )
 
 
@@ -193,6 +194,7 @@ def concat_batches(batches: list[PairBatch]) -> PairBatch:
         fill = [torch.ones_like(getattr(b, like or "labels")) if v is None else v for b, v in zip(batches, values)]
         return torch.cat(fill, dim=1)
 
+    compacted = any(b.n_total is not None for b in batches)
     return PairBatch(
         torch.cat([b.f0 for b in batches], dim=1),
         torch.cat([b.m0 for b in batches], dim=1),
@@ -202,4 +204,5 @@ def concat_batches(batches: list[PairBatch]) -> PairBatch:
         cat("weights"),
         cat("v0", "m0"),
         cat("v1", "m1"),
+        sum(b.labels.shape[1] if b.n_total is None else b.n_total for b in batches) if compacted else None,
     )

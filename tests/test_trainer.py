@@ -171,3 +171,40 @@ def test_concat_batches_joins_sources_along_the_batch_and_fills_missing_weights_
     torch.testing.assert_close(out.v0, torch.cat([a.v0, torch.ones(2, 2, 4)], dim=1))  # a mask-shaped fill
     torch.testing.assert_close(out.v1, torch.cat([a.v1, torch.ones(2, 2, 4)], dim=1))
     assert concat_batches([batch(3), batch(2)]).weights is None and concat_batches([batch(3), batch(2)]).v1 is None
+
+
+def test_compacting_a_masked_unlabeled_batch_keeps_the_loss_and_the_gradient():
+    import copy
+
+    from sb3_sequel.augment.pseudo_label import compact
+    from sb3_sequel.reward_model import PairBatch
+
+    torch.manual_seed(0)
+    f0, f1 = torch.randn(3, 40, 6, 5), torch.randn(3, 40, 6, 5)
+    m = torch.ones(3, 40, 6)
+    m[:, :5, 4:] = 0.0  # some absorbing steps
+    labels = (torch.rand(3, 40) > 0.5).float()
+    weights = (torch.rand(3, 40) > 0.8).float()
+    weights[1] = 0.0  # one member accepts nothing
+    full = PairBatch(f0, m, f1, m.clone(), labels, weights)
+    small = compact(full)
+    k = int(weights.sum(1).max())
+    assert small.labels.shape == (3, k) and small.n_total == 40 and small.f0.shape == (3, k, 6, 5)
+    assert torch.equal(small.weights.sum(1), weights.sum(1))  # every accepted pair kept, per member
+    for member in (0, 2):  # the accepted pairs of each member, in their order
+        keep = weights[member] > 0
+        n_kept = int(keep.sum())
+        torch.testing.assert_close(small.f1[member, :n_kept], f1[member, keep])
+        torch.testing.assert_close(small.labels[member, :n_kept], labels[member, keep])
+    labeled = PairBatch(f0[:, :8], m[:, :8], f1[:, :8], m[:, :8].clone(), labels[:, :8])
+    a = RewardModel(4, 1, n_members=3, hidden_sizes=[16], seed=0, lr=1e-2)
+    b = copy.deepcopy(a)
+    out_a, out_b = a.train_step(labeled, full), b.train_step(labeled, small)
+    assert out_b["loss_unlabeled"] == pytest.approx(out_a["loss_unlabeled"], rel=1e-5)
+    assert out_b["loss"] == pytest.approx(out_a["loss"], rel=1e-5)
+    for pa, pb in zip(a.ensemble.parameters(), b.ensemble.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=1e-4, atol=1e-6)
+    # nothing accepted anywhere: one pair of weight 0 per member; a batch that keeps everything stays as it is
+    none = compact(PairBatch(f0, m, f1, m, labels, torch.zeros(3, 40)))
+    assert none.labels.shape == (3, 1) and float(none.weights.sum()) == 0.0 and none.n_total == 40
+    assert compact(PairBatch(f0, m, f1, m, labels, torch.ones(3, 40))).n_total is None

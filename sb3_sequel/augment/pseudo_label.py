@@ -16,7 +16,10 @@ class PseudoLabeler:
     At every gradient step each member draws its own μB pairs; the member's own prediction p = P[σ1 ≻ σ0] on the
     *uncropped* (central) segments gives ŷ = 1 if p > 0.5 else 0 (Eq. 3), and the pair enters the loss only where
     max(p, 1 − p) ≥ τ (weight 1, else 0). The masked loss is averaged over the whole unlabeled batch (SURF). Labels
-    are recomputed at every step, so they follow the model as it trains.
+    are recomputed at every step, so they follow the model as it trains. The batch handed to training keeps only
+    the accepted pairs (as many per member as the member that accepted most, padded with pairs of weight 0) with
+    ``n_total`` = μB: the loss and its gradient are those of the whole masked batch, without the forward and
+    backward passes of pairs that weigh 0 (early in training, most of them).
 
     :param pool: the unlabeled pairs (labels are ignored)
     :param tau: confidence threshold τ in [0.5, 1)
@@ -56,7 +59,7 @@ class PseudoLabeler:
             judged = (weights > 0) & ~torch.isnan(truth)
             self._judged += float(judged.sum())
             self._agreed += float((judged & (labels == truth)).sum())
-        return PairBatch(raw.f0, raw.m0, raw.f1, raw.m1, labels, weights)
+        return compact(PairBatch(raw.f0, raw.m0, raw.f1, raw.m1, labels, weights))
 
     def stats(self) -> dict[str, float]:
         rate = self._accepted / self._seen if self._seen else float("nan")
@@ -64,6 +67,24 @@ class PseudoLabeler:
         if self.true_labels is not None:
             out["pseudo_label_agreement"] = self._agreed / self._judged if self._judged else float("nan")
         return out
+
+
+def compact(batch: PairBatch) -> PairBatch:
+    """``batch`` (with 0/1 ``weights`` (M, N)) reduced to each member's pairs of weight 1, first, in their order: k =
+    the most any member accepted (at least 1) pairs per member, with ``n_total`` = N so the loss is unchanged."""
+    assert batch.weights is not None
+    n = batch.labels.shape[-1]
+    k = max(1, int(batch.weights.sum(dim=-1).max()))
+    if k >= n:
+        return batch
+    order = torch.argsort(-batch.weights, dim=-1, stable=True)[:, :k]  # accepted pairs first, each member its own
+
+    def take(t: torch.Tensor) -> torch.Tensor:
+        idx = order.view(*order.shape, *([1] * (t.dim() - 2))).expand(*order.shape, *t.shape[2:])
+        return torch.gather(t, 1, idx)
+
+    return PairBatch(take(batch.f0), take(batch.m0), take(batch.f1), take(batch.m1), take(batch.labels),
+                     take(batch.weights), n_total=n)  # fmt: skip
 
 
 def pseudo_labels(p: torch.Tensor, tau: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -57,4 +57,4 @@ class TemporalCrop:
 
         f0, m0 = take(batch.f0, batch.m0, start0)
         f1, m1 = take(batch.f1, batch.m1, start1)
-        return PairBatch(f0, m0, f1, m1, batch.labels, batch.weights, valid, valid)
+        return PairBatch(f0, m0, f1, m1, batch.labels, batch.weights, valid, valid, batch.n_total)
