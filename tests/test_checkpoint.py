@@ -130,3 +130,104 @@ def test_read_run_restores_the_checkpoint_s_vae_and_names_the_state_file_of_a_ba
     state_file = os.path.join(run, "checkpoint", manifest["files"]["state"])
     with pytest.raises(ValueError, match=rf"^{state_file}: the reward model in it cannot be restored: "):
         checkpoint.read_run(run)
+
+
+# ---------------------------------------------------------------------------------------- generations, file by file
+def _state(k=0):
+    return {"config": {"k": k}, "progress": {"labels_used": k}, "rng": {}, "reward_model": {}, "buffer": {}}
+
+
+def test_generations_keep_the_newest_and_the_previous_and_delete_the_rest(tmp_path):
+    from sb3_sequel.checkpoint import read_state, sha256_file, write_checkpoint
+
+    folder = str(tmp_path / "ck")
+    assert [write_checkpoint(folder, _state(k), extra={"num_timesteps": 10 * k}) for k in range(3)] == [0, 1, 2]
+    assert sorted(os.listdir(folder)) == ["manifest.json", "state-000001.pt", "state-000002.pt"]
+    manifest = read_manifest(folder)
+    assert (manifest["generation"], manifest["num_timesteps"], manifest["files"]) == (2, 20, {"state": "state-000002.pt"})
+    assert manifest["sha256"] == {"state": sha256_file(os.path.join(folder, "state-000002.pt"))}
+    previous = manifest["previous"]
+    assert (previous["generation"], previous["files"], previous["num_timesteps"]) == (1, {"state": "state-000001.pt"}, 10)
+    assert "previous" not in previous and "format" not in previous  # one generation back, not a chain
+    assert read_state(folder)["progress"] == {"labels_used": 2}
+    # a temporary file left by a process killed inside a write is cleared by the next write, stray files too
+    for name in (".tmp-state-000003.pt", "notes.txt"):
+        with open(os.path.join(folder, name), "w") as f:
+            f.write("x")
+    write_checkpoint(folder, _state(3))
+    assert sorted(os.listdir(folder)) == ["manifest.json", "state-000002.pt", "state-000003.pt"]
+
+
+def test_a_damaged_newest_generation_falls_back_and_names_the_file_and_the_problem(tmp_path):
+    from sb3_sequel.checkpoint import read_state, write_checkpoint
+
+    folder = str(tmp_path / "ck")
+    for k in range(2):
+        write_checkpoint(folder, _state(k))
+    with open(os.path.join(folder, "state-000001.pt"), "ab") as f:
+        f.write(b"!")
+    manifest = read_manifest(folder)
+    assert manifest["generation"] == 0 and manifest["previous"] is None
+    assert manifest["fallback"] == (
+        f"generation 1 of {folder} is damaged (state-000001.pt does not match its checksum (the file was changed or "
+        "damaged)); using generation 0"
+    )
+    assert read_state(folder, manifest)["progress"] == {"labels_used": 0}
+    assert read_manifest(folder, verify=False)["generation"] == 1  # without checksums the newest one is taken
+    os.unlink(os.path.join(folder, "state-000000.pt"))  # neither usable: the newest one's problem is named
+    with pytest.raises(ValueError, match=r"manifest\.json: state-000001\.pt does not match its checksum"):
+        read_manifest(folder)
+    os.unlink(os.path.join(folder, "state-000001.pt"))
+    with pytest.raises(ValueError, match=r"manifest\.json: it names state-000001\.pt, which is missing"):
+        read_manifest(folder)
+    # the next write starts again from generation 0 and keeps nothing of the unusable checkpoint
+    assert write_checkpoint(folder, _state(5)) == 0 and read_manifest(folder)["previous"] is None
+    assert sorted(os.listdir(folder)) == ["manifest.json", "state-000000.pt"]
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda m: m.update(files=["state-000000.pt"]), r'its "files" must map names to file names, got \[\'state-000000.pt\'\]'),
+        (lambda m: m.update(files={"state": 3}), r'its "files" must map names to file names'),
+        (lambda m: m["files"].pop("state"), "it names no state file"),
+        (lambda m: m.update(generation="0"), r"its \"generation\" must be an integer, got '0'"),
+        (lambda m: m["files"].update(state="../state-000000.pt"), r"it names '\.\./state-000000\.pt', which is not a file"),
+    ],
+)
+def test_a_manifest_that_is_wrong_is_refused_naming_what(tmp_path, change, message):
+    from sb3_sequel.checkpoint import write_checkpoint
+
+    folder = str(tmp_path / "ck")
+    write_checkpoint(folder, _state())
+    path = os.path.join(folder, "manifest.json")
+    with open(path) as f:
+        manifest = json.load(f)
+    change(manifest)
+    with open(path, "w") as f:
+        json.dump(manifest, f)
+    with pytest.raises(ValueError, match=message):
+        read_manifest(folder)
+
+
+def test_a_missing_or_foreign_manifest_and_a_state_without_its_parts(tmp_path):
+    from sb3_sequel.checkpoint import check_resumable, read_state, write_checkpoint
+
+    folder = str(tmp_path / "ck")
+    assert read_manifest(folder, missing_ok=True) is None
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint in .*ck \(missing manifest\.json\)"):
+        read_manifest(folder)
+    os.makedirs(folder)
+    with open(os.path.join(folder, "manifest.json"), "w") as f:
+        f.write('{"format": "something else", "version": 1}')
+    with pytest.raises(ValueError, match="is not an sb3-sequel checkpoint of version"):
+        read_manifest(folder)
+    with open(os.path.join(folder, "manifest.json"), "w") as f:
+        f.write("{not json")
+    with pytest.raises(ValueError, match=r"manifest\.json is corrupted"):
+        read_manifest(folder)
+    # a damaged manifest does not stop the next write: it starts again at generation 0
+    assert write_checkpoint(folder, {"config": {}, "progress": {}}) == 0
+    with pytest.raises(ValueError, match=r"is not an sb3-sequel checkpoint state \(missing rng, reward_model, buffer\)"):
+        read_state(folder)
+    assert check_resumable(None) is None
