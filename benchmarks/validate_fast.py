@@ -1,0 +1,61 @@
+"""Does true-reward PPO learn as well per step with ``hyperparams/ppo_fast.yml`` as with RL Zoo's settings?
+
+Runs (one per settings file, env and seed), each ``sb3-sequel train --method true`` for ``--timesteps``::
+
+    sb3-sequel train --env Hopper-v5 --method true -n 1000000 --seed 0 --conf-file hyperparams/ppo_fast.yml \\
+        -f benchmarks/runs/validate/fast
+    sb3-sequel train --env Hopper-v5 --method true -n 1000000 --seed 0 -f benchmarks/runs/validate/zoo
+
+then ``python benchmarks/validate_fast.py benchmarks/runs/validate --out benchmarks/results/validate`` draws both
+learning curves (true return against timesteps, from the Monitor files) and tabulates the mean return of the
+episodes that ended in windows of timesteps, with the timesteps and wall time each run reached (a run still going
+or stopped early is reported as far as it got).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+
+from sb3_sequel.plotting import find_runs, plot
+
+SETTINGS = {"fast": "ppo_fast.yml", "zoo": "ppo.yml (RL Zoo)"}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folder", help="holds fast/ and zoo/ (RL Zoo log folders)")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--windows", nargs="+", type=float, default=[1e5, 2e5, 5e5, 1e6])
+    args = parser.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    runs = []
+    for key, label in SETTINGS.items():
+        for run in find_runs([os.path.join(args.folder, key)]):
+            runs.append(dataclasses.replace(run, method=f"true, {label}"))
+    plot([args.out], out_dir=args.out, runs=runs, smooth=20)
+    rows = []
+    edges = [0.0, *args.windows]
+    for run in runs:
+        t, r = run.returns()
+        row = {"settings": run.method, "env": run.env, "seed": run.seed, "timesteps_reached": int(t.max()) if len(t) else 0,
+               "episodes": len(t)}  # fmt: skip
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (t > lo) & (t <= hi)
+            row[f"return_{int(lo):d}_{int(hi):d}"] = round(float(r[sel].mean()), 1) if sel.any() else ""
+        episodes = run._episodes()
+        row["wall_seconds_reached"] = round(max(float(e["t"]) for e in episodes), 1) if episodes else ""
+        rows.append(row)
+    keys = sorted({k for r in rows for k in r}, key=lambda k: (not k.startswith(("settings", "env", "seed")), k))
+    with open(os.path.join(args.out, "validate.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, keys)
+        w.writeheader()
+        w.writerows(rows)
+    for r in rows:
+        print(r)
+
+
+if __name__ == "__main__":
+    main()
