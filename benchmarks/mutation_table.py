@@ -74,6 +74,8 @@ def merge(mutmut_states: dict[str, str], earlier: list[dict[str, str]]) -> dict[
     for verdicts in earlier:
         combined.update(verdicts)
     for name, verdict in combined.items():
+        if mutmut_states and name not in mutmut_states:
+            continue  # a mutant of code that has changed since: it no longer exists
         if states.get(name, "not checked") in ("not checked", "skipped"):
             states[name] = verdict
     return states
