@@ -147,7 +147,9 @@ def test_a_run_with_a_recorded_teacher_continues_with_it(tmp_path):
 
 def test_a_checkpoint_of_the_previous_layout_continues_as_that_code_continued_it(tmp_path):
     """``run_v1_surf`` was written by the code before the learner existed (SURF, a mistaken teacher, a held-out
-    share, 2 sessions); the numbers below are what that code did when it continued the run for 2 more sessions."""
+    share, 2 sessions); the numbers below are what that code did when it continued the run for 2 more sessions (the
+    losses, training accuracies and weights as since SURF's unlabeled batch is compacted, which changed its crop
+    draws; the counts and the accuracies on fresh and held-out pairs are the old code's)."""
     run = tmp_path / "run"
     shutil.copytree(os.path.join(DATA, "run_v1_surf"), run)
     assert "type" not in read_state(str(run / "checkpoint"))["teacher"]  # the scripted teacher's arguments only
@@ -159,11 +161,11 @@ def test_a_checkpoint_of_the_previous_layout_continues_as_that_code_continued_it
     keys = ("timesteps", "labels_used", "D_l_size", "holdout_size", "loss", "train_accuracy", "eval_accuracy",
             "holdout_accuracy", "pseudo_label_acceptance")  # fmt: skip
     assert [{k: round(h[k], 4) for k in keys} for h in cb.history[2:]] == [
-        {"timesteps": 768.0, "labels_used": 30.0, "D_l_size": 24.0, "holdout_size": 6.0, "loss": 2.3602,
-         "train_accuracy": 0.5339, "eval_accuracy": 0.55, "holdout_accuracy": 0.6667, "pseudo_label_acceptance": 0.303},
-        {"timesteps": 1024.0, "labels_used": 40.0, "D_l_size": 32.0, "holdout_size": 8.0, "loss": 2.4727,
-         "train_accuracy": 0.5391, "eval_accuracy": 0.2, "holdout_accuracy": 0.5, "pseudo_label_acceptance": 0.2361},
+        {"timesteps": 768.0, "labels_used": 30.0, "D_l_size": 24.0, "holdout_size": 6.0, "loss": 2.2825,
+         "train_accuracy": 0.5417, "eval_accuracy": 0.55, "holdout_accuracy": 0.6667, "pseudo_label_acceptance": 0.303},
+        {"timesteps": 1024.0, "labels_used": 40.0, "D_l_size": 32.0, "holdout_size": 8.0, "loss": 2.4505,
+         "train_accuracy": 0.5286, "eval_accuracy": 0.2, "holdout_accuracy": 0.5, "pseudo_label_acceptance": 0.2361},
     ]  # fmt: skip
     weights = float(sum(p.detach().double().abs().sum() for p in cb.reward_model.ensemble.parameters()))
-    assert round(weights, 4) == 35.1046 and (len(cb.dataset), len(cb.holdout)) == (32, 8)
+    assert round(weights, 4) == 35.1036 and (len(cb.dataset), len(cb.holdout)) == (32, 8)
     assert json.loads((run / "progress.json").read_text())["labels_used"] == 40
