@@ -171,6 +171,14 @@ def test_concat_batches_joins_sources_along_the_batch_and_fills_missing_weights_
     torch.testing.assert_close(out.v0, torch.cat([a.v0, torch.ones(2, 2, 4)], dim=1))  # a mask-shaped fill
     torch.testing.assert_close(out.v1, torch.cat([a.v1, torch.ones(2, 2, 4)], dim=1))
     assert concat_batches([batch(3), batch(2)]).weights is None and concat_batches([batch(3), batch(2)]).v1 is None
+    # a compacted source (3 of its 10 pairs kept) beside a whole one (2 pairs): the loss averages over 12 pairs
+    import dataclasses
+
+    small = dataclasses.replace(batch(3, weights=torch.ones(2, 3)), n_total=10)
+    assert concat_batches([small, batch(2)]).n_total == 12
+    assert concat_batches([batch(2), small]).n_total == 12
+    assert concat_batches([small, dataclasses.replace(batch(2), n_total=7)]).n_total == 17
+    assert concat_batches([batch(3), batch(2)]).n_total is None  # nothing compacted: the batch's own size
 
 
 def test_compacting_a_masked_unlabeled_batch_keeps_the_loss_and_the_gradient():
