@@ -156,8 +156,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--timesteps", type=int, default=120_000)
     parser.add_argument("--eval-queries", type=int, default=1000)
-    parser.add_argument("--profiles", nargs=2, default=["default", "cpu"], choices=list(PROFILES),
-                        help="the two profiles compared (columns default_* and cpu_* hold the first and the second)")
+    parser.add_argument(
+        "--profiles",
+        nargs=2,
+        default=["default", "cpu"],
+        choices=list(PROFILES),
+        help="the two profiles compared (columns default_* and cpu_* hold the first and the second)",
+    )
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "ensemble_size"))
     parser.add_argument("--from-csv", action="store_true", help="no runs: rewrite the summary from --out's CSV")
     args = parser.parse_args(argv)
@@ -185,7 +190,8 @@ def main(argv: list[str] | None = None) -> None:
     lines = [
         "Command: `python benchmarks/ensemble_size.py "
         + " ".join(a for a in (argv if argv is not None else sys.argv[1:]) if a != "--from-csv")
-        + "`" + (" (this summary rewritten from its CSV with `--from-csv`)" if args.from_csv else ""),
+        + "`"
+        + (" (this summary rewritten from its CSV with `--from-csv`)" if args.from_csv else ""),
         "",
         f"Accuracy on fresh uniformly drawn pairs (ties left out), both profiles on the same pairs; difference = "
         f"{args.profiles[1]} - {args.profiles[0]}.",
@@ -199,19 +205,28 @@ def main(argv: list[str] | None = None) -> None:
         if not rows:
             continue
         d = [r["cpu_accuracy"] - r["default_accuracy"] for r in rows]
+        first = statistics.mean(r["default_accuracy"] for r in rows)
+        second = statistics.mean(r["cpu_accuracy"] for r in rows)
+        seeds = len({r["seed"] for r in rows})
         lines.append(
-            f"| {env_id} | {len(rows)} ({len({r['seed'] for r in rows})} seeds) | {statistics.mean(r['default_accuracy'] for r in rows):.3f} "
-            f"| {statistics.mean(r['cpu_accuracy'] for r in rows):.3f} | {statistics.mean(d):+.3f} [{min(d):+.3f}, {max(d):+.3f}] |"
+            f"| {env_id} | {len(rows)} ({seeds} seeds) | {first:.3f} | {second:.3f} "
+            f"| {statistics.mean(d):+.3f} [{min(d):+.3f}, {max(d):+.3f}] |"
         )
     d_all = [r["cpu_accuracy"] - r["default_accuracy"] for r in all_rows]
     if d_all:
         low, high = run_bootstrap(all_rows)
-        lines += ["", f"All sessions: mean difference {statistics.mean(d_all):+.4f} over {len(d_all)} paired sessions "
-                  f"of {len({(r['env'], r['seed']) for r in all_rows})} runs; 95% bootstrap interval over runs "
-                  f"[{low:+.4f}, {high:+.4f}] (runs resampled, since the sessions of one run are not independent)."]  # fmt: skip
+        n_runs = len({(r["env"], r["seed"]) for r in all_rows})
+        lines += [
+            "",
+            f"All sessions: mean difference {statistics.mean(d_all):+.4f} over {len(d_all)} paired sessions of {n_runs} "
+            f"runs; 95% bootstrap interval over runs [{low:+.4f}, {high:+.4f}] (runs resampled, since the sessions of "
+            "one run are not independent).",
+        ]
     lines += ["", f"Per-step inference, one row ({args.envs[0]}, obs {obs_dim} + act {act_dim}):"]
     for name, profile in ((p, PROFILES[p]) for p in args.profiles):
-        lines.append(f"- {name} ({'x'.join(map(str, profile['hidden_sizes']))}): {inference_us(profile, obs_dim, act_dim):.1f} us")
+        lines.append(
+            f"- {name} ({'x'.join(map(str, profile['hidden_sizes']))}): {inference_us(profile, obs_dim, act_dim):.1f} us"
+        )
     with open(os.path.join(args.out, "ensemble_size.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))

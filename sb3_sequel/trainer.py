@@ -59,7 +59,12 @@ def central_window(batch: PairBatch, crop_window: int, segment_length: int) -> P
         return batch
     sl = slice(crop_window, crop_window + segment_length)
     return PairBatch(
-        batch.f0[..., sl, :], batch.m0[..., sl], batch.f1[..., sl, :], batch.m1[..., sl], batch.labels, batch.weights,
+        batch.f0[..., sl, :],
+        batch.m0[..., sl],
+        batch.f1[..., sl, :],
+        batch.m1[..., sl],
+        batch.labels,
+        batch.weights,
         n_total=batch.n_total,
     )
 

@@ -188,7 +188,10 @@ def test_a_damaged_newest_generation_falls_back_and_names_the_file_and_the_probl
 @pytest.mark.parametrize(
     "change, message",
     [
-        (lambda m: m.update(files=["state-000000.pt"]), r'its "files" must map names to file names, got \[\'state-000000.pt\'\]'),
+        (
+            lambda m: m.update(files=["state-000000.pt"]),
+            r'its "files" must map names to file names, got \[\'state-000000.pt\'\]',
+        ),
         (lambda m: m.update(files={"state": 3}), r'its "files" must map names to file names'),
         (lambda m: m["files"].pop("state"), "it names no state file"),
         (lambda m: m.update(generation="0"), r"its \"generation\" must be an integer, got '0'"),

@@ -50,7 +50,7 @@ def test_a_learner_driven_by_hand_with_numpy_segments_learns_the_reward():
         stats = learner.run_session(timestep=2000)
     assert learner.labels_left == 0 and learner.n_sessions == 3 and stats["eval_accuracy"] > 0.8
     # the session's own accounting: evaluation, then training, then the deferred work (none for SURF)
-    assert 0 < stats["eval_seconds"] and 0 < stats["train_seconds"] and 0 <= stats["deferred_seconds"] < 0.05
+    assert stats["eval_seconds"] > 0 and stats["train_seconds"] > 0 and 0 <= stats["deferred_seconds"] < 0.05
     assert "eval_seconds" not in first and first["train_seconds"] > 0
     assert learner.dataset.arrays()["timesteps"].tolist() == [1000] * 50 + [2000] * 100
     # the published reward follows the true one (the first observation coordinate)
