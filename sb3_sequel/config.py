@@ -238,7 +238,7 @@ class AugmentationConfig:
 
 #: The reward ensemble's sizes, by ``reward_profile``: SURF's (and PEBBLE's / B-Pref's) ensemble, and one sized for
 #: CPUs whose accuracy on fresh queries matches it (``benchmarks/ensemble_size.py``, README "Choosing the reward
-#: ensemble") at a fifth of the per-step inference and a seventh of the training time on a CPU core.
+#: ensemble") at a quarter of the per-step inference and a seventh of the training time on a CPU core.
 REWARD_PROFILES: dict[str, dict[str, Any]] = {
     "surf": {"hidden_sizes": (256, 256, 256), "reward_batch_size": 128, "max_reward_steps": 100},
     "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
@@ -253,7 +253,7 @@ class RewardConfig:
     :param reward_profile: the sizes ``hidden_sizes``, ``reward_batch_size`` and ``max_reward_steps`` take when they
         are None: ``"surf"`` (SURF's 3 × 3×256, batch 128, ≤ 100 steps a session), ``"cpu"`` (3 × 3×64, batch 64,
         ≤ 50 steps) or ``"auto"``: ``"surf"`` when ``device`` is a GPU, ``"cpu"`` on a CPU (the default
-        ``device="cpu"``). The env pays the reward model at every step, where a 3×256 ensemble costs a CPU ~5× the
+        ``device="cpu"``). The env pays the reward model at every step, where a 3×256 ensemble costs a CPU ~4× the
         time of a 3×64 one, with the same accuracy on fresh queries (see :data:`REWARD_PROFILES`)
     :param hidden_sizes: hidden widths of each reward network (None: the profile's)
     :param reward_lr: Adam learning rate of the reward model
