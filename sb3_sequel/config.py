@@ -237,8 +237,8 @@ class AugmentationConfig:
 
 
 #: The reward ensemble's sizes, by ``reward_profile``: SURF's (and PEBBLE's / B-Pref's) ensemble, and one sized for
-#: CPUs whose accuracy on fresh queries matches it (``benchmarks/ensemble_size.py``, README "Choosing the reward
-#: ensemble") at a quarter of the per-step inference and a seventh of the training time on a CPU core.
+#: CPUs whose accuracy on fresh queries matches it (``benchmarks/ensemble_size.py``, README "Design choices") at
+#: a quarter of the per-step inference and a seventh of the training time on a CPU core.
 REWARD_PROFILES: dict[str, dict[str, Any]] = {
     "surf": {"hidden_sizes": (256, 256, 256), "reward_batch_size": 128, "max_reward_steps": 100},
     "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
