@@ -31,11 +31,10 @@ x-preference: &preference
   delta: 0.025                 # paper (SEQUEL only)
   # tau is left to the method: 0.9 for SEQUEL, 0.99 for SURF (paper); set it here to force one value.
   eval_queries: 1000           # paper, Fig. 3
-  # Reward ensemble sized for CPUs: SURF's 3 members x 3 hidden layers at width 64 (SURF: 256, batch 128, the
-  # callback's defaults; one such step takes ~0.5 s on a CPU core, ~5x that with mu = 4). On a GPU, delete these.
-  hidden_sizes: [64, 64, 64]
-  reward_batch_size: 64
-  max_reward_steps: 50         # cap on reward gradient steps per session (up to 50 epochs over D_l, SURF)
+  # The reward ensemble follows the device (the callback's default): on a CPU 3 members x 3 hidden layers of 64,
+  # batch 64, <= 50 gradient steps a session; on a GPU SURF's 3 x 3x256, batch 128, <= 100 steps (a 3x256 step takes
+  # ~0.5 s on a CPU core, ~5x that with mu = 4). `reward_profile: surf` or `cpu` picks one anywhere.
+  reward_profile: auto
 
 x-mujoco-policy: &mujoco-policy
   policy_kwargs: "dict(

@@ -23,10 +23,7 @@ x-preference: &preference
   lambda_u: 1.0
   delta: 0.025
   eval_queries: 1000
-  # reward ensemble sized for CPUs (see hyperparams/ppo.yml); on a GPU, delete these three for SURF's 3x256 / 128
-  hidden_sizes: [64, 64, 64]
-  reward_batch_size: 64
-  max_reward_steps: 50
+  reward_profile: auto          # the reward ensemble: 3 x 3x64, batch 64 on a CPU; SURF's 3x256, 128 on a GPU (ppo.yml)
   relabel_buffer: true
 
 x-mujoco: &mujoco              # RL Zoo HalfCheetah-v4 & co. for SAC
