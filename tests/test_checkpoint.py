@@ -87,6 +87,33 @@ def test_resume_arguments_continue_in_the_run_directory_with_the_overrides(sac_r
     assert PreferenceCallback(**resume_arguments(run)).resume_from == str(run)
 
 
+def test_a_checkpoint_without_a_replay_buffer_gives_an_agent_with_an_empty_one(sac_run, tmp_path):
+    import shutil
+
+    run, _, _, _ = sac_run
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    path = copy / "checkpoint" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["files"].pop("replay_buffer")
+    manifest["sha256"].pop("replay_buffer", None)
+    path.write_text(json.dumps(manifest))
+    agent = load_agent(copy, SAC, _base_env(), device="cpu")
+    assert agent.replay_buffer.size() == 0 and agent.num_timesteps == manifest["num_timesteps"]
+
+
+@pytest.mark.parametrize("stored", ["auto", None, "elsewhere"])
+def test_resume_arguments_put_an_automatic_save_path_at_the_run_directory(sac_run, monkeypatch, stored):
+    import sb3_sequel.checkpoint as checkpoint
+
+    run, _, _, _ = sac_run
+    state = checkpoint.read_state(os.path.join(run, "checkpoint"))
+    patched = {**state, "config": {**state["config"], "save_path": stored}}
+    monkeypatch.setattr(checkpoint, "read_state", lambda folder: patched)
+    # "auto" and None mean the run's own directory; a folder given explicitly stays what it was
+    assert resume_arguments(run)["save_path"] == (str(run) if stored in ("auto", None) else "elsewhere")
+
+
 def test_resume_arguments_need_a_teacher_when_the_run_s_had_no_config(sac_run, monkeypatch):
     import sb3_sequel.checkpoint as checkpoint
 
