@@ -60,17 +60,22 @@ def test_load_agent_says_when_it_falls_back_to_the_previous_generation(sac_run, 
     assert agent.num_timesteps < manifest["num_timesteps"]
 
 
-def test_load_agent_refuses_a_checkpoint_without_an_agent(sac_run, tmp_path):
+def _copy_without(run, tmp_path, key):
+    """A copy of ``run`` whose checkpoint manifest no longer names its file ``key``; returns (copy, manifest)."""
     import shutil
 
-    run, _, _, _ = sac_run
     copy = tmp_path / "run"
     shutil.copytree(run, copy)
     path = copy / "checkpoint" / "manifest.json"
     manifest = json.loads(path.read_text())
-    manifest["files"].pop("agent")
-    manifest["sha256"].pop("agent", None)
+    manifest["files"].pop(key)
+    manifest["sha256"].pop(key, None)
     path.write_text(json.dumps(manifest))
+    return copy, manifest
+
+
+def test_load_agent_refuses_a_checkpoint_without_an_agent(sac_run, tmp_path):
+    copy, _ = _copy_without(sac_run[0], tmp_path, "agent")
     with pytest.raises(ValueError, match=r"^the checkpoint in .* holds no agent$"):
         load_agent(copy, SAC, _base_env())
 
@@ -88,16 +93,7 @@ def test_resume_arguments_continue_in_the_run_directory_with_the_overrides(sac_r
 
 
 def test_a_checkpoint_without_a_replay_buffer_gives_an_agent_with_an_empty_one(sac_run, tmp_path):
-    import shutil
-
-    run, _, _, _ = sac_run
-    copy = tmp_path / "run"
-    shutil.copytree(run, copy)
-    path = copy / "checkpoint" / "manifest.json"
-    manifest = json.loads(path.read_text())
-    manifest["files"].pop("replay_buffer")
-    manifest["sha256"].pop("replay_buffer", None)
-    path.write_text(json.dumps(manifest))
+    copy, manifest = _copy_without(sac_run[0], tmp_path, "replay_buffer")
     agent = load_agent(copy, SAC, _base_env(), device="cpu")
     assert agent.replay_buffer.size() == 0 and agent.num_timesteps == manifest["num_timesteps"]
 
