@@ -16,7 +16,9 @@ paper's schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with 
 (3 × 3×64, batch 64, ≤ 50 steps: hyperparams/*.yml and the benchmark suites) or ``surf`` (SURF's 3 × 3×256,
 batch 128, ≤ 100 steps per session). Every configuration runs
 ``--repeats`` times, interleaved (plain, loop_none, ..., plain, loop_none, ...), and the table reports the median
-wall time and its ratio to plain PPO's median, with the loop's own accounting summed over its sessions: time the
+wall time and its ratio to plain PPO's median, the CPU seconds of the agent's thread (the work the loop adds where
+PPO runs; the reward training's thread is not in it) and of the whole process, and the ratio of the former to
+plain PPO's, with the loop's own accounting summed over its sessions: time the
 agent waited for a session (``session``), evaluation on fresh queries (``eval``), reward training (``train``: in
 the background from the second session on) and the VAE fit and synthesis after it (``deferred``).
 
@@ -54,6 +56,8 @@ PPO_SETTINGS = {
 }  # fmt: skip
 #: the loop's own accounting, summed over its sessions
 PARTS = ("session_seconds", "eval_seconds", "train_seconds", "deferred_seconds")
+#: CPU time of every run, beside its wall time
+CPU = ("main_cpu_seconds", "cpu_seconds")
 
 
 def _linear(start: float):
@@ -81,12 +85,14 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     if isinstance(kwargs.get("learning_rate"), str):
         kwargs["learning_rate"] = _linear(float(kwargs["learning_rate"].split("_")[1]))
     model = PPO("MlpPolicy", env, seed=0, verbose=0, **kwargs)
-    start = time.perf_counter()
+    start, cpu_start, main_start = time.perf_counter(), time.process_time(), time.thread_time()
     model.learn(timesteps, callback=callback)
     seconds = time.perf_counter() - start
-    extra: dict[str, Any] = {}
+    # CPU seconds of the agent's (main) thread and of the whole process (the reward-training thread included)
+    extra: dict[str, Any] = {"main_cpu_seconds": time.thread_time() - main_start,
+                             "cpu_seconds": time.process_time() - cpu_start}  # fmt: skip
     if callback is not None:
-        extra = {"sessions": callback.n_sessions, "labels": callback.labels_used}
+        extra.update(sessions=callback.n_sessions, labels=callback.labels_used)
         for part in PARTS:
             extra[part] = sum(h.get(part, 0.0) for h in callback.history)
         if config == "loop_none":
@@ -126,14 +132,16 @@ def main(argv: list[str] | None = None) -> None:
         row: dict[str, Any] = {"profile": profile or "-", "config": config, "seconds": round(statistics.median(seconds), 2),
                                "runs": " / ".join(f"{x:.1f}" for x in seconds)}  # fmt: skip
         row["steps_per_second"] = round(args.timesteps / row["seconds"], 1)
-        for key in ("sessions", "labels", *PARTS):
+        for key in ("sessions", "labels", *CPU, *PARTS):
             if key in results[0][1]:
                 row[key] = round(statistics.median(r[1][key] for r in results), 2)
         rows.append(row)
-    base = next((r["seconds"] for r in rows if r["config"] == "plain"), None)
+    plain = next((r for r in rows if r["config"] == "plain"), None)
     for r in rows:
-        r["ratio_vs_plain"] = round(r["seconds"] / base, 3) if base else ""
-    keys = ["profile", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", "sessions", "labels", *PARTS]
+        r["ratio_vs_plain"] = round(r["seconds"] / plain["seconds"], 3) if plain else ""
+        r["main_cpu_ratio_vs_plain"] = round(r["main_cpu_seconds"] / plain["main_cpu_seconds"], 3) if plain else ""
+    keys = ["profile", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
+            "main_cpu_ratio_vs_plain", "sessions", "labels", *PARTS]  # fmt: skip
     name = f"overhead_{args.ppo}"
     with open(os.path.join(args.out, name + ".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, keys, extrasaction="ignore")
@@ -146,12 +154,13 @@ def main(argv: list[str] | None = None) -> None:
             f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps, PPO settings "
             f"{args.ppo}, median of {args.repeats} interleaved runs\n\n"
         )
-        f.write("| reward profile | config | seconds (median) | runs | steps/s | × plain PPO | sessions | agent waited "
-                "for sessions (s) | eval (s) | reward training (s) | VAE + synthesis (s) |\n"
-                "|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
+        f.write("| reward profile | config | seconds (median) | runs | steps/s | × plain PPO | agent thread CPU (s) | "
+                "process CPU (s) | agent thread CPU × plain | sessions | agent waited for sessions (s) | eval (s) | "
+                "reward training (s) | VAE + synthesis (s) |\n"
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
         for r in rows:
             cells = [r.get(k, "") for k in ("profile", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain",
-                                            "sessions", *PARTS)]  # fmt: skip
+                                            *CPU, "main_cpu_ratio_vs_plain", "sessions", *PARTS)]  # fmt: skip
             f.write("| " + " | ".join(str(c) for c in cells) + " |\n")
 
 

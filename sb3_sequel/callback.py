@@ -220,14 +220,28 @@ class PreferenceCallback(BaseCallback):
         learner.augment(session)
         self.schedule.advance(self.config.schedule, self.num_timesteps)
         self._save_dataset()  # the answers are on disk before any training starts
-        assert learner.reward_model is not None
-        if self.config.schedule.background_training and learner.reward_model.n_updates > 0:
-            if self.wrapper is not None:  # the env pays this snapshot while the thread changes the model
-                self.wrapper.publish(learner.reward_model)
-            switch_at = self.num_timesteps + self.config.schedule.lag
-            self.background.start(session, lambda: learner.train_session(session), switch_at)
-            return session.stats
-        return self._finish_session(session, learner.train_session(session))
+        model = learner.reward_model
+        assert model is not None
+        # The first session trains here (no reward exists yet); only the work deferred until after its training
+        # (SEQUEL's first VAE fit) may go to the thread, and not when a replay buffer waits to be relabelled.
+        first = model.n_updates == 0
+        relabels = isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer
+        if not self.config.schedule.background_training or (first and (relabels or not session.deferred)):
+            return self._finish_session(session, learner.train_session(session))
+        trained = learner.train_session(session, deferred=False) if first else None
+        if trained is not None:
+            session.stats["prepare_seconds"] += trained["train_seconds"]  # the agent waited for it
+            learner.publish()  # and the env pays it from now on
+
+        def work() -> dict[str, float]:
+            if trained is None:
+                return learner.train_session(session)
+            return {**trained, **learner.run_deferred(session)}
+
+        if self.wrapper is not None:  # the env pays this snapshot while the thread works
+            self.wrapper.publish(model)
+        self.background.start(session, work, self.num_timesteps + self.config.schedule.lag)
+        return session.stats
 
     def _join_background(self) -> None:
         session, trained, wait = self.background.join()

@@ -53,7 +53,10 @@ class ScheduleConfig:
     :param background_training: after the first session, train the reward model in a background thread (on the
         machine's second core) while the agent keeps collecting with the last published reward; the new reward
         takes over at the first rollout end ``background_lag`` timesteps after the session (waiting there if
-        training is not done), so runs stay deterministic. The first session always trains in the foreground.
+        training is not done), so runs stay deterministic. The first session trains in the foreground (no reward
+        exists before it) and the env pays its reward at once; the work deferred until after its training (SEQUEL's
+        first VAE fit, 3× a session's budget) goes to the thread, except for an off-policy agent whose replay buffer
+        is relabelled (``relabel_buffer``): its first session stays in the foreground.
     :param background_lag: timesteps between a session and the switch to its reward model (None: half of
         ``feedback_freq``; must be at most ``feedback_freq``)
     :param pretrain_steps: PEBBLE's unsupervised pre-training: for the first ``pretrain_steps`` timesteps the env

@@ -448,16 +448,25 @@ class PreferenceLearner:
             )
         return trainer.train(labeled, list(sources), self.crop())
 
-    def train_session(self, session: Session) -> dict[str, float]:
-        """The session's reward training, then the work the parts deferred until after it (SEQUEL's VAE fit and
-        synthesis judged by the trained model). It touches only the learner's models: the callback runs it on a
-        background thread while the env pays the last published reward."""
+    def train_session(self, session: Session, deferred: bool = True) -> dict[str, float]:
+        """The session's reward training, then (unless ``deferred=False``) the work the parts deferred until after it
+        (:meth:`run_deferred`). It touches only the learner's models: the callback runs it on a background thread
+        while the env pays the last published reward."""
         start = time.perf_counter()
         out = self.train(session.sources, labeled=session.labeled)
         out["train_seconds"] = time.perf_counter() - start
+        if deferred:
+            out.update(self.run_deferred(session))
+        return out
+
+    def run_deferred(self, session: Session) -> dict[str, float]:
+        """The work the parts deferred until after the session's reward training (SEQUEL's VAE fit and synthesis),
+        with its time as ``deferred_seconds``. Like :meth:`train_session` it touches only the learner's models."""
+        start = time.perf_counter()
+        out: dict[str, float] = {}
         for work in session.deferred:
             out.update(work())
-        out["deferred_seconds"] = time.perf_counter() - start - out["train_seconds"]
+        out["deferred_seconds"] = time.perf_counter() - start
         return out
 
     def synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:

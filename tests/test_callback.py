@@ -331,6 +331,48 @@ def test_both_synthesis_judges_fit_the_vae_and_fill_d_u(judge, tmp_path):
         PreferenceCallback(synthesis_judge="later")
 
 
+def test_the_first_vae_fit_runs_on_the_thread_while_the_env_pays_the_first_reward():
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(
+        augmentation="sequel", max_feedback=40, queries_per_session=20, feedback_freq=512, background_lag=256,
+        vae_max_error=1e9, vae_max_steps=5, vae_epochs=1, save_path=None, **SMALL,
+    )  # fmt: skip
+    seen = []
+    run_session = cb.run_session
+
+    def watched():
+        stats = run_session()
+        pending = cb.background.pending
+        snapshot = env.reward_snapshot
+        seen.append((pending is not None, snapshot is not None and snapshot.version == cb.reward_model.n_updates > 0))
+        return stats
+
+    cb.run_session = watched
+    model.learn(1024, callback=cb)
+    # session 1 trained the reward here and published it at once; its VAE fit went to the thread, joined 256 later
+    assert seen == [(True, True), (True, True)]
+    first, second = cb.history
+    assert first["timesteps"] == 256 and first["published_at"] == 512 and second["published_at"] == 1024
+    assert first["train_seconds"] > 0 and first["vae_seconds"] > 0 and first["synthesized_pairs"] > 0
+    assert first["session_seconds"] >= first["train_seconds"]  # the agent waited for the first training
+    assert second["D_u_size"] == first["synthesized_pairs"] + second["synthesized_pairs"]
+
+
+def test_the_first_session_stays_in_the_foreground_when_a_replay_buffer_is_relabelled():
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = SAC("MlpPolicy", env, learning_starts=100, train_freq=4, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(
+        augmentation="sequel", max_feedback=20, queries_per_session=20, feedback_freq=400, vae_max_error=1e9,
+        vae_max_steps=5, vae_epochs=1, save_path=None, **SMALL,
+    )  # fmt: skip
+    model.learn(300, callback=cb)
+    (first,) = cb.history
+    # relabelled with the new reward when it was trained, at the session's own step, not background_lag later
+    assert first["published_at"] == first["timesteps"] and first["relabelled_transitions"] == first["timesteps"]
+    assert first["vae_seconds"] > 0 and "background_wait_seconds" not in first
+
+
 # ---------------------------------------------------------------------- relabelling (sb3_sequel.relabel)
 def _relabel_model(wrapper):
     fl = wrapper.flattener

@@ -128,20 +128,83 @@ def test_callback_load_takes_the_teacher_it_is_given(sac_run):
     assert isinstance(PreferenceCallback.load(run).teacher, ScriptedTeacher)
 
 
-def test_read_run_restores_the_checkpoint_s_vae_and_names_the_state_file_of_a_bad_reward_model(tmp_path, monkeypatch):
-    import torch
+@pytest.fixture(scope="module")
+def sequel_run(tmp_path_factory):
+    """PPO with SEQUEL, two sessions: the checkpoint holds a VAE and an agent."""
     from stable_baselines3 import PPO
 
-    import sb3_sequel.checkpoint as checkpoint
-    from sb3_sequel.vae import SegmentVAE
-
-    run = tmp_path / "run"
+    run = tmp_path_factory.mktemp("sequel") / "run"
     env = _base_env()
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=1, seed=0, policy_kwargs=dict(net_arch=[8]))
     cb = PreferenceCallback(augmentation="sequel", max_feedback=20, queries_per_session=10, feedback_freq=256,
                             segment_length=20, hidden_sizes=[8], min_segments=5, max_reward_steps=5, vae_epochs=1,
                             vae_max_steps=3, eval_queries=20, save_path=run, verbose=0)  # fmt: skip
     model.learn(512, callback=cb)
+    return run
+
+
+def _replace_file(run, key, payload: bytes):
+    """Overwrite the newest generation's file ``key`` with ``payload`` and record its checksum (so that the
+    manifest does not catch it); returns the file's path."""
+    from sb3_sequel.checkpoint import sha256_file
+
+    folder = run / "checkpoint"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    path = folder / manifest["files"][key]
+    path.write_bytes(payload)
+    manifest["sha256"][key] = sha256_file(str(path))
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    return str(path)
+
+
+def test_read_run_names_a_state_a_vae_or_an_agent_file_it_cannot_read(sequel_run, tmp_path):
+    import io
+    import shutil
+
+    import torch
+
+    import sb3_sequel.checkpoint as checkpoint
+    from sb3_sequel.vae import FORMAT_VERSION
+
+    vae_copy, agent_copy, state_copy = tmp_path / "vae", tmp_path / "agent", tmp_path / "state"
+    for copy in (vae_copy, agent_copy, state_copy):
+        shutil.copytree(sequel_run, copy)
+    manifest = read_manifest(str(state_copy / "checkpoint"))
+    whole = (state_copy / "checkpoint" / manifest["files"]["state"]).read_bytes()
+    state_path = _replace_file(state_copy, "state", whole[: len(whole) // 2])  # truncated
+    with pytest.raises(ValueError, match=rf"^{state_path} is not a readable sb3-sequel checkpoint state \(truncated"):
+        checkpoint.read_run(state_copy)
+    buf = io.BytesIO()
+    torch.save({"format_version": FORMAT_VERSION}, buf)  # the right format, but no weights in it
+    vae_path = _replace_file(vae_copy, "vae", buf.getvalue())
+    with pytest.raises(ValueError, match=rf"^{vae_path} is not a readable sb3-sequel VAE: 'init_kwargs'$"):
+        checkpoint.read_run(vae_copy)
+    agent_path = _replace_file(agent_copy, "agent", b"not a zip archive")
+    message = rf"^{agent_path} is not a readable SB3 agent \(not a zip archive: truncated or corrupted\)$"
+    with pytest.raises(ValueError, match=message):
+        checkpoint.read_run(agent_copy)
+
+
+def test_read_run_reads_the_progress_file_when_there_is_one(sequel_run, tmp_path):
+    import shutil
+
+    import sb3_sequel.checkpoint as checkpoint
+
+    copy = tmp_path / "run"
+    shutil.copytree(sequel_run, copy)
+    progress = json.loads((copy / "progress.json").read_text())
+    assert checkpoint.read_run(copy).progress == progress and progress["labels_used"] == 20
+    (copy / "progress.json").unlink()
+    assert checkpoint.read_run(copy).progress is None
+
+
+def test_read_run_restores_the_checkpoint_s_vae_and_names_the_state_file_of_a_bad_reward_model(sequel_run, monkeypatch):
+    import torch
+
+    import sb3_sequel.checkpoint as checkpoint
+    from sb3_sequel.vae import SegmentVAE
+
+    run = sequel_run
     manifest = read_manifest(str(run / "checkpoint"))
     saved = SegmentVAE.load(str(run / "checkpoint" / manifest["files"]["vae"]))
     data = checkpoint.read_run(run)
