@@ -232,6 +232,7 @@ class PreferenceCallback(BaseCallback):
         if trained is not None:
             session.stats["prepare_seconds"] += trained["train_seconds"]  # the agent waited for it
             learner.publish()  # and the env pays it from now on
+            session.stats["published_at"] = float(self.num_timesteps)
 
         def work() -> dict[str, float]:
             if trained is None:
@@ -254,7 +255,7 @@ class PreferenceCallback(BaseCallback):
             self.wrapper.publish(model)  # from now on the env pays the learned reward
         if isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer:
             stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
-        stats["published_at"] = float(self.num_timesteps)
+        stats.setdefault("published_at", float(self.num_timesteps))  # the first session's was paid at once
         # in the background the session's cost to the agent is the time spent outside the training thread
         prepare = stats.pop("prepare_seconds")
         stats["session_seconds"] = (

@@ -353,7 +353,7 @@ def test_the_first_vae_fit_runs_on_the_thread_while_the_env_pays_the_first_rewar
     # session 1 trained the reward here and published it at once; its VAE fit went to the thread, joined 256 later
     assert seen == [(True, True), (True, True)]
     first, second = cb.history
-    assert first["timesteps"] == 256 and first["published_at"] == 512 and second["published_at"] == 1024
+    assert first["timesteps"] == first["published_at"] == 256 and second["published_at"] == 1024
     assert first["train_seconds"] > 0 and first["vae_seconds"] > 0 and first["synthesized_pairs"] > 0
     assert first["session_seconds"] >= first["train_seconds"]  # the agent waited for the first training
     assert second["D_u_size"] == first["synthesized_pairs"] + second["synthesized_pairs"]
