@@ -455,7 +455,9 @@ class PreferenceDataset:
           (real, non-absorbing steps). Pair it with the ``.npz`` for the segments.
         - ``jsonl``: one JSON object per line and query, self-contained: ``query``, ``label``, ``teacher``,
           ``timestep``, ``session``, ``time`` and ``seg0`` / ``seg1``, each ``{"obs": [[…] per step], "actions",
-          "rewards", "mask"}`` (float32 values written exactly, as decimal doubles).
+          "rewards", "mask"}`` (float32 values written exactly, as decimal doubles). Strict JSON has no NaN or
+          infinity: a query holding one (recorded with ``check_finite=False``) is a ValueError naming it, and
+          nothing is written.
         """
         path = os.fspath(path)
         if format is None:
@@ -517,7 +519,13 @@ class PreferenceDataset:
                 }
                 for s in ("seg0", "seg1"):
                     row[s] = {k: a[f"{s}_{k}"][i].tolist() for k in SEGMENT_ARRAYS}
-                lines.append(json.dumps(row, allow_nan=False))
+                try:
+                    lines.append(json.dumps(row, allow_nan=False))
+                except ValueError:
+                    raise ValueError(
+                        f"query {i} holds a NaN or infinite value, which JSON cannot represent: export it as csv, or "
+                        "keep the dataset's .npz"
+                    ) from None
             data = ("\n".join(lines) + ("\n" if lines else "")).encode()
         atomic_write_bytes(path, data)
         return path

@@ -549,6 +549,21 @@ def test_export_jsonl_names_every_field_and_ends_each_line(tmp_path):
     assert Path(PreferenceDataset(5, 3, 2, SPACES).export(tmp_path / "none.jsonl")).read_text() == ""
 
 
+def test_export_jsonl_refuses_a_value_json_cannot_hold_and_names_the_query(tmp_path):
+    rng = np.random.default_rng(4)
+    ds = PreferenceDataset(5, 3, 2, SPACES)
+    seg0, seg1 = make_segments(rng, 3), make_segments(rng, 3)
+    seg1.obs[2, 1, 0] = np.nan  # recorded with check_finite=False
+    ds.add(seg0, seg1, np.array([0.0, 1.0, 0.5]), teacher="human", timestep=0, session=1)
+    out = tmp_path / "q.jsonl"
+    with pytest.raises(ValueError, match=r"^query 2 holds a NaN or infinite value, which JSON cannot represent: "
+                                         r"export it as csv, or keep the dataset's \.npz$"):  # fmt: skip
+        ds.export(out)
+    assert not out.exists()  # nothing half-written
+    rows = list(csv.DictReader(open(ds.export(tmp_path / "q.csv"), newline="")))
+    assert len(rows) == 3
+
+
 def test_info_counts_labels_teachers_sessions_and_the_time_span():
     rng = np.random.default_rng(3)
     ds = PreferenceDataset(5, 3, 2, SPACES, crop_window=1)
@@ -577,3 +592,5 @@ def test_info_counts_labels_teachers_sessions_and_the_time_span():
     }
     json.dumps(info)  # JSON-able as documented
     assert make_dataset(4, states=True).info()["has_render_states"] is True
+    # a subset keeps the teachers list: one without answers in it counts 0, the last one too
+    assert ds.subset([0, 1, 2]).info()["teachers"] == {"human:web": 3, "scripted:oracle": 0}
