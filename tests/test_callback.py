@@ -1,5 +1,6 @@
 import json
 import os
+import time
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -338,18 +339,27 @@ def test_the_first_vae_fit_runs_on_the_thread_while_the_env_pays_the_first_rewar
         augmentation="sequel", max_feedback=40, queries_per_session=20, feedback_freq=512, background_lag=256,
         vae_max_error=1e9, vae_max_steps=5, vae_epochs=1, save_path=None, **SMALL,
     )  # fmt: skip
-    seen = []
-    run_session = cb.run_session
+    seen, started, joined = [], [], []
+    run_session, join = cb.run_session, cb._join_background
 
     def watched():
         stats = run_session()
         pending = cb.background.pending
         snapshot = env.reward_snapshot
         seen.append((pending is not None, snapshot is not None and snapshot.version == cb.reward_model.n_updates > 0))
+        started.append(pending.session.started)
+        time.sleep(0.5)  # the agent's time, not the session's
         return stats
 
-    cb.run_session = watched
+    def watched_join():
+        join()
+        joined.append(time.perf_counter())
+
+    cb.run_session, cb._join_background = watched, watched_join
     model.learn(1024, callback=cb)
+    # a session in the background costs the agent its preparation and the wait at the join, not the steps between
+    for h, start, end in zip(cb.history, started, joined, strict=True):
+        assert h["background_wait_seconds"] <= h["session_seconds"] < end - start - 0.45
     # session 1 trained the reward here and published it at once; its VAE fit went to the thread, joined 256 later
     assert seen == [(True, True), (True, True)]
     first, second = cb.history
@@ -357,6 +367,28 @@ def test_the_first_vae_fit_runs_on_the_thread_while_the_env_pays_the_first_rewar
     assert first["train_seconds"] > 0 and first["vae_seconds"] > 0 and first["synthesized_pairs"] > 0
     assert first["session_seconds"] >= first["train_seconds"]  # the agent waited for the first training
     assert second["D_u_size"] == first["synthesized_pairs"] + second["synthesized_pairs"]
+
+
+def test_evaluate_judges_n_queries_pairs_of_the_segments_it_is_given():
+    from sb3_sequel.segments import Segments
+
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(max_feedback=20, queries_per_session=20, save_path=None, **SMALL)
+    model.learn(256, callback=cb)
+    fresh = cb.learner.fresh_segments()
+    given = Segments(fresh.obs + 100.0, fresh.actions, fresh.rewards, fresh.mask)  # told apart by their observations
+    judged, label = [], cb.oracle.label
+
+    def recording(seg0, seg1):
+        judged.append((len(seg0), float(min(seg0.obs.min(), seg1.obs.min()))))
+        return label(seg0, seg1)
+
+    cb.oracle.label = recording
+    cb.evaluate(given, 37)
+    assert len(judged) == 1 and judged[0][0] == 37 and judged[0][1] > 90.0
+    cb.evaluate(given)  # n_queries defaults to eval_queries
+    assert judged[1][0] == cb.eval_queries == 100
 
 
 def test_the_first_session_stays_in_the_foreground_when_a_replay_buffer_is_relabelled():

@@ -436,6 +436,57 @@ def test_answers_saved_after_the_last_checkpoint_are_kept_and_counted_on_resume(
     np.testing.assert_array_equal(after.arrays()["seg0_obs"][:40], on_disk.arrays()["seg0_obs"])
 
 
+def test_a_resumed_callback_restores_once_and_a_second_learn_continues_from_memory(tmp_path):
+    from sb3_sequel.checkpoint import load_agent
+
+    run = tmp_path / "run"
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = _fault_callback("oracle", 256, run)
+    cb.max_feedback = 40
+    model.learn(256, callback=cb)  # session 1, checkpointed at 256
+    resumed = PreferenceCallback.load(run)
+    agent = load_agent(run, PPO, PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
+    agent.learn(768, callback=resumed, reset_num_timesteps=False)  # session 2 at 512 spends the budget; then 512 more
+    assert [h["timesteps"] for h in resumed.history] == [256, 512]
+    segments = len(resumed.learner.buffer)
+    agent.learn(256, callback=resumed, reset_num_timesteps=False)
+    # not restored again from the checkpoint of step 512: the segments recorded after it are still there
+    assert len(resumed.learner.buffer) > segments and [h["timesteps"] for h in resumed.history] == [256, 512]
+
+
+@pytest.mark.parametrize("updates", [1, 0])
+def test_a_resumed_env_pays_the_checkpoint_s_reward_at_once_and_zero_if_it_never_trained(updates, tmp_path):
+    import warnings
+
+    from sb3_sequel import ScriptedTeacher
+    from sb3_sequel.checkpoint import load_agent
+
+    class Silent(ScriptedTeacher):  # skips every query: session 1 has nothing to train on
+        def label(self, seg0, seg1):
+            return np.full(len(seg0), np.nan)
+
+    teacher = ScriptedTeacher() if updates else Silent()
+    run = tmp_path / "run"
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = _fault_callback(teacher, 256, run)
+    cb.max_feedback, cb.max_reward_steps = 40, 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Silent's "skipped all 20 queries"
+        model.learn(256, callback=cb)
+    assert cb.reward_model.n_updates == updates and read_manifest(str(run / "checkpoint"))["labels_used"] == 20
+    wrapper = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    agent = load_agent(run, PPO, wrapper)
+    agent.learn(0, callback=PreferenceCallback.load(run, teacher=teacher), reset_num_timesteps=False)  # restores only
+    if updates:  # from the first step on, not from the next session
+        assert wrapper.reward_snapshot is not None and wrapper.reward_snapshot.version == 1
+    else:  # an untrained ensemble is not paid: the reward stays 0 until a session trains it
+        assert wrapper.reward_snapshot is None
+        wrapper.reset()
+        assert wrapper.step(np.zeros((1, 1), np.float32))[1].tolist() == [0.0]
+
+
 def test_answers_on_disk_whose_progress_was_never_written_count_against_the_budget(tmp_path, monkeypatch):
     from sb3_sequel import rundir
     from sb3_sequel.checkpoint import load_agent
