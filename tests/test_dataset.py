@@ -560,8 +560,8 @@ def test_export_jsonl_refuses_a_value_json_cannot_hold_and_names_the_query(tmp_p
                                          r"export it as csv, or keep the dataset's \.npz$"):  # fmt: skip
         ds.export(out)
     assert not out.exists()  # nothing half-written
-    rows = list(csv.DictReader(open(ds.export(tmp_path / "q.csv"), newline="")))
-    assert len(rows) == 3
+    with open(ds.export(tmp_path / "q.csv"), newline="") as f:
+        assert len(list(csv.DictReader(f))) == 3  # csv has no segment values: it is written
 
 
 def test_info_counts_labels_teachers_sessions_and_the_time_span():
