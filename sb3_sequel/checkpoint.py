@@ -27,6 +27,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import tempfile
 import zipfile
 from dataclasses import dataclass
@@ -65,6 +66,10 @@ def check_resumable(resume_from: str | os.PathLike | None) -> str | None:
     return path
 
 
+#: the name of a file of a generation (``<key>-<generation>.<ext>``): the only files a write ever deletes
+GENERATION_FILE = re.compile(r"[a-z_]+-\d{6}\.(pt|zip|pkl)")
+
+
 def sha256_file(path: str) -> str:
     """Hex SHA-256 of a file, read in chunks (replay buffers can be large)."""
     digest = hashlib.sha256()
@@ -81,6 +86,8 @@ def write_checkpoint(
 
     The manifest names the new generation with the SHA-256 of each of its files, and the previous complete one
     under ``"previous"``; files of older generations are deleted only after the manifest was renamed into place.
+    Only files named like a generation's (``state-000003.pt``, ``agent-000003.zip``, ...) are ever deleted: anything
+    else in ``folder`` is left alone.
     """
     os.makedirs(folder, exist_ok=True)
     try:  # not re-hashed here (a replay buffer can be large): reading it back (resume) checks the checksums
@@ -115,9 +122,10 @@ def write_checkpoint(
         kept_previous = {k: v for k, v in previous.items() if k not in ("format", "version", "previous", "fallback")}
     manifest = {"format": FORMAT_NAME, "version": FORMAT_VERSION, **current, "previous": kept_previous}
     atomic_write_json(os.path.join(folder, "manifest.json"), manifest)
-    keep = set(files.values()) | {"manifest.json"} | set((kept_previous or {}).get("files", {}).values())
+    keep = set(files.values()) | set((kept_previous or {}).get("files", {}).values())
     for path in glob.glob(os.path.join(folder, "*")):
-        if os.path.basename(path) not in keep and not os.path.basename(path).startswith(".tmp-"):
+        name = os.path.basename(path)
+        if GENERATION_FILE.fullmatch(name) and name not in keep:
             os.unlink(path)
     return generation
 

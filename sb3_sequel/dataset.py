@@ -523,8 +523,8 @@ class PreferenceDataset:
                     lines.append(json.dumps(row, allow_nan=False))
                 except ValueError:
                     raise ValueError(
-                        f"query {i} holds a NaN or infinite value, which JSON cannot represent: export it as csv, or "
-                        "keep the dataset's .npz"
+                        f"query {i} holds a NaN or infinite value, which JSON cannot represent: leave it out "
+                        "(subset) or export as csv"
                     ) from None
             data = ("\n".join(lines) + ("\n" if lines else "")).encode()
         atomic_write_bytes(path, data)

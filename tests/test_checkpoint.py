@@ -236,12 +236,19 @@ def test_generations_keep_the_newest_and_the_previous_and_delete_the_rest(tmp_pa
     assert (previous["generation"], previous["files"], previous["num_timesteps"]) == (1, {"state": "state-000001.pt"}, 10)
     assert "previous" not in previous and "format" not in previous  # one generation back, not a chain
     assert read_state(folder)["progress"] == {"labels_used": 2}
-    # a temporary file left by a process killed inside a write is cleared by the next write, stray files too
-    for name in (".tmp-state-000003.pt", "notes.txt"):
+    # a temporary file left by a process killed inside a write is cleared by the next write; a file that is not a
+    # generation's (a note, a file of another program) is never deleted
+    for name in (".tmp-state-000003.pt", "notes.txt", "state-1.pt", "agent-000001.zip.bak"):
         with open(os.path.join(folder, name), "w") as f:
             f.write("x")
     write_checkpoint(folder, _state(3))
-    assert sorted(os.listdir(folder)) == ["manifest.json", "state-000002.pt", "state-000003.pt"]
+    assert sorted(os.listdir(folder)) == [
+        "agent-000001.zip.bak", "manifest.json", "notes.txt", "state-000002.pt", "state-000003.pt", "state-1.pt",
+    ]  # fmt: skip
+    with open(os.path.join(folder, "vae-000001.pt"), "w") as f:  # an old generation's file the manifest forgot
+        f.write("x")
+    write_checkpoint(folder, _state(4))
+    assert "vae-000001.pt" not in os.listdir(folder) and "state-000002.pt" not in os.listdir(folder)
 
 
 def test_a_damaged_newest_generation_falls_back_and_names_the_file_and_the_problem(tmp_path):

@@ -557,7 +557,7 @@ def test_export_jsonl_refuses_a_value_json_cannot_hold_and_names_the_query(tmp_p
     ds.add(seg0, seg1, np.array([0.0, 1.0, 0.5]), teacher="human", timestep=0, session=1)
     out = tmp_path / "q.jsonl"
     with pytest.raises(ValueError, match=r"^query 2 holds a NaN or infinite value, which JSON cannot represent: "
-                                         r"export it as csv, or keep the dataset's \.npz$"):  # fmt: skip
+                                         r"leave it out \(subset\) or export as csv$"):  # fmt: skip
         ds.export(out)
     assert not out.exists()  # nothing half-written
     with open(ds.export(tmp_path / "q.csv"), newline="") as f:
