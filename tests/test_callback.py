@@ -59,8 +59,11 @@ def test_schedule_budget_and_run_directory(tmp_path):
     # sessions 2 and 3 measured the model that the sessions before them trained, on fresh pairs (session 1 had none)
     assert "eval_accuracy" not in cb.history[0] and len(by_hand) == 2
     assert [h["eval_accuracy"] for h in cb.history[1:]] == pytest.approx(by_hand, abs=1e-9)
-    # RL Zoo calls on_training_end twice: the second call is a no-op
+    # RL Zoo calls on_training_end twice: the second call is a no-op (nothing saved, the teacher not closed again)
+    done = []
+    cb.save, cb.learner.teacher.close = (lambda: done.append("save")), (lambda: done.append("close"))
     cb.on_training_end()
+    assert done == []
 
 
 def test_holdout_keeps_a_fifth_of_the_answers_out_of_training(tmp_path):

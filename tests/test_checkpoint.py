@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -209,6 +210,8 @@ def test_read_run_restores_the_checkpoint_s_vae_and_names_the_state_file_of_a_ba
     saved = SegmentVAE.load(str(run / "checkpoint" / manifest["files"]["vae"]))
     data = checkpoint.read_run(run)
     assert data.vae is not None
+    state = checkpoint.read_state(str(run / "checkpoint"), manifest)
+    assert data.reward_model.n_updates == state["reward_model"]["n_updates"] > 0  # the checkpoint's reward model
     for (name, a), (_, b) in zip(data.vae.state_dict().items(), saved.state_dict().items()):
         assert torch.equal(a, b), name
     state = checkpoint.read_state(str(run / "checkpoint"), manifest)
@@ -285,10 +288,13 @@ def test_a_damaged_newest_generation_falls_back_and_names_the_file_and_the_probl
             lambda m: m.update(files=["state-000000.pt"]),
             r'its "files" must map names to file names, got \[\'state-000000.pt\'\]',
         ),
-        (lambda m: m.update(files={"state": 3}), r'its "files" must map names to file names'),
+        (lambda m: m.update(files={"state": 3}), r'its "files" must map names to file names, got \{\'state\': 3\}'),
         (lambda m: m["files"].pop("state"), "it names no state file"),
         (lambda m: m.update(generation="0"), r"its \"generation\" must be an integer, got '0'"),
-        (lambda m: m["files"].update(state="../state-000000.pt"), r"it names '\.\./state-000000\.pt', which is not a file"),
+        (
+            lambda m: m["files"].update(state="../state-000000.pt"),
+            r"it names '\.\./state-000000\.pt', which is not a file of the checkpoint folder",
+        ),
     ],
 )
 def test_a_manifest_that_is_wrong_is_refused_naming_what(tmp_path, change, message):
@@ -302,7 +308,7 @@ def test_a_manifest_that_is_wrong_is_refused_naming_what(tmp_path, change, messa
     change(manifest)
     with open(path, "w") as f:
         json.dump(manifest, f)
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(ValueError, match=rf"^checkpoint {re.escape(path)}: {message}$"):  # the whole message
         read_manifest(folder)
 
 
