@@ -21,12 +21,14 @@ import os
 
 from sb3_sequel.plotting import find_runs, plot
 
-SETTINGS = {"fast": "ppo_fast.yml", "zoo": "ppo.yml (RL Zoo)"}
+#: run folders under the validation folder, and their label; "fast_generic" holds the HalfCheetah and Walker2d runs of
+#: the first ppo_fast.yml (SB3's defaults with 8 envs for every env), replaced there by RL Zoo's settings, vectorized
+SETTINGS = {"fast": "ppo_fast.yml", "zoo": "ppo.yml (RL Zoo)", "fast_generic": "ppo_fast.yml, SB3 defaults (retired)"}
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("folder", help="holds fast/ and zoo/ (RL Zoo log folders)")
+    parser.add_argument("folder", help="holds fast/, zoo/ and fast_generic/ (RL Zoo log folders; any may be missing)")
     parser.add_argument("--out", required=True)
     parser.add_argument("--windows", nargs="+", type=float, default=[1e5, 2e5, 5e5, 1e6])
     args = parser.parse_args(argv)

@@ -51,18 +51,57 @@ Hopper-v5:
         <<: *preference
         max_feedback: 1000
 
-HalfCheetah-v5:
-  <<: *ppo-fast
+# HalfCheetah and Walker2d: SB3's defaults with 8 envs learn far less per step than RL Zoo's tuned settings there
+# (1e6 steps, true reward, seed 0, mean return over 500k-1M: HalfCheetah 1,356 against 5,164, Walker2d 2,023 against
+# 3,997; benchmarks/results/validate/). So these two use RL Zoo's tuned settings (hyperparams/ppo.yml) with the
+# rollout split over 8 envs: 8 x 64 = the same 512 steps per update, the same minibatches and epochs, so the same
+# gradient steps per env step; only collecting the rollout gets cheaper (batched policy calls). RL Zoo's settings spend
+# most of their time in those gradient steps (20 epochs of minibatches of 64 / 32), which is why the gain is small.
+x-zoo-policy: &zoo-policy
+  policy_kwargs: "dict(
+                    log_std_init=-2,
+                    ortho_init=False,
+                    activation_fn=nn.ReLU,
+                    net_arch=dict(pi=[256, 256], vf=[256, 256])
+                  )"
+
+HalfCheetah-v5:                # RL Zoo HalfCheetah-v4 (tuned), 8 envs x 64 steps instead of 1 x 512
+  <<: *zoo-policy
+  normalize: true
+  n_envs: 8
+  policy: 'MlpPolicy'
   n_timesteps: !!float 3e5
+  batch_size: 64
+  n_steps: 64
+  gamma: 0.98
+  learning_rate: !!float 2.0633e-05
+  ent_coef: 0.000401762
+  clip_range: 0.1
+  n_epochs: 20
+  gae_lambda: 0.92
+  max_grad_norm: 0.8
+  vf_coef: 0.58096
   vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
   callback:
     - sb3_sequel.PreferenceCallback:
         <<: *preference
         max_feedback: 1000
 
-Walker2d-v5:
-  <<: *ppo-fast
+Walker2d-v5:                   # RL Zoo Walker2d-v4 (tuned, no policy_kwargs), 8 envs x 64 steps instead of 1 x 512
+  normalize: true
+  n_envs: 8
+  policy: 'MlpPolicy'
   n_timesteps: !!float 3e5
+  batch_size: 32
+  n_steps: 64
+  gamma: 0.99
+  learning_rate: !!float 5.05041e-05
+  ent_coef: 0.000585045
+  clip_range: 0.1
+  n_epochs: 20
+  gae_lambda: 0.95
+  max_grad_norm: 1
+  vf_coef: 0.871923
   vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
   callback:
     - sb3_sequel.PreferenceCallback:
