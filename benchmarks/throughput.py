@@ -6,6 +6,14 @@ times interleaved; the table reports the median. Also SAC (SB3 defaults with RL 
 and the Meta-World entry of ``hyperparams/sac.yml``) with ``--sac``.
 
     python benchmarks/throughput.py --timesteps 40960 --repeats 2 --out benchmarks/results/throughput
+
+HalfCheetah's and Walker2d's settings in ``hyperparams/ppo_fast.yml`` (RL Zoo's tuned ones, vectorized) against RL
+Zoo's own::
+
+    python benchmarks/throughput.py --env HalfCheetah-v5 --settings rl_zoo_halfcheetah fast_halfcheetah \
+        --timesteps 20480 --repeats 2 --out benchmarks/results/throughput/halfcheetah
+    python benchmarks/throughput.py --env Walker2d-v5 --settings rl_zoo_walker2d fast_walker2d \
+        --timesteps 20480 --repeats 2 --out benchmarks/results/throughput/walker2d
 """
 
 from __future__ import annotations
@@ -21,9 +29,16 @@ from typing import Any
 
 import torch
 from stable_baselines3 import PPO, SAC
+from torch import nn
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
+_HALFCHEETAH = dict(batch_size=64, gamma=0.98, learning_rate=2.0633e-05, ent_coef=0.000401762, clip_range=0.1,
+                    n_epochs=20, gae_lambda=0.92, max_grad_norm=0.8, vf_coef=0.58096,
+                    policy_kwargs=dict(log_std_init=-2, ortho_init=False, activation_fn=nn.ReLU,
+                                       net_arch=dict(pi=[256, 256], vf=[256, 256])))  # fmt: skip
+_WALKER2D = dict(batch_size=32, gamma=0.99, learning_rate=5.05041e-05, ent_coef=0.000585045, clip_range=0.1,
+                 n_epochs=20, gae_lambda=0.95, max_grad_norm=1, vf_coef=0.871923)  # fmt: skip
 #: name → (n_envs, PPO keyword arguments, where the numbers come from)
 PPO_SETTINGS: dict[str, tuple[int, dict[str, Any], str]] = {
     "rl_zoo_hopper": (1, dict(n_steps=512, batch_size=32, n_epochs=5, gamma=0.999, learning_rate=9.80828e-05,
@@ -32,6 +47,12 @@ PPO_SETTINGS: dict[str, tuple[int, dict[str, Any], str]] = {
     "sb3_defaults": (1, dict(), "SB3's defaults: 1 env, n_steps 2048, batch 64, 10 epochs"),
     "fast": (8, dict(n_steps=256, batch_size=256, n_epochs=10), "hyperparams/ppo_fast.yml: 8 envs x 256, batch 256"),
     "fast_b512_e5": (8, dict(n_steps=256, batch_size=512, n_epochs=5), "8 envs x 256, batch 512, 5 epochs"),
+    # HalfCheetah and Walker2d (--env HalfCheetah-v5 / Walker2d-v5): RL Zoo's tuned entries, and ppo_fast.yml's
+    # versions of them (the same 512-step rollout split over 8 envs x 64 steps)
+    "rl_zoo_halfcheetah": (1, dict(n_steps=512, **_HALFCHEETAH), "RL Zoo's HalfCheetah (hyperparams/ppo.yml)"),
+    "fast_halfcheetah": (8, dict(n_steps=64, **_HALFCHEETAH), "hyperparams/ppo_fast.yml HalfCheetah: 8 envs x 64"),
+    "rl_zoo_walker2d": (1, dict(n_steps=512, **_WALKER2D), "RL Zoo's Walker2d (hyperparams/ppo.yml)"),
+    "fast_walker2d": (8, dict(n_steps=64, **_WALKER2D), "hyperparams/ppo_fast.yml Walker2d: 8 envs x 64"),
 }  # fmt: skip
 #: name → (env, n_envs, SAC keyword arguments, where the numbers come from)
 SAC_SETTINGS: dict[str, tuple[str, dict[str, Any], str]] = {
@@ -66,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timesteps", type=int, default=40_960)
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--settings", nargs="+", default=list(PPO_SETTINGS), choices=list(PPO_SETTINGS))
+    parser.add_argument("--settings", nargs="+", default=list(PPO_SETTINGS)[:4], choices=list(PPO_SETTINGS),
+                        help="default: the four Hopper settings")
     parser.add_argument("--sac", nargs="*", default=[], choices=list(SAC_SETTINGS), help="SAC settings to time too")
     parser.add_argument("--sac-timesteps", type=int, default=4000)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "throughput"))
