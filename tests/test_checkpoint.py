@@ -333,3 +333,75 @@ def test_a_missing_or_foreign_manifest_and_a_state_without_its_parts(tmp_path):
     with pytest.raises(ValueError, match=r"is not an sb3-sequel checkpoint state \(missing rng, reward_model, buffer\)"):
         read_state(folder)
     assert check_resumable(None) is None
+
+
+# ------------------------------------------------------------------------------- a reader racing a checkpoint write
+def _previous_generation_manifest(run, tmp_path, key):
+    """What read_manifest returns for ``run`` once its newest generation is unusable: the previous generation."""
+    import shutil
+
+    copy = tmp_path / "damaged"
+    shutil.copytree(run, copy)
+    newest = read_manifest(str(copy / "checkpoint"))
+    path = copy / "checkpoint" / newest["files"][key]
+    data = bytearray(path.read_bytes())
+    data[10:26] = bytes(b ^ 0xFF for b in data[10:26])
+    path.write_bytes(bytes(data))
+    previous = read_manifest(str(copy / "checkpoint"))
+    assert previous["generation"] == newest["generation"] - 1 and previous.get("fallback")
+    return previous
+
+
+def _manifest_moves_on_after_the_first_read(monkeypatch, first):
+    """read_manifest as a writer racing the reader makes it: ``first`` once, then the newest generation again."""
+    import sb3_sequel.checkpoint as checkpoint
+
+    real, calls = checkpoint.read_manifest, []
+
+    def moving(folder, *args, **kwargs):
+        calls.append(folder)
+        return dict(first) if len(calls) == 1 else real(folder, *args, **kwargs)
+
+    monkeypatch.setattr(checkpoint, "read_manifest", moving)
+    return calls
+
+
+def test_read_run_reads_every_file_of_the_generation_it_read_even_when_the_manifest_moves_on(
+    sequel_run, tmp_path, monkeypatch
+):
+    import torch
+
+    import sb3_sequel.checkpoint as checkpoint
+    from sb3_sequel.vae import SegmentVAE
+
+    folder = sequel_run / "checkpoint"
+    newest = read_manifest(str(folder))
+    previous = _previous_generation_manifest(sequel_run, tmp_path, "state")
+    old_vae = SegmentVAE.load(str(folder / previous["files"]["vae"]))
+    new_vae = SegmentVAE.load(str(folder / newest["files"]["vae"]))
+    assert any(not torch.equal(a, b) for a, b in zip(old_vae.state_dict().values(), new_vae.state_dict().values()))
+    calls = _manifest_moves_on_after_the_first_read(monkeypatch, previous)
+    data = checkpoint.read_run(sequel_run)
+    assert len(calls) == 1  # read once, and that generation used for every file
+    assert data.manifest["generation"] == previous["generation"]
+    assert data.state["progress"]["sessions"] == previous["sessions"] == newest["sessions"] - 1
+    for (name, a), (_, b) in zip(data.vae.state_dict().items(), old_vae.state_dict().items()):
+        assert torch.equal(a, b), name
+    state = checkpoint.read_state(str(folder), previous)
+    assert data.reward_model.n_updates == state["reward_model"]["n_updates"]
+    assert checkpoint.read_state(str(folder), previous)["progress"]["sessions"] == previous["sessions"]
+
+
+def test_load_agent_rebuilds_the_generation_it_read_even_when_the_manifest_moves_on(sac_run, tmp_path, monkeypatch):
+    run, _, _, newest = sac_run
+    previous = _previous_generation_manifest(run, tmp_path, "agent")
+    assert previous["num_timesteps"] < newest["num_timesteps"]
+    calls = _manifest_moves_on_after_the_first_read(monkeypatch, previous)
+    agent = load_agent(run, SAC, _base_env(), device="cpu")
+    assert len(calls) == 1
+    assert agent.num_timesteps == previous["num_timesteps"]
+    assert agent.replay_buffer.pos == previous["num_timesteps"]  # that generation's replay buffer, too
+    saved = VecNormalize.load(str(run / "checkpoint" / previous["files"]["vecnormalize"]), _base_env())
+    newer = VecNormalize.load(str(run / "checkpoint" / newest["files"]["vecnormalize"]), _base_env())
+    assert not np.array_equal(saved.obs_rms.mean, newer.obs_rms.mean)
+    np.testing.assert_array_equal(agent.get_env().obs_rms.mean, saved.obs_rms.mean)
