@@ -52,7 +52,8 @@ PPO_SETTINGS: dict[str, tuple[int, dict[str, Any], str]] = {
     "rl_zoo_halfcheetah": (1, dict(n_steps=512, **_HALFCHEETAH), "RL Zoo's HalfCheetah (hyperparams/ppo.yml)"),
     "fast_halfcheetah": (8, dict(n_steps=64, **_HALFCHEETAH), "hyperparams/ppo_fast.yml HalfCheetah: 8 envs x 64"),
     "rl_zoo_walker2d": (1, dict(n_steps=512, **_WALKER2D), "RL Zoo's Walker2d (hyperparams/ppo.yml)"),
-    "fast_walker2d": (8, dict(n_steps=64, **_WALKER2D), "hyperparams/ppo_fast.yml Walker2d: 8 envs x 64"),
+    "fast_walker2d": (4, dict(n_steps=128, **_WALKER2D), "hyperparams/ppo_fast.yml Walker2d: 4 envs x 128"),
+    "fast_walker2d_8x64": (8, dict(n_steps=64, **_WALKER2D), "Walker2d, 8 envs x 64 (learned less per step)"),
 }  # fmt: skip
 #: name → (env, n_envs, SAC keyword arguments, where the numbers come from)
 SAC_SETTINGS: dict[str, tuple[str, dict[str, Any], str]] = {

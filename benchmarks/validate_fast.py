@@ -23,12 +23,12 @@ from sb3_sequel.plotting import find_runs, plot
 
 #: run folders under the validation folder, and their label; "fast_generic" holds the HalfCheetah and Walker2d runs of
 #: the first ppo_fast.yml (SB3's defaults with 8 envs for every env), replaced there by RL Zoo's settings, vectorized
-#: "fast_4x128": Walker2d's entry with 4 envs x 128 steps (``-params n_envs:4 n_steps:128``), a candidate
+#: "fast_walker2d_8x64": Walker2d's first vectorized entry (8 envs x 64 steps), replaced by 4 x 128
 SETTINGS = {
     "fast": "ppo_fast.yml",
     "zoo": "ppo.yml (RL Zoo)",
     "fast_generic": "ppo_fast.yml, SB3 defaults (retired)",
-    "fast_4x128": "ppo_fast.yml, 4 envs x 128 (candidate)",
+    "fast_walker2d_8x64": "ppo_fast.yml, 8 envs x 64 (retired)",
 }
 
 
