@@ -2,6 +2,7 @@
 
     python benchmarks/suite.py --tier sequel --jobs 2           # resumable: finished runs are skipped
     python benchmarks/compare.py benchmarks/runs/sequel --out benchmarks/results/sequel
+    python benchmarks/compare.py benchmarks/runs/full benchmarks/results/full/archive --out benchmarks/results/full
 
 An env found in ``--out``'s existing table but not among the runs keeps its rows (its seeds were run in an earlier
 sitting); an env found in both is replaced by the new runs.
@@ -92,7 +93,9 @@ def keep_other_envs(out: str, rows: list[dict], table: list[str], lines: list[st
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("suite", help="the sequel tier's output folder (benchmarks/runs/sequel)")
+    parser.add_argument("suite", nargs="+",
+                        help="the tier's output folder (benchmarks/runs/sequel), and archives of its runs "
+                             "(suite.py --archive); a run found in several is read from the first")  # fmt: skip
     parser.add_argument("--out", default=None, help="folder for sequel.csv and sequel.md")
     parser.add_argument(
         "--replace",
@@ -100,13 +103,15 @@ def main(argv: list[str] | None = None) -> int:
         help="drop the envs of an existing sequel.csv that this suite did not run (default: kept)",
     )
     args = parser.parse_args(argv)
-    logs = os.path.join(args.suite, "logs")
     runs: dict[tuple[str, str], dict[int, str]] = {}
-    for run in find_runs([logs]):
-        env, tag = os.path.relpath(run.path, logs).split(os.sep)[:2]
-        if not os.path.isfile(os.path.join(run.path, f"{run.env}.zip")):
-            continue  # a run that was stopped before its end (RL Zoo saves the final agent last)
-        runs.setdefault((env, tag), {})[int(run.seed)] = run.path
+    for suite in args.suite:
+        logs = os.path.join(suite, "logs")
+        for run in find_runs([logs]):
+            env, tag = os.path.relpath(run.path, logs).split(os.sep)[:2]
+            # a run stopped before its end has no final agent (RL Zoo saves it last); an archived one has its record
+            if not any(os.path.isfile(os.path.join(run.path, f)) for f in (f"{run.env}.zip", "finished.json")):
+                continue
+            runs.setdefault((env, tag), {}).setdefault(int(run.seed), run.path)
     rng = np.random.default_rng(0)
     rows, lines = [], []
     for env in sorted({env for env, _ in runs}):

@@ -22,7 +22,11 @@ plain PPO's, with the loop's own accounting summed over its sessions: time the
 agent waited for a session (``session``), evaluation on fresh queries (``eval``), reward training (``train``: in
 the background from the second session on) and the VAE fit and synthesis after it (``deferred``).
 
+``--worker`` runs the loops once per background worker (``background_worker``: ``process``, the default on Linux,
+or ``thread``). The process's CPU seconds count the worker processes' too (reaped at each join).
+
     python benchmarks/overhead.py --timesteps 40960 --ppo sb3 --profile default cpu --repeats 2
+    python benchmarks/overhead.py --timesteps 40960 --ppo sb3 --profile default --worker process thread --repeats 2
 """
 
 from __future__ import annotations
@@ -65,7 +69,7 @@ def _linear(start: float):
 
 
 def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_dir: str, profile: dict,
-        ppo: str = "sb3") -> tuple[float, dict]:  # fmt: skip
+        ppo: str = "sb3", worker: str = "auto") -> tuple[float, dict]:  # fmt: skip
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -77,7 +81,8 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     elif config.startswith("loop_"):
         env = PreferenceRewardWrapper(env)
         callback = PreferenceCallback(
-            ScriptedTeacher(), max_feedback=1000, augmentation=config[5:], save_path=run_dir, seed=0, verbose=0, **profile
+            ScriptedTeacher(), max_feedback=1000, augmentation=config[5:], save_path=run_dir, seed=0, verbose=0,
+            background_worker=worker, **profile,
         )
     if settings["normalize"]:
         env = VecNormalize(env)
@@ -85,12 +90,12 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     if isinstance(kwargs.get("learning_rate"), str):
         kwargs["learning_rate"] = _linear(float(kwargs["learning_rate"].split("_")[1]))
     model = PPO("MlpPolicy", env, seed=0, verbose=0, **kwargs)
-    start, cpu_start, main_start = time.perf_counter(), time.process_time(), time.thread_time()
+    start, cpu_start, main_start = time.perf_counter(), _cpu(), time.thread_time()
     model.learn(timesteps, callback=callback)
     seconds = time.perf_counter() - start
-    # CPU seconds of the agent's (main) thread and of the whole process (the reward-training thread included)
+    # CPU seconds of the agent's (main) thread and of the whole process (the reward-training thread or process included)
     extra: dict[str, Any] = {"main_cpu_seconds": time.thread_time() - main_start,
-                             "cpu_seconds": time.process_time() - cpu_start}  # fmt: skip
+                             "cpu_seconds": _cpu() - cpu_start}  # fmt: skip
     if callback is not None:
         extra.update(sessions=callback.n_sessions, labels=callback.labels_used)
         for part in PARTS:
@@ -100,6 +105,12 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     return seconds, extra
 
 
+def _cpu() -> float:
+    """CPU seconds of this process and of its children that ended (the background workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--timesteps", type=int, default=40_960)
@@ -107,6 +118,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=CONFIGS)
     parser.add_argument("--profile", nargs="+", default=["default", "cpu"], choices=list(PROFILES))
     parser.add_argument("--ppo", default="sb3", choices=list(PPO_SETTINGS))
+    parser.add_argument("--worker", nargs="+", default=["auto"], choices=["auto", "process", "thread"],
+                        help="background_worker of the loops (each loop runs once per worker)")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "overhead"))
     args = parser.parse_args(argv)
@@ -116,20 +129,27 @@ def main(argv: list[str] | None = None) -> None:
     rm_path = os.path.join(tmp, "reward_model.pt")
     # loop_none first: its reward model is the wrapper's fixed one
     order = sorted(args.configs, key=lambda c: (c != "loop_none", CONFIGS.index(c)))
-    jobs = [("", "plain")] if "plain" in args.configs else []
-    jobs += [(p, c) for p in args.profile for c in order if c != "plain"]
-    runs: dict[tuple[str, str], list[tuple[float, dict]]] = {}
+    jobs = [("", "-", "plain")] if "plain" in args.configs else []
+    for p in args.profile:
+        for c in order:
+            if c == "wrapper":
+                jobs.append((p, "-", c))
+            elif c != "plain":
+                jobs += [(p, w, c) for w in args.worker]
+    runs: dict[tuple[str, str, str], list[tuple[float, dict]]] = {}
     for repeat in range(args.repeats):
-        for profile, config in jobs:
-            folder = os.path.join(tmp, f"{profile}-{config}-{repeat}")
-            seconds, extra = run(config, args.timesteps, args.env, rm_path, folder, PROFILES.get(profile, {}), args.ppo)
-            runs.setdefault((profile, config), []).append((seconds, extra))
-            print({"repeat": repeat, "profile": profile, "config": config, "seconds": round(seconds, 2), **extra},
-                  flush=True)  # fmt: skip
+        for profile, worker, config in jobs:
+            folder = os.path.join(tmp, f"{profile}-{worker}-{config}-{repeat}")
+            seconds, extra = run(config, args.timesteps, args.env, rm_path, folder, PROFILES.get(profile, {}), args.ppo,
+                                 worker if worker != "-" else "auto")  # fmt: skip
+            runs.setdefault((profile, worker, config), []).append((seconds, extra))
+            print({"repeat": repeat, "profile": profile, "worker": worker, "config": config, "seconds": round(seconds, 2),
+                   **extra}, flush=True)  # fmt: skip
     rows = []
-    for (profile, config), results in runs.items():
+    for (profile, worker, config), results in runs.items():
         seconds = sorted(r[0] for r in results)
-        row: dict[str, Any] = {"profile": profile or "-", "config": config, "seconds": round(statistics.median(seconds), 2),
+        row: dict[str, Any] = {"profile": profile or "-", "worker": worker, "config": config,
+                               "seconds": round(statistics.median(seconds), 2),
                                "runs": " / ".join(f"{x:.1f}" for x in seconds)}  # fmt: skip
         row["steps_per_second"] = round(args.timesteps / row["seconds"], 1)
         for key in ("sessions", "labels", *CPU, *PARTS):
@@ -140,7 +160,7 @@ def main(argv: list[str] | None = None) -> None:
     for r in rows:
         r["ratio_vs_plain"] = round(r["seconds"] / plain["seconds"], 3) if plain else ""
         r["main_cpu_ratio_vs_plain"] = round(r["main_cpu_seconds"] / plain["main_cpu_seconds"], 3) if plain else ""
-    keys = ["profile", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
+    keys = ["profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
             "main_cpu_ratio_vs_plain", "sessions", "labels", *PARTS]  # fmt: skip
     name = f"overhead_{args.ppo}"
     with open(os.path.join(args.out, name + ".csv"), "w", newline="") as f:
@@ -154,12 +174,12 @@ def main(argv: list[str] | None = None) -> None:
             f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps, PPO settings "
             f"{args.ppo}, median of {args.repeats} interleaved runs\n\n"
         )
-        f.write("| reward profile | config | seconds (median) | runs | steps/s | × plain PPO | agent thread CPU (s) | "
+        f.write("| reward profile | background worker | config | seconds (median) | runs | steps/s | × plain PPO | agent thread CPU (s) | "
                 "process CPU (s) | agent thread CPU × plain | sessions | agent waited for sessions (s) | eval (s) | "
                 "reward training (s) | VAE + synthesis (s) |\n"
-                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
         for r in rows:
-            cells = [r.get(k, "") for k in ("profile", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain",
+            cells = [r.get(k, "") for k in ("profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain",
                                             *CPU, "main_cpu_ratio_vs_plain", "sessions", *PARTS)]  # fmt: skip
             f.write("| " + " | ".join(str(c) for c in cells) + " |\n")
 

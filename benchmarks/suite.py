@@ -34,6 +34,11 @@ again, and one that was killed is continued from its last checkpoint (``train --
 run in chunks; each run records its command, seed, package versions and wall time in
 ``<out>/status/<run>.json`` (with its CPU time, user + system, which parallel jobs do not inflate).
 
+``--archive DIR`` (the full tier's default: ``benchmarks/results/full/archive``, committed) keeps what the reports
+need of every finished run (``ARCHIVED``: its run info, Monitor files and session history, about 100 kB) under the
+same paths as in ``<out>``, with its status record: a run found there is done, so the tier goes on from sitting to
+sitting on any machine, and ``compare.py benchmarks/runs/full benchmarks/results/full/archive`` reports all of it.
+
     python benchmarks/suite.py --tier quick --jobs 2
     python benchmarks/analyze.py benchmarks/runs/quick --out benchmarks/results/quick
 """
@@ -47,6 +52,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -248,6 +254,44 @@ def set_aside_unfinished(folder: str) -> str | None:
     return aside
 
 
+#: what the archive keeps of a finished run (paths inside its RL Zoo run directory): enough for compare.py, analyze.py
+#: and plotting (returns by timestep, the sessions' history, the run's settings), not the agent or the answers
+ARCHIVED = ("run_info.json", "*.monitor.csv", os.path.join("preference", "progress.json"))
+
+
+def finished_run_dir(folder: str) -> str | None:
+    """The RL Zoo run directory of a run's folder that holds the agent saved at its end, else None."""
+    for run_dir in sorted(glob.glob(os.path.join(folder, "*", "*_*"))):
+        env_folder = os.path.basename(run_dir).rsplit("_", 1)[0]
+        if os.path.isfile(os.path.join(run_dir, env_folder + ".zip")):
+            return run_dir
+    return None
+
+
+def archive_run(record: dict[str, Any], out: str, archive: str) -> str:
+    """Copy what ``ARCHIVED`` names of a finished run (``record``: its status record) from ``out`` to ``archive``,
+    under the same paths, with the record as ``finished.json`` beside them and in ``archive/status``; returns the
+    archived run directory.
+
+    :raises FileNotFoundError: when the run's folder holds no finished run
+    """
+    folder = run_folder(record, out)
+    source = finished_run_dir(folder)
+    if source is None:
+        raise FileNotFoundError(f"{folder} holds no finished run (an RL Zoo run directory with its final agent)")
+    target = os.path.join(run_folder(record, archive), os.path.relpath(source, folder))
+    for pattern in ARCHIVED:
+        for path in sorted(glob.glob(os.path.join(source, pattern))):
+            dest = os.path.join(target, os.path.relpath(path, source))
+            os.makedirs(os.path.dirname(dest), exist_ok=True)
+            shutil.copyfile(path, dest)
+    for path in (os.path.join(target, "finished.json"), os.path.join(archive, "status", run_name(record) + ".json")):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(record, f, indent=2)
+    return target
+
+
 def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
     """Run one ``sb3-sequel train`` command to its end and record it; a run killed after a checkpoint is continued
     with ``train --resume``, one killed before any checkpoint is set aside and started again."""
@@ -332,6 +376,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="*", default=None, help="only runs whose name contains one of these strings")
     parser.add_argument("--envs", nargs="+", default=None, help="quick and first tiers: these envs instead of the default")
     parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
+    parser.add_argument("--archive", default=None,
+                        help="keep what the reports need of each finished run here, and skip the runs found here "
+                             "(default: benchmarks/results/full/archive for the full tier, none for the others; "
+                             "'none': no archive)")  # fmt: skip
     parser.add_argument("--executor", default="local", choices=EXECUTORS, help="where the runs execute (see EXECUTORS)")
     parser.add_argument("--slurm-partition", default=None, help="--executor slurm: the partition")
     parser.add_argument("--slurm-timeout-min", type=int, default=240, help="--executor slurm: minutes per run")
@@ -344,7 +392,12 @@ def main(argv: list[str] | None = None) -> int:
     runs = tier_runs(args.tier, args.envs)
     if args.only:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
-    todo = [r for r in runs if not os.path.exists(os.path.join(out, "status", run_name(r) + ".json"))]
+    archive = args.archive
+    if archive is None and args.tier == "full":
+        archive = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "full", "archive")
+    archive = None if archive == "none" else archive
+    done_in = [out] if archive is None else [out, archive]
+    todo = [r for r in runs if not any(os.path.exists(os.path.join(d, "status", run_name(r) + ".json")) for d in done_in)]
     # the slowest runs first, so that the last ones to finish are short
     todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
     # whole seeds first: an interrupted suite still compares every arm on the same seeds
@@ -375,6 +428,8 @@ def main(argv: list[str] | None = None) -> int:
             failed += not ok
             resumed = " (resumed)" if "resumed" in record else ""
             print(f"{'done' if ok else 'FAILED'} {run_name(record)}{resumed} in {record['wall_seconds']} s", flush=True)
+            if ok and archive is not None:
+                print(f"archived as {archive_run(record, out, archive)}", flush=True)
     return 1 if failed else 0
 
 

@@ -30,7 +30,7 @@ from sb3_sequel.config import (
 from sb3_sequel.exploration import StateEntropyReward, end_pretraining
 from sb3_sequel.learner import PreferenceLearner
 from sb3_sequel.relabel import relabel_replay_buffer
-from sb3_sequel.schedule import BackgroundTraining, Schedule
+from sb3_sequel.schedule import BackgroundTraining, Schedule, resolve_worker
 from sb3_sequel.segments import SegmentRecorder, Segments
 from sb3_sequel.session import Session
 from sb3_sequel.teachers import Teacher
@@ -103,6 +103,7 @@ class PreferenceCallback(BaseCallback):
         relabel_buffer: bool = True,
         background_training: bool = True,
         background_lag: int | None = None,
+        background_worker: str = "auto",
         pretrain_steps: int = 0,
         pretrain_k: int = 5,
         save_path: str | os.PathLike | None = "auto",
@@ -234,14 +235,23 @@ class PreferenceCallback(BaseCallback):
             learner.publish()  # and the env pays it from now on
             session.stats["published_at"] = float(self.num_timesteps)
 
-        def work() -> dict[str, float]:
-            if trained is None:
-                return learner.train_session(session)
-            return {**trained, **learner.run_deferred(session)}
+        agent_pid, synthesized_before = os.getpid(), learner.synthesized.total_added
 
-        if self.wrapper is not None:  # the env pays this snapshot while the thread works
+        def work() -> dict[str, float]:
+            out = learner.train_session(session) if trained is None else {**trained, **learner.run_deferred(session)}
+            out["background_process"] = float(os.getpid() != agent_pid)  # where it ran, as logged
+            return out
+
+        if self.wrapper is not None:  # the env pays this snapshot while the background works
             self.wrapper.publish(model)
-        self.background.start(session, work, self.num_timesteps + self.config.schedule.lag)
+        self.background.worker = resolve_worker(self.config.schedule.background_worker, self.config.run.device)
+        self.background.start(
+            session,
+            work,
+            self.num_timesteps + self.config.schedule.lag,
+            export=lambda out: learner.worker_result(session, out, synthesized_before),
+            apply=lambda result: learner.apply_worker_result(session, result),
+        )
         return session.stats
 
     def _join_background(self) -> None:

@@ -32,6 +32,8 @@ from sb3_sequel.utils import check_bool, check_choice, check_range, check_sizes,
 
 #: ``synthesis_judge`` values (see :class:`AugmentationConfig`).
 SYNTHESIS_JUDGES = ("trained", "paper")
+#: where a session's background training may run (``background_worker``; :func:`sb3_sequel.schedule.resolve_worker`)
+BACKGROUND_WORKERS = ("auto", "process", "thread")
 #: The arguments of :class:`~sb3_sequel.PreferenceCallback` that are not settings of a config: who answers, and the
 #: run to continue.
 NOT_SETTINGS = ("teacher", "resume_from")
@@ -59,6 +61,11 @@ class ScheduleConfig:
         is relabelled (``relabel_buffer``): its first session stays in the foreground.
     :param background_lag: timesteps between a session and the switch to its reward model (None: half of
         ``feedback_freq``; must be at most ``feedback_freq``)
+    :param background_worker: where the background training runs: ``"process"``, a worker forked from the agent's
+        process, which sends back what the training changed (its own interpreter lock: the agent does not wait for
+        it; one torch thread); ``"thread"``, a thread of the agent's process (shares the interpreter lock: with small
+        networks the agent and the training each wait for the other); ``"auto"``: the process on Linux with the
+        models on the CPU, the thread elsewhere. Both give the same numbers
     :param pretrain_steps: PEBBLE's unsupervised pre-training: for the first ``pretrain_steps`` timesteps the env
         pays a k-nearest-neighbour state-entropy reward (:mod:`sb3_sequel.exploration`) and no session runs; then an
         off-policy agent's critic is re-initialized and the first session starts (0: off)
@@ -71,6 +78,7 @@ class ScheduleConfig:
     min_segments: int = 20
     background_training: bool = True
     background_lag: int | None = None
+    background_worker: str = "auto"
     pretrain_steps: int = 0
     pretrain_k: int = 5
 
@@ -88,6 +96,7 @@ class ScheduleConfig:
         if self.background_lag is not None:
             check_range("background_lag", self.background_lag, 0, self.feedback_freq, integer=True)
             _set(self, "background_lag", int(self.background_lag))
+        check_choice("background_worker", self.background_worker, BACKGROUND_WORKERS)
         check_range("pretrain_steps", self.pretrain_steps, 0, None, integer=True)
         check_range("pretrain_k", self.pretrain_k, 1, None, integer=True)
         for name in ("max_feedback", "queries_per_session", "feedback_freq", "min_segments", "pretrain_steps", "pretrain_k"):

@@ -469,6 +469,42 @@ class PreferenceLearner:
         out["deferred_seconds"] = time.perf_counter() - start
         return out
 
+    def worker_result(self, session: Session, trained: dict[str, float], synthesized_before: int) -> dict[str, Any]:
+        """Everything :meth:`train_session` / :meth:`run_deferred` may change, once they ran in a worker process (a
+        fork of the agent's): the reward model, the VAE, the pairs added to D_u, the torch generator (crops,
+        synthesis), what each unlabeled source logs, and what the training returned. :meth:`apply_worker_result` puts
+        it into the agent's process.
+
+        :param synthesized_before: D_u's ``total_added`` when the worker was forked
+        """
+        model = self._models()[0]
+        return {
+            "trained": trained,
+            "reward_model": model.state(),
+            "vae": None if self.vae is None else self.vae.state(),
+            "synthesized": self.synthesized.added_since(synthesized_before),
+            "synthesized_total": self.synthesized.total_added,
+            "synthesized_stats": self.synthesized.last_stats,
+            "torch_generator": self.torch_generator.get_state(),
+            "source_stats": [source.stats() for source in session.sources],
+        }
+
+    def apply_worker_result(self, session: Session, result: dict[str, Any]) -> dict[str, float]:
+        """Take over what :meth:`worker_result` sent (in place: whoever holds the models keeps them); returns what the
+        training returned."""
+        model = self._models()[0]
+        model.assign(result["reward_model"])
+        if result["vae"] is not None:
+            if self.vae is None:
+                self.vae = self.build_vae()
+            self.vae.assign(result["vae"], source="the worker's VAE")
+        self.synthesized.add(result["synthesized"])  # the pool as the worker left it (the oldest dropped the same)
+        self.synthesized.total_added = int(result["synthesized_total"])  # with those the worker added and dropped
+        self.synthesized.last_stats = result["synthesized_stats"]
+        self.torch_generator.set_state(result["torch_generator"])
+        session.source_stats = result["source_stats"]
+        return result["trained"]
+
     def synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:
         """Algorithm 1, lines 13-23, for labeled queries: the pairs go into D_u; returns what to log."""
         model = self._models()[0]
@@ -502,8 +538,9 @@ class PreferenceLearner:
         stats.update(trained)
         model = self._models()[0]
         self.publish()
-        for source in session.sources:
-            stats.update(source.stats())
+        source_stats = session.source_stats
+        for part in source_stats if source_stats is not None else (source.stats() for source in session.sources):
+            stats.update(part)
         if self.holdout is not None and len(self.holdout):
             h0, h1 = self.holdout.segments(0), self.holdout.segments(1)
             w, l = self.margin, self.segment_length

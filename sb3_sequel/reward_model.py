@@ -358,20 +358,24 @@ class RewardModel:
         return info
 
     # ----------------------------------------------------------------------------------------------- save/load
+    def config(self) -> dict[str, Any]:
+        """The constructor's arguments but the device."""
+        return {
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "n_members": self.n_members,
+            "hidden_sizes": list(self.hidden_sizes),
+            "lr": self.lr,
+            "batch_size": self.batch_size,
+            "seed": self.seed,
+            "space_description": self.space_description,
+        }
+
     def state(self) -> dict[str, Any]:
         return {
             "format": "sb3_sequel.reward_model",
             "version": 1,
-            "config": {
-                "obs_dim": self.obs_dim,
-                "act_dim": self.act_dim,
-                "n_members": self.n_members,
-                "hidden_sizes": list(self.hidden_sizes),
-                "lr": self.lr,
-                "batch_size": self.batch_size,
-                "seed": self.seed,
-                "space_description": self.space_description,
-            },
+            "config": self.config(),
             "ensemble": self.ensemble.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
@@ -389,12 +393,23 @@ class RewardModel:
         """The model :meth:`state` describes, sharing no tensor with it (Adam's ``load_state_dict`` keeps the moment
         tensors it is given: a model built from a live model's state would otherwise move both models' moments)."""
         model = cls(**state["config"], device=device)
-        model.ensemble.load_state_dict(state["ensemble"])
-        model.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
-        model.generator.set_state(state["generator"])
-        model.n_updates = int(state["n_updates"])
+        model.assign(state)
         model.publish()
         return model
+
+    def assign(self, state: dict[str, Any]) -> None:
+        """Take over the weights, optimizer, generator and update count of :meth:`state` (a model of the same config),
+        in place, sharing no tensor with it; the published snapshot is left as it was.
+
+        :raises ValueError: when ``state`` is of a model of another config
+        """
+        config = self.config()
+        if state["config"] != config:
+            raise ValueError(f"the state is of a reward model with config {state['config']}, this one has {config}")
+        self.ensemble.load_state_dict(state["ensemble"])
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+        self.generator.set_state(state["generator"])
+        self.n_updates = int(state["n_updates"])
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> RewardModel:

@@ -40,6 +40,8 @@ class Session:
     :param deferred: work to run after the reward training, on the same thread (e.g. SEQUEL's VAE fit and synthesis
         judged by the trained model); each returns numbers to log
     :param notes: what the augmentation parts keep between their steps, by part name
+    :param source_stats: what each of ``sources`` logs, when its training ran in a worker process (whose sources
+        are copies: these objects did not see it); None: ask the sources
     """
 
     index: int
@@ -53,3 +55,4 @@ class Session:
     labeled: PairTensors | None = None
     deferred: list[Callable[[], dict[str, float]]] = field(default_factory=list)
     notes: dict[str, Any] = field(default_factory=dict)
+    source_stats: list[dict[str, float]] | None = None

@@ -259,7 +259,14 @@ class SegmentVAE(nn.Module):
 
         :param path: destination file.
         """
-        payload = {
+        buffer = io.BytesIO()
+        torch.save(self.state(), buffer)
+        atomic_write_bytes(path, buffer.getvalue())
+
+    def state(self) -> dict[str, Any]:
+        """What :meth:`save` writes: weights, normalization statistics, constructor arguments, optimizer and generator
+        state."""
+        return {
             "format_version": FORMAT_VERSION,
             "init_kwargs": self._init_kwargs(),
             "state_dict": self.state_dict(),
@@ -267,9 +274,23 @@ class SegmentVAE(nn.Module):
             "generator_state": self._generator.get_state(),
             "generator_device": self.device.type,
         }
-        buffer = io.BytesIO()
-        torch.save(payload, buffer)
-        atomic_write_bytes(path, buffer.getvalue())
+
+    def assign(self, state: dict[str, Any], source: str = "the state") -> None:
+        """Take over the weights, statistics, optimizer and generator of :meth:`state` (a VAE of the same
+        constructor arguments), in place.
+
+        :param source: what ``state`` is, for the warning when its generator was on another device
+        """
+        self.load_state_dict(state["state_dict"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if state["generator_device"] == self.device.type:
+            self._generator.set_state(state["generator_state"])
+        else:
+            warnings.warn(
+                f"{source} was saved on {state['generator_device']}, loaded on {self.device.type}: "
+                "the random stream restarts from the seed, so continued training will differ from the original run",
+                stacklevel=3,
+            )
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu") -> SegmentVAE:
@@ -288,16 +309,7 @@ class SegmentVAE(nn.Module):
         kwargs["device"] = device
         kwargs.setdefault("architecture", "dense")  # files of versions that had only the dense VAE
         vae = cls(**kwargs)
-        vae.load_state_dict(payload["state_dict"])
-        vae.optimizer.load_state_dict(payload["optimizer"])
-        if payload["generator_device"] == vae.device.type:
-            vae._generator.set_state(payload["generator_state"])
-        else:
-            warnings.warn(
-                f"{path} was saved on {payload['generator_device']}, loaded on {vae.device.type}: "
-                "the random stream restarts from the seed, so continued training will differ from the original run",
-                stacklevel=2,
-            )
+        vae.assign(payload, source=str(path))
         return vae
 
     # ------------------------------------------------------------------ input handling

@@ -69,3 +69,44 @@ def test_runs_dispatched_to_submitit_s_local_executor_finish_and_record_their_st
     assert (tmp_path / "submitit").is_dir()  # submitit's own job files
     with pytest.raises(ValueError, match=r"executor must be one of \['local', 'slurm', 'submitit-local'\], got 'ray'"):
         suite.dispatch(runs, str(tmp_path), executor="ray")
+
+
+def test_finished_runs_are_archived_skipped_from_the_archive_and_reported_from_it(tmp_path, capsys):
+    import compare
+
+    out, archive = str(tmp_path / "runs"), str(tmp_path / "archive")
+    runs = [dict(env="Pendulum-v1", method="true", seed=0, n=600, pref=[], extra=[], tag=tag) for tag in ("true", "pref")]
+    records = [suite.execute(run, out) for run in runs]
+    assert [r["returncode"] for r in records] == [0, 0]
+    for record in records:
+        target = suite.archive_run(record, out, archive)
+        assert target == os.path.join(suite.run_folder(record, archive), "ppo", "Pendulum-v1_1")
+        kept = sorted(os.path.relpath(os.path.join(d, f), target) for d, _, files in os.walk(target) for f in files)
+        source = os.path.join(suite.run_folder(record, out), "ppo", "Pendulum-v1_1")
+        monitors = sorted(f for f in os.listdir(source) if f.endswith(".monitor.csv"))
+        assert len(monitors) >= 1 and os.path.isfile(os.path.join(source, "Pendulum-v1.zip"))
+        # no agent, no saved env statistics, no answers (a true-reward run has no session)
+        assert kept == [*monitors, "finished.json", "run_info.json"]
+        assert json.loads(open(os.path.join(archive, "status", suite.run_name(record) + ".json")).read())["returncode"] == 0
+    with open(os.path.join(target, "0.monitor.csv")) as a, open(os.path.join(out, os.path.relpath(target, archive), "0.monitor.csv")) as b:
+        assert a.read() == b.read()
+    # compare.py reads the archive alone (the runs folder is gone): an archived run counts as finished
+    import shutil
+
+    shutil.rmtree(out)
+    assert compare.main([archive, "--out", str(tmp_path / "report")]) == 0
+    table = (tmp_path / "report" / "sequel.md").read_text()
+    assert "| Pendulum-v1 | true | 1 | 1.00 [1.00, 1.00] |" in table and "| Pendulum-v1 | pref | 1 | 1.00 [1.00, 1.00] |" in table
+    # a run whose folder holds no finished run cannot be archived
+    with pytest.raises(FileNotFoundError, match="holds no finished run"):
+        suite.archive_run({**runs[0], "seed": 7}, out, archive)
+    # the full tier skips what its archive holds
+    name = "Hopper-v5__true__seed0"
+    os.makedirs(os.path.join(archive, "status"), exist_ok=True)
+    with open(os.path.join(archive, "status", name + ".json"), "w") as f:
+        json.dump({"returncode": 0}, f)
+    capsys.readouterr()
+    assert suite.main(["--tier", "full", "--only", name, "--out", out, "--archive", archive, "--dry-run"]) == 0
+    assert "1 runs in tier full, 1 already done, 0 to run" in capsys.readouterr().out
+    assert suite.main(["--tier", "full", "--only", name, "--out", out, "--archive", "none", "--dry-run"]) == 0
+    assert "1 already done" not in capsys.readouterr().out

@@ -155,6 +155,8 @@ class SynthesizedPool:
         self.capacity = capacity
         self.pairs: PairTensors | None = None
         self.last_stats: dict[str, float] = {}
+        #: pairs added since the pool was made (or since the run began, once restored), dropped ones included
+        self.total_added = 0
 
     def __len__(self) -> int:
         return 0 if self.pairs is None else len(self.pairs)
@@ -162,6 +164,7 @@ class SynthesizedPool:
     def add(self, pairs: PairTensors) -> None:
         if len(pairs) == 0:
             return
+        self.total_added += len(pairs)
         if self.pairs is None or len(self.pairs) == 0:
             merged = pairs
         else:
@@ -178,6 +181,18 @@ class SynthesizedPool:
             merged = PairTensors(merged.f0[sl], merged.m0[sl], merged.f1[sl], merged.m1[sl], merged.labels[sl])
         self.pairs = merged
 
+    def added_since(self, total_added: int) -> PairTensors:
+        """The pairs added after the pool had taken ``total_added`` in all (those it still holds), oldest first:
+        adding them to a copy of the pool as it was then makes it this pool."""
+        new = min(self.total_added - total_added, len(self))
+        if new < 0:
+            raise ValueError(f"total_added must be at most {self.total_added} (this pool's), got {total_added}")
+        p = self.pairs
+        if p is None or new == 0:
+            return PairTensors(*(torch.zeros(0) for _ in range(5)))
+        sl = slice(len(p) - new, None)
+        return PairTensors(p.f0[sl], p.m0[sl], p.f1[sl], p.m1[sl], p.labels[sl])
+
     def batch(self, model: RewardModel, batch_size: int) -> PairBatch | None:
         if self.pairs is None or len(self.pairs) == 0:
             return None
@@ -191,9 +206,11 @@ class SynthesizedPool:
         return {
             "capacity": self.capacity,
             "pairs": None if p is None else {k: getattr(p, k) for k in ("f0", "m0", "f1", "m1", "labels")},
+            "total_added": self.total_added,
         }
 
     def load_state(self, state: dict[str, Any]) -> None:
         self.capacity = state["capacity"]
         p = state["pairs"]
         self.pairs = None if p is None else PairTensors(p["f0"], p["m0"], p["f1"], p["m1"], p["labels"])
+        self.total_added = int(state.get("total_added", len(self)))  # checkpoints of 0.x count what they hold

@@ -1,0 +1,183 @@
+"""The background training: a forked worker process gives the thread's numbers, fails loudly, loses no answer."""
+
+import os
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, RewardModel
+from sb3_sequel.augment import SynthesizedPool
+from sb3_sequel.schedule import BackgroundTraining, resolve_worker
+from sb3_sequel.session import Session
+from sb3_sequel.trainer import PairTensors
+
+SMALL = dict(hidden_sizes=(32, 32), eval_queries=100, segment_length=20, min_segments=10, verbose=0)
+LOOP = dict(max_feedback=60, queries_per_session=20, feedback_freq=512, background_lag=256, vae_max_error=1e9,
+            vae_max_steps=5, vae_epochs=1)  # fmt: skip
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the process worker is forked")
+
+
+def learn(worker, augmentation, timesteps=2048, save_path=None, before_learn=None):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(augmentation=augmentation, background_worker=worker, save_path=save_path, **LOOP, **SMALL)
+    if before_learn is not None:
+        before_learn(cb)
+    model.learn(timesteps, callback=cb)
+    return cb, model
+
+
+def logged(history):
+    """What the sessions logged but the times and the worker's whereabouts."""
+    return [{k: v for k, v in h.items() if "seconds" not in k and k != "background_process"} for h in history]
+
+
+def same_numbers(a, b):
+    assert a.keys() == b.keys()
+    return all(a[k] == b[k] or (np.isnan(a[k]) and np.isnan(b[k])) for k in a)
+
+
+@linux_only
+@pytest.mark.parametrize("augmentation", ["sequel", "surf"])
+def test_the_worker_process_gives_the_numbers_of_the_thread(augmentation):
+    torch.set_num_threads(1)  # the worker trains on one torch thread: so does the thread here
+    thread, thread_agent = learn("thread", augmentation)
+    process, process_agent = learn("process", augmentation)
+    # three sessions, the later ones in the background: on the thread in this process, forked in the other
+    assert len(thread.history) == len(process.history) == 3
+    assert [h.get("background_process") for h in thread.history[1:]] == [0.0, 0.0]
+    assert [h.get("background_process") for h in process.history[1:]] == [1.0, 1.0]
+    for a, b in zip(logged(thread.history), logged(process.history), strict=True):
+        assert same_numbers(a, b)
+    if augmentation == "surf":  # what the pseudo-labeler counted in the worker reached the log
+        assert 0.0 < process.history[-1]["pseudo_label_acceptance"] <= 1.0
+    else:
+        assert process.history[-1]["synthesized_pairs"] > 0
+    # the reward model, the VAE, D_u, the generators and the agent trained on the rewards: the same, bit for bit
+    ra, rb = thread.reward_model.state(), process.reward_model.state()
+    assert ra["n_updates"] == rb["n_updates"] > 0
+    assert all(torch.equal(ra["ensemble"][k], rb["ensemble"][k]) for k in ra["ensemble"])
+    assert torch.equal(ra["generator"], rb["generator"])
+    assert torch.equal(thread.torch_generator.get_state(), process.torch_generator.get_state())
+    if augmentation == "sequel":
+        va, vb = thread.learner.vae.state_dict(), process.learner.vae.state_dict()
+        assert int(va["n_updates"]) == int(vb["n_updates"]) > 0
+        assert all(torch.equal(va[k], vb[k]) for k in va)
+        da, db = thread.learner.synthesized, process.learner.synthesized
+        assert len(da) == len(db) == da.total_added == db.total_added == 60
+        assert all(torch.equal(getattr(da.pairs, k), getattr(db.pairs, k)) for k in ("f0", "m0", "f1", "m1", "labels"))
+    pa, pb = thread_agent.policy.state_dict(), process_agent.policy.state_dict()
+    assert all(torch.equal(pa[k], pb[k]) for k in pa)
+
+
+@linux_only
+def test_a_failure_in_the_worker_is_raised_at_the_join_with_its_traceback_and_the_answers_are_on_disk(tmp_path):
+    def break_synthesis(cb):
+        synthesize = cb.learner.synthesize
+
+        def broken(*args, **kwargs):  # the second session's synthesis fails (the first one's filled D_u)
+            if len(cb.learner.synthesized):
+                raise FloatingPointError("the decoder gave NaN")
+            return synthesize(*args, **kwargs)
+
+        cb.learner.synthesize = broken  # the worker is a fork: it has the broken method too
+
+    with pytest.raises(RuntimeError, match="reward training failed; the preference data on disk is complete") as info:
+        learn("process", "sequel", save_path=tmp_path, before_learn=break_synthesis)
+    cause = info.value.__cause__
+    assert type(cause).__name__ == "WorkerError"
+    assert "FloatingPointError: the decoder gave NaN" in str(cause) and "broken" in str(cause)
+    # the first session's 20 answers and the second's, saved before its training went to the worker
+    assert len(PreferenceDataset.load(tmp_path / "preferences")) == 40
+
+
+@linux_only
+def test_a_worker_that_dies_without_a_word_is_an_error_not_a_hang():
+    background = BackgroundTraining("process")
+    session = Session(index=0, timestep=0, started=0.0, pool=None, n_queries=0)  # type: ignore[arg-type]
+    background.start(session, lambda: os._exit(3), 100, export=lambda out: out, apply=lambda result: result)
+    assert not background.due(99) and background.due(100)
+    with pytest.raises(RuntimeError) as info:
+        background.join()
+    assert "exit code 3 and sent nothing" in str(info.value.__cause__)
+    assert background.pending is None
+    # the next session starts afresh; what the worker returned goes through export and apply
+    background.start(session, lambda: {"loss": 0.5}, 10, export=lambda out: {**out, "pid": os.getpid()},
+                     apply=lambda result: {"loss": result["loss"], "forked": float(result["pid"] != os.getpid())})  # fmt: skip
+    assert background.join()[1] == {"loss": 0.5, "forked": 1.0}
+
+
+def test_where_the_background_runs_is_checked(monkeypatch):
+    with pytest.raises(ValueError, match=r"worker must be 'thread' or 'process', got 'fork'"):
+        BackgroundTraining("fork")
+    with pytest.raises(ValueError, match=r"background_worker must be one of .*'auto'.*'process'.*'thread'.*got 'fork'"):
+        PreferenceCallback(background_worker="fork")
+    with pytest.raises(ValueError, match="the process worker needs export and apply"):
+        BackgroundTraining("process").start(None, dict, 0)  # type: ignore[arg-type]
+    assert resolve_worker("thread", "cpu") == "thread"
+    if sys.platform.startswith("linux"):
+        assert resolve_worker("auto", "cpu") == resolve_worker("process", "cpu") == "process"
+    import multiprocessing
+
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
+    assert resolve_worker("auto", "cpu") == "thread"
+    with pytest.raises(ValueError, match=r"background_worker='process' cannot run here \(this platform cannot fork"):
+        resolve_worker("process", "cpu")
+
+
+def pairs_of(*values):
+    f = torch.tensor(values, dtype=torch.float32).view(-1, 1, 1)
+    return PairTensors(f, torch.ones(len(values), 1), f + 10, torch.ones(len(values), 1), torch.zeros(len(values)))
+
+
+def test_a_pool_tells_the_pairs_added_since_and_they_rebuild_it():
+    pool = SynthesizedPool(capacity=4)
+    pool.add(pairs_of(0, 1))
+    copy = SynthesizedPool(capacity=4)
+    copy.load_state(pool.state())
+    before = pool.total_added
+    pool.add(pairs_of(2))
+    pool.add(pairs_of(3, 4))  # the oldest pair is dropped
+    assert pool.total_added == 5 and before == 2
+    assert pool.added_since(before).f0.view(-1).tolist() == [2.0, 3.0, 4.0]
+    assert pool.added_since(5).f0.shape[0] == 0 and pool.added_since(0).f0.view(-1).tolist() == [1.0, 2.0, 3.0, 4.0]
+    copy.add(pool.added_since(before))
+    assert copy.pairs.f0.view(-1).tolist() == pool.pairs.f0.view(-1).tolist() == [1.0, 2.0, 3.0, 4.0]
+    assert copy.pairs.f1.view(-1).tolist() == [11.0, 12.0, 13.0, 14.0]
+    # more added than it holds: the whole pool is new
+    pool.add(pairs_of(5, 6, 7, 8, 9))
+    assert pool.added_since(5).f0.view(-1).tolist() == [6.0, 7.0, 8.0, 9.0]
+    with pytest.raises(ValueError, match="total_added must be at most 10"):
+        pool.added_since(11)
+    # the count is part of the state (a state without it counts what it holds)
+    back = SynthesizedPool()
+    back.load_state(pool.state())
+    assert back.total_added == 10
+    back.load_state({k: v for k, v in pool.state().items() if k != "total_added"})
+    assert back.total_added == 4
+
+
+def test_a_reward_model_takes_over_a_state_in_place_and_refuses_another_config():
+    a, b = RewardModel(3, 1, hidden_sizes=(8,), seed=0), RewardModel(3, 1, hidden_sizes=(8,), seed=0)
+    obs, act = np.ones((2, 3), np.float32), np.ones((2, 1), np.float32)
+    paid = b.snapshot
+    with torch.no_grad():
+        for p in b.ensemble.parameters():
+            p.add_(0.5)
+    b.n_updates = 7
+    assert not torch.equal(next(a.ensemble.parameters()), next(b.ensemble.parameters()))
+    a.assign(b.state())
+    assert a.n_updates == 7
+    assert all(torch.equal(x, y) for x, y in zip(a.ensemble.state_dict().values(), b.ensemble.state_dict().values()))
+    # nothing shared: moving one moves not the other
+    with torch.no_grad():
+        next(b.ensemble.parameters()).add_(1.0)
+    assert not torch.equal(next(a.ensemble.parameters()), next(b.ensemble.parameters()))
+    assert b.snapshot is paid and np.array_equal(b.snapshot.predict(obs, act), paid.predict(obs, act))
+    with pytest.raises(ValueError, match="the state is of a reward model with config"):
+        a.assign(RewardModel(3, 1, hidden_sizes=(16,), seed=0).state())
