@@ -81,8 +81,14 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     elif config.startswith("loop_"):
         env = PreferenceRewardWrapper(env)
         callback = PreferenceCallback(
-            ScriptedTeacher(), max_feedback=1000, augmentation=config[5:], save_path=run_dir, seed=0, verbose=0,
-            background_worker=worker, **profile,
+            ScriptedTeacher(),
+            max_feedback=1000,
+            augmentation=config[5:],
+            save_path=run_dir,
+            seed=0,
+            verbose=0,
+            background_worker=worker,
+            **profile,
         )
     if settings["normalize"]:
         env = VecNormalize(env)
@@ -118,8 +124,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=CONFIGS)
     parser.add_argument("--profile", nargs="+", default=["default", "cpu"], choices=list(PROFILES))
     parser.add_argument("--ppo", default="sb3", choices=list(PPO_SETTINGS))
-    parser.add_argument("--worker", nargs="+", default=["auto"], choices=["auto", "process", "thread"],
-                        help="background_worker of the loops (each loop runs once per worker)")
+    parser.add_argument(
+        "--worker",
+        nargs="+",
+        default=["auto"],
+        choices=["auto", "process", "thread"],
+        help="background_worker of the loops (each loop runs once per worker)",
+    )
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "overhead"))
     args = parser.parse_args(argv)
@@ -174,13 +185,14 @@ def main(argv: list[str] | None = None) -> None:
             f"torch {torch.__version__}, one torch thread, {args.env}, {args.timesteps} timesteps, PPO settings "
             f"{args.ppo}, median of {args.repeats} interleaved runs\n\n"
         )
-        f.write("| reward profile | background worker | config | seconds (median) | runs | steps/s | × plain PPO | agent thread CPU (s) | "
-                "process CPU (s) | agent thread CPU × plain | sessions | agent waited for sessions (s) | eval (s) | "
-                "reward training (s) | VAE + synthesis (s) |\n"
+        f.write("| reward profile | background worker | config | seconds (median) | runs | steps/s | × plain PPO | "
+                "agent thread CPU (s) | process CPU (s) | agent thread CPU × plain | sessions | "
+                "agent waited for sessions (s) | eval (s) | reward training (s) | VAE + synthesis (s) |\n"
                 "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
         for r in rows:
-            cells = [r.get(k, "") for k in ("profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain",
-                                            *CPU, "main_cpu_ratio_vs_plain", "sessions", *PARTS)]  # fmt: skip
+            columns = ("profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
+                       "main_cpu_ratio_vs_plain", "sessions", *PARTS)  # fmt: skip
+            cells = [r.get(k, "") for k in columns]
             f.write("| " + " | ".join(str(c) for c in cells) + " |\n")
 
 

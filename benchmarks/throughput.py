@@ -29,9 +29,9 @@ from typing import Any
 
 import torch
 from stable_baselines3 import PPO, SAC
-from torch import nn
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
+from torch import nn
 
 _HALFCHEETAH = dict(batch_size=64, gamma=0.98, learning_rate=2.0633e-05, ent_coef=0.000401762, clip_range=0.1,
                     n_epochs=20, gae_lambda=0.92, max_grad_norm=0.8, vf_coef=0.58096,
@@ -88,8 +88,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timesteps", type=int, default=40_960)
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--settings", nargs="+", default=list(PPO_SETTINGS)[:4], choices=list(PPO_SETTINGS),
-                        help="default: the four Hopper settings")
+    parser.add_argument(
+        "--settings",
+        nargs="+",
+        default=list(PPO_SETTINGS)[:4],
+        choices=list(PPO_SETTINGS),
+        help="default: the four Hopper settings",
+    )
     parser.add_argument("--sac", nargs="*", default=[], choices=list(SAC_SETTINGS), help="SAC settings to time too")
     parser.add_argument("--sac-timesteps", type=int, default=4000)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "throughput"))

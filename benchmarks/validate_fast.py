@@ -10,6 +10,10 @@ then ``python benchmarks/validate_fast.py benchmarks/runs/validate --out benchma
 learning curves (true return against timesteps, from the Monitor files) and tabulates the mean return of the
 episodes that ended in windows of timesteps, with the timesteps and wall time each run reached (a run still going
 or stopped early is reported as far as it got).
+
+What the table and curves need of each run (its ``run_info.json`` and Monitor files, ~100 kB) is copied to
+``OUT/archive/<settings>/`` (committed), and runs are read from there too, so a later sitting redraws them without the
+run folders; rows of the existing ``validate.csv`` whose runs are in neither place are kept as they were.
 """
 
 from __future__ import annotations
@@ -17,7 +21,9 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import glob
 import os
+import shutil
 
 from sb3_sequel.plotting import find_runs, plot
 
@@ -37,13 +43,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("folder", help="holds fast/, zoo/ and fast_generic/ (RL Zoo log folders; any may be missing)")
     parser.add_argument("--out", required=True)
     parser.add_argument("--windows", nargs="+", type=float, default=[1e5, 2e5, 5e5, 1e6])
+    parser.add_argument("--curves", default=None, help="folder of the learning curves (default: --out)")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
-    runs = []
+    runs, seen = [], set()
     for key, label in SETTINGS.items():
-        for run in find_runs([os.path.join(args.folder, key)]):
-            runs.append(dataclasses.replace(run, method=f"true, {label}"))
-    plot([args.out], out_dir=args.out, runs=runs, smooth=20)
+        live = os.path.join(args.folder, key)
+        for run in find_runs([live]):
+            archive_run(run.path, os.path.join(args.out, "archive", key, os.path.relpath(run.path, live)))
+        for run in find_runs([os.path.join(args.out, "archive", key)]):
+            if (key, run.env, run.seed) not in seen:
+                seen.add((key, run.env, run.seed))
+                runs.append(dataclasses.replace(run, method=f"true, {label}"))
+    plot([args.out], out_dir=args.curves or args.out, runs=runs, smooth=20)
     rows = []
     edges = [0.0, *args.windows]
     for run in runs:
@@ -56,6 +68,9 @@ def main(argv: list[str] | None = None) -> None:
         episodes = run._episodes()
         row["wall_seconds_reached"] = round(max(float(e["t"]) for e in episodes), 1) if episodes else ""
         rows.append(row)
+    found = {(r["settings"], r["env"], str(r["seed"])) for r in rows}
+    rows += [r for r in read_rows(os.path.join(args.out, "validate.csv")) if (r["settings"], r["env"], r["seed"]) not in found]
+    rows.sort(key=lambda r: (r["env"], r["settings"], str(r["seed"])))
     keys = sorted({k for r in rows for k in r}, key=lambda k: (not k.startswith(("settings", "env", "seed")), k))
     with open(os.path.join(args.out, "validate.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, keys)
@@ -63,6 +78,22 @@ def main(argv: list[str] | None = None) -> None:
         w.writerows(rows)
     for r in rows:
         print(r)
+
+
+def archive_run(run_dir: str, target: str) -> None:
+    """Copy a run's ``run_info.json`` and Monitor files to ``target`` (over an older copy: a run still going grows)."""
+    for path in [os.path.join(run_dir, "run_info.json"), *sorted(glob.glob(os.path.join(run_dir, "*.monitor.csv")))]:
+        if os.path.isfile(path):
+            os.makedirs(target, exist_ok=True)
+            shutil.copyfile(path, os.path.join(target, os.path.basename(path)))
+
+
+def read_rows(path: str) -> list[dict[str, str]]:
+    """The rows of an earlier ``validate.csv`` (none when there is none)."""
+    if not os.path.isfile(path):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
 if __name__ == "__main__":

@@ -70,7 +70,7 @@ class PendingSession:
     session: Session
     switch_at: int
     thread: threading.Thread | None = None
-    process: tuple[Any, Any] | None = None
+    process: tuple[Any, Any, Callable[[Any], dict[str, float]]] | None = None
     result: dict[str, float] | None = None
     error: BaseException | None = None
 

@@ -87,8 +87,10 @@ def test_finished_runs_are_archived_skipped_from_the_archive_and_reported_from_i
         assert len(monitors) >= 1 and os.path.isfile(os.path.join(source, "Pendulum-v1.zip"))
         # no agent, no saved env statistics, no answers (a true-reward run has no session)
         assert kept == [*monitors, "finished.json", "run_info.json"]
-        assert json.loads(open(os.path.join(archive, "status", suite.run_name(record) + ".json")).read())["returncode"] == 0
-    with open(os.path.join(target, "0.monitor.csv")) as a, open(os.path.join(out, os.path.relpath(target, archive), "0.monitor.csv")) as b:
+        status = os.path.join(archive, "status", suite.run_name(record) + ".json")
+        with open(status) as f:
+            assert json.load(f)["returncode"] == 0
+    with open(os.path.join(target, "0.monitor.csv")) as a, open(os.path.join(source, "0.monitor.csv")) as b:
         assert a.read() == b.read()
     # compare.py reads the archive alone (the runs folder is gone): an archived run counts as finished
     import shutil
@@ -96,7 +98,8 @@ def test_finished_runs_are_archived_skipped_from_the_archive_and_reported_from_i
     shutil.rmtree(out)
     assert compare.main([archive, "--out", str(tmp_path / "report")]) == 0
     table = (tmp_path / "report" / "sequel.md").read_text()
-    assert "| Pendulum-v1 | true | 1 | 1.00 [1.00, 1.00] |" in table and "| Pendulum-v1 | pref | 1 | 1.00 [1.00, 1.00] |" in table
+    assert "| Pendulum-v1 | true | 1 | 1.00 [1.00, 1.00] |" in table
+    assert "| Pendulum-v1 | pref | 1 | 1.00 [1.00, 1.00] |" in table
     # a run whose folder holds no finished run cannot be archived
     with pytest.raises(FileNotFoundError, match="holds no finished run"):
         suite.archive_run({**runs[0], "seed": 7}, out, archive)
