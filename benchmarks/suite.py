@@ -137,9 +137,10 @@ def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
                              tag="vae"))  # fmt: skip
     elif tier == "full":
         # the paper's budget: 1e6 steps, a session every 20k steps with 50 queries (1,000 labels for locomotion,
-        # the YAML's 500 for Reacher), hyperparams/ppo_fast.yml for every arm, 5 seeds, whole seeds first
+        # the YAML's 500 for Reacher), hyperparams/ppo_fast.yml for every arm, 5 seeds, whole seeds first; the label
+        # agreement of synthesized and pseudo-labeled pairs is logged (true_reward: a diagnostic the learner never sees)
         conf = ["--conf-file", os.path.join(ROOT, "hyperparams", "ppo_fast.yml")]
-        schedule = ["feedback_freq:20000", "queries_per_session:50"]
+        schedule = ["feedback_freq:20000", "queries_per_session:50", "true_reward:auto"]
         for seed in range(5):
             for env in envs or FULL_ENVS:
                 budget = ["--max-feedback", "500" if env == "Reacher-v5" else "1000"]

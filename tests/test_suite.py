@@ -52,7 +52,7 @@ def test_the_full_tier_is_the_paper_budget_on_five_envs_with_whole_seeds_first()
     assert {r["env"] for r in runs} == {"Hopper-v5", "Walker2d-v5", "HalfCheetah-v5", "Swimmer-v5", "Reacher-v5"}
     assert {r["n"] for r in runs} == {1_000_000}
     cmd = " ".join(suite.command(next(r for r in runs if r["env"] == "Reacher-v5" and r["method"] == "sequel"), "o"))
-    assert "--max-feedback 500" in cmd and "feedback_freq:20000 queries_per_session:50" in cmd
+    assert "--max-feedback 500" in cmd and "feedback_freq:20000 queries_per_session:50 true_reward:auto" in cmd
     assert "ppo_fast.yml" in cmd
 
 

@@ -84,11 +84,11 @@ def test_pseudo_label_agreement_compares_accepted_labels_with_the_truth():
     assert "pseudo_label_agreement" not in PseudoLabeler(pool, 0.5, 5, 0).stats()
 
 
-def _half_cheetah_run(augmentation, **kwargs):
+def _half_cheetah_run(augmentation, true_reward="auto", **kwargs):
     env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("HalfCheetah-v5")]))
     model = PPO("MlpPolicy", env, n_steps=512, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
     cb = PreferenceCallback(
-        augmentation=augmentation, true_reward="auto", max_feedback=40, queries_per_session=20, feedback_freq=512,
+        augmentation=augmentation, true_reward=true_reward, max_feedback=40, queries_per_session=20, feedback_freq=512,
         segment_length=20, hidden_sizes=(32,), eval_queries=0, min_segments=10, vae_max_steps=30, vae_epochs=3,
         vae_max_error=1e9, save_path=None, verbose=0, **kwargs,
     )  # fmt: skip
@@ -121,3 +121,16 @@ def test_surf_logs_the_agreement_of_its_accepted_pseudo_labels():
     assert all("pseudo_label_agreement" in h and "pseudo_label_acceptance" in h for h in cb.history)
     with pytest.raises(ValueError, match=r"true_reward must be one of \['auto', 'HalfCheetah-v5'"):
         PreferenceCallback(true_reward="CartPole-v1")
+
+
+@pytest.mark.parametrize("augmentation", ["surf", "sequel"])
+def test_the_diagnostic_changes_nothing_the_learner_does(augmentation):
+    """The full tier logs label agreement (true_reward="auto"): the runs must be those it would make without."""
+    seen, blind = _half_cheetah_run(augmentation), _half_cheetah_run(augmentation, true_reward=None)
+    key = "synthesized_label_agreement" if augmentation == "sequel" else "pseudo_label_agreement"
+    assert key in seen.history[-1] and key not in blind.history[-1]
+    a, b = seen.reward_model.state()["ensemble"], blind.reward_model.state()["ensemble"]
+    assert seen.reward_model.n_updates == blind.reward_model.n_updates > 0
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    same = "D_u_size" if augmentation == "sequel" else "pseudo_label_acceptance"
+    assert [h[same] for h in seen.history] == [h[same] for h in blind.history]
