@@ -29,12 +29,14 @@ from sb3_sequel.plotting import find_runs, plot
 
 #: run folders under the validation folder, and their label; "fast_generic" holds the HalfCheetah and Walker2d runs of
 #: the first ppo_fast.yml (SB3's defaults with 8 envs for every env), replaced there by RL Zoo's settings, vectorized
-#: "fast_walker2d_8x64": Walker2d's first vectorized entry (8 envs x 64 steps), replaced by 4 x 128
+#: "fast_walker2d_8x64" and "fast_walker2d_4x128": Walker2d's vectorized entries (8 envs x 64 steps, then 4 x 128), replaced
+#: by RL Zoo's own settings (whose runs are those of "zoo")
 SETTINGS = {
     "fast": "ppo_fast.yml",
     "zoo": "ppo.yml (RL Zoo)",
     "fast_generic": "ppo_fast.yml, SB3 defaults (retired)",
     "fast_walker2d_8x64": "ppo_fast.yml, 8 envs x 64 (retired)",
+    "fast_walker2d_4x128": "ppo_fast.yml, 4 envs x 128 (retired)",
 }
 
 

@@ -53,10 +53,10 @@ Hopper-v5:
 
 # HalfCheetah and Walker2d: SB3's defaults with 8 envs learn far less per step than RL Zoo's tuned settings there
 # (1e6 steps, true reward, seed 0, mean return over 500k-1M: HalfCheetah 1,356 against 5,164, Walker2d 2,023 against
-# 3,997; benchmarks/results/validate/). So these two use RL Zoo's tuned settings (hyperparams/ppo.yml) with the
-# rollout split over several envs (8 x 64 or 4 x 128 = the same 512 steps per update), the same minibatches and epochs, so the same
-# gradient steps per env step; only collecting the rollout gets cheaper (batched policy calls). RL Zoo's settings spend
-# most of their time in those gradient steps (20 epochs of minibatches of 64 / 32), which is why the gain is small.
+# 3,997; benchmarks/results/validate/). So these two use RL Zoo's tuned settings (hyperparams/ppo.yml); HalfCheetah's
+# with the rollout split over 8 envs x 64 steps (the same 512 steps per update), the same minibatches and epochs, so the
+# same gradient steps per env step; only collecting the rollout gets cheaper (batched policy calls). RL Zoo's settings
+# spend most of their time in those gradient steps (20 epochs of minibatches of 64), which is why the gain is small.
 x-zoo-policy: &zoo-policy
   policy_kwargs: "dict(
                     log_std_init=-2,
@@ -87,15 +87,16 @@ HalfCheetah-v5:                # RL Zoo HalfCheetah-v4 (tuned), 8 envs x 64 step
         <<: *preference
         max_feedback: 1000
 
-# Walker2d: 4 envs x 128 steps (the same 512 per update). With 8 x 64 it learned as RL Zoo's settings for 200k steps,
-# then less on both seeds run (500k-1M: 2,579 and 2,520 against 3,997 and 3,091); 4 x 128 reached 3,709 (seed 0).
-Walker2d-v5:                   # RL Zoo Walker2d-v4 (tuned, no policy_kwargs), 4 envs x 128 steps instead of 1 x 512
+# Walker2d: RL Zoo's own settings, 1 env x 512 steps. Split over several envs they learned less per step on every seed
+# run (1e6 steps, true reward, mean return over 500k-1M; RL Zoo's: 3,997 and 3,091 on seeds 0 and 1): 8 envs x 64 reached
+# 2,579 and 2,520, 4 envs x 128 3,709 and 2,520, for 1.3x and 1.2x the steps per second; not worth what they lose.
+Walker2d-v5:                   # RL Zoo Walker2d-v4 (tuned, no policy_kwargs), unchanged
   normalize: true
-  n_envs: 4
+  n_envs: 1
   policy: 'MlpPolicy'
   n_timesteps: !!float 3e5
   batch_size: 32
-  n_steps: 128
+  n_steps: 512
   gamma: 0.99
   learning_rate: !!float 5.05041e-05
   ent_coef: 0.000585045
