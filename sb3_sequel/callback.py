@@ -30,7 +30,7 @@ from sb3_sequel.config import (
 from sb3_sequel.exploration import StateEntropyReward, end_pretraining
 from sb3_sequel.learner import PreferenceLearner
 from sb3_sequel.relabel import relabel_replay_buffer
-from sb3_sequel.schedule import BackgroundTraining, Schedule, resolve_worker
+from sb3_sequel.schedule import BackgroundTraining, Schedule, Stage, resolve_worker
 from sb3_sequel.segments import SegmentRecorder, Segments
 from sb3_sequel.session import Session
 from sb3_sequel.teachers import Teacher
@@ -194,6 +194,8 @@ class PreferenceCallback(BaseCallback):
             for key, value in self.pretraining.items():
                 self.logger.record(f"preference/{key}", value)
         if self.background.due(self.num_timesteps):
+            self._take_over_reward()
+        if self.background.finished():  # its later work is done too: log it and write the checkpoint
             self._join_background()
         n_segments, labels_left = len(self.learner.buffer), self.learner.labels_left
         if self.schedule.due(self.config.schedule, self.num_timesteps, n_segments, labels_left):
@@ -234,39 +236,59 @@ class PreferenceCallback(BaseCallback):
             session.stats["prepare_seconds"] += trained["train_seconds"]  # the agent waited for it
             learner.publish()  # and the env pays it from now on
             session.stats["published_at"] = float(self.num_timesteps)
-
         agent_pid, synthesized_before = os.getpid(), learner.synthesized.total_added
 
-        def work() -> dict[str, float]:
-            out = learner.train_session(session) if trained is None else {**trained, **learner.run_deferred(session)}
+        def reward() -> dict[str, float]:
+            return learner.train_session(session, deferred=False) if trained is None else dict(trained)
+
+        def deferred() -> dict[str, float]:
+            out = learner.run_deferred(session)
             out["background_process"] = float(os.getpid() != agent_pid)  # where it ran, as logged
             return out
 
+        stages = [
+            Stage(reward, learner.reward_result, learner.apply_reward_result),
+            Stage(
+                deferred,
+                lambda out: learner.deferred_result(session, out, synthesized_before),
+                lambda result: learner.apply_deferred_result(session, result),
+            ),
+        ]
         if self.wrapper is not None:  # the env pays this snapshot while the background works
             self.wrapper.publish(model)
         self.background.worker = resolve_worker(self.config.schedule.background_worker, self.config.run.device)
-        self.background.start(
-            session,
-            work,
-            self.num_timesteps + self.config.schedule.lag,
-            export=lambda out: learner.worker_result(session, out, synthesized_before),
-            apply=lambda result: learner.apply_worker_result(session, result),
-        )
+        self.background.start(session, stages, self.num_timesteps + self.config.schedule.lag)
         return session.stats
 
+    def _take_over_reward(self) -> None:
+        """The pending session's reward takes over: join its training (waiting if it is not done), publish it, and
+        relabel the replay buffer with it; its later work (SEQUEL's VAE fit and synthesis) may go on."""
+        session, _, wait = self.background.join_reward()
+        session.stats["background_wait_seconds"] = wait
+        model = self.learner.reward_model
+        if self.wrapper is not None and model is not None:
+            self.wrapper.publish(model)  # from now on the env pays the learned reward
+        session.stats.setdefault("published_at", float(self.num_timesteps))  # the first session's was paid at once
+        if isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer:
+            session.stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
+
     def _join_background(self) -> None:
+        """Finish the pending session: its reward first (if it has not taken over yet), then the rest of its work."""
+        if not self.background.reward_taken_over():
+            self._take_over_reward()
         session, trained, wait = self.background.join()
-        trained["background_wait_seconds"] = wait
+        trained["background_wait_seconds"] = session.stats.pop("background_wait_seconds") + wait
         self._finish_session(session, trained, background=True)
 
     def _finish_session(self, session: Session, trained: dict[str, float], background: bool = False) -> dict[str, float]:
         stats, model = self.learner.close_session(session, trained), self.learner.reward_model
-        if self.wrapper is not None and model is not None:
-            self.wrapper.publish(model)  # from now on the env pays the learned reward
-        if isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer:
-            stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
-        stats.setdefault("published_at", float(self.num_timesteps))  # the first session's was paid at once
-        # in the background the session's cost to the agent is the time spent outside the training thread
+        if not background:  # a background session's reward took over at its switch (_take_over_reward)
+            if self.wrapper is not None and model is not None:
+                self.wrapper.publish(model)  # from now on the env pays the learned reward
+            if isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer:
+                stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
+            stats.setdefault("published_at", float(self.num_timesteps))
+        # in the background the session's cost to the agent is the time spent outside the worker
         prepare = stats.pop("prepare_seconds")
         stats["session_seconds"] = (
             prepare + stats["background_wait_seconds"] if background else time.perf_counter() - session.started

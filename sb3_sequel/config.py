@@ -52,13 +52,16 @@ class ScheduleConfig:
     :param queries_per_session: queries per session (M in Algorithm 1)
     :param feedback_freq: timesteps between sessions (paper: 20,000)
     :param min_segments: the first session waits until this many segments exist
-    :param background_training: after the first session, train the reward model in a background thread (on the
-        machine's second core) while the agent keeps collecting with the last published reward; the new reward
-        takes over at the first rollout end ``background_lag`` timesteps after the session (waiting there if
-        training is not done), so runs stay deterministic. The first session trains in the foreground (no reward
-        exists before it) and the env pays its reward at once; the work deferred until after its training (SEQUEL's
-        first VAE fit, 3× a session's budget) goes to the thread, except for an off-policy agent whose replay buffer
-        is relabelled (``relabel_buffer``): its first session stays in the foreground.
+    :param background_training: after the first session, train the reward model in the background (on the
+        machine's second core: ``background_worker``) while the agent keeps collecting with the last published
+        reward; the new reward takes over at the first rollout end ``background_lag`` timesteps after the session
+        (waiting there if training is not done), so runs stay deterministic. The work deferred until after the
+        training (SEQUEL's VAE fit and synthesis, which only the next session uses) may go on after the switch; the
+        session's statistics and checkpoint are written at the first rollout end after it is done (at the latest
+        when the next session starts or training ends). The first session trains in the foreground (no reward
+        exists before it) and the env pays its reward at once; its deferred work (SEQUEL's first VAE fit, 3× a
+        session's budget) goes to the background, except for an off-policy agent whose replay buffer is relabelled
+        (``relabel_buffer``): its first session stays in the foreground.
     :param background_lag: timesteps between a session and the switch to its reward model (None: half of
         ``feedback_freq``; must be at most ``feedback_freq``)
     :param background_worker: where the background training runs: ``"process"``, a worker forked from the agent's

@@ -469,18 +469,27 @@ class PreferenceLearner:
         out["deferred_seconds"] = time.perf_counter() - start
         return out
 
-    def worker_result(self, session: Session, trained: dict[str, float], synthesized_before: int) -> dict[str, Any]:
-        """Everything :meth:`train_session` / :meth:`run_deferred` may change, once they ran in a worker process (a
-        fork of the agent's): the reward model, the VAE, the pairs added to D_u, the torch generator (crops,
-        synthesis), what each unlabeled source logs, and what the training returned. :meth:`apply_worker_result` puts
-        it into the agent's process.
+    # The reward training and the deferred work may run in a worker process (a fork of the agent's): what each
+    # changed is sent back (``*_result``, in the worker) and taken over in the agent's process (``apply_*``).
+    def reward_result(self, trained: dict[str, float]) -> dict[str, Any]:
+        """What :meth:`train` changed, once it ran in a worker process: the reward model, and what it returned."""
+        return {"trained": trained, "reward_model": self._models()[0].state()}
+
+    def apply_reward_result(self, result: dict[str, Any]) -> dict[str, float]:
+        """Take over :meth:`reward_result`'s reward model (in place: whoever holds it keeps it, and the snapshot an env
+        pays is left as it was); returns what the training returned."""
+        self._models()[0].assign(result["reward_model"])
+        return result["trained"]
+
+    def deferred_result(self, session: Session, done: dict[str, float], synthesized_before: int) -> dict[str, Any]:
+        """What :meth:`run_deferred` changed, once it ran in a worker process after the session's training: the VAE,
+        the pairs added to D_u, the torch generator (the training's crops, the synthesis), what each unlabeled source
+        logs, and what it returned.
 
         :param synthesized_before: D_u's ``total_added`` when the worker was forked
         """
-        model = self._models()[0]
         return {
-            "trained": trained,
-            "reward_model": model.state(),
+            "done": done,
             "vae": None if self.vae is None else self.vae.state(),
             "synthesized": self.synthesized.added_since(synthesized_before),
             "synthesized_total": self.synthesized.total_added,
@@ -489,11 +498,8 @@ class PreferenceLearner:
             "source_stats": [source.stats() for source in session.sources],
         }
 
-    def apply_worker_result(self, session: Session, result: dict[str, Any]) -> dict[str, float]:
-        """Take over what :meth:`worker_result` sent (in place: whoever holds the models keeps them); returns what the
-        training returned."""
-        model = self._models()[0]
-        model.assign(result["reward_model"])
+    def apply_deferred_result(self, session: Session, result: dict[str, Any]) -> dict[str, float]:
+        """Take over what :meth:`deferred_result` sent (in place); returns what the deferred work returned."""
         if result["vae"] is not None:
             if self.vae is None:
                 self.vae = self.build_vae()
@@ -503,7 +509,7 @@ class PreferenceLearner:
         self.synthesized.last_stats = result["synthesized_stats"]
         self.torch_generator.set_state(result["torch_generator"])
         session.source_stats = result["source_stats"]
-        return result["trained"]
+        return result["done"]
 
     def synthesize(self, seg0: Segments, seg1: Segments, labels: np.ndarray) -> dict[str, float]:
         """Algorithm 1, lines 13-23, for labeled queries: the pairs go into D_u; returns what to log."""

@@ -10,7 +10,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -54,41 +54,69 @@ def resolve_worker(worker: str, device: str | torch.device) -> str:
     return worker
 
 
+def _same(value: Any) -> Any:
+    return value
+
+
+@dataclass
+class Stage:
+    """One part of a session's background work.
+
+    :param run: the work; returns numbers to log
+    :param export: (process worker) run in the worker after ``run`` with what it returned: everything ``run``
+        changed, as an object ``torch.save`` can write
+    :param apply: (process worker) run in the agent's process with what ``export`` returned; returns what ``run``
+        returned
+    """
+
+    run: Callable[[], dict[str, float]]
+    export: Callable[[dict[str, float]], Any] = _same
+    apply: Callable[[Any], dict[str, float]] = _same
+
+
 @dataclass
 class PendingSession:
-    """A session whose reward training runs in the background (a thread, or a forked worker process).
+    """A session whose work runs in the background (a thread, or a forked worker process), stage after stage.
 
     :param session: the session
-    :param switch_at: the timestep from which its reward takes over (the agent waits there if it is not trained yet)
-    :param thread: the training thread (thread worker)
-    :param process: the worker process, the end of the pipe its result comes through, and what applies the result
-        (process worker)
-    :param result: what the training returned, once it is done
-    :param error: what the training raised, if it did
+    :param switch_at: the timestep from which its reward (the first stage's) takes over; the agent waits there if
+        that stage is not done
+    :param stages: the work, in order
+    :param results: what the stages returned, as far as they were joined
+    :param thread: the thread and an event per stage, set when the stage is done (thread worker)
+    :param process: the worker process and the end of the pipe its results come through (process worker)
+    :param error: what a stage raised, if one did
     """
 
     session: Session
     switch_at: int
-    thread: threading.Thread | None = None
-    process: tuple[Any, Any, Callable[[Any], dict[str, float]]] | None = None
-    result: dict[str, float] | None = None
+    stages: list[Stage]
+    results: list[dict[str, float]] = field(default_factory=list)
+    thread: tuple[threading.Thread, list[threading.Event]] | None = None
+    process: tuple[Any, Any] | None = None
     error: BaseException | None = None
+    #: thread worker: what each stage returned, and what the stage after them raised, set by the thread
+    done: list[dict[str, float]] = field(default_factory=list)
+    failed: BaseException | None = None
 
 
 class WorkerError(RuntimeError):
-    """What a session's training raised in the worker process (its traceback is the message)."""
+    """What a session's work raised in the worker process (its traceback is the message)."""
 
 
 class BackgroundTraining:
-    """Runs one session's reward training at a time beside the agent (on the machine's second core), while the agent
-    keeps collecting with the last published reward; the new reward takes over at a fixed timestep, so runs stay
+    """Runs one session's work at a time beside the agent (on the machine's second core), while the agent keeps
+    collecting with the last published reward; the new reward takes over at a fixed timestep, so runs stay
     deterministic.
 
-    The training runs on a thread or in a forked worker process (``worker``). The thread shares the interpreter lock
-    with the agent: with small networks both spend much of their time in Python, so each waits for the other. The
-    process has its own: it starts as a copy of the agent's process (fork: nothing is pickled on the way in), trains
-    with one torch thread, and sends back what the training changed (``export``'s bytes), which ``apply`` puts into
-    the agent's process at the join; both workers give the same numbers.
+    The work comes in stages: the first trains the reward (what the agent needs at the switch), the later ones
+    (SEQUEL's VAE fit and synthesis) prepare the next session and may go on after the switch, until the next
+    session or the end of training needs them. The stages run on a thread or in a forked worker process
+    (``worker``). The thread shares the interpreter lock with the agent: with small networks both spend much of their
+    time in Python, so each waits for the other. The process has its own: it starts as a copy of the agent's process
+    (fork: nothing is pickled on the way in), runs with one torch thread, and sends back what each stage changed
+    (its ``export``), which the stage's ``apply`` puts into the agent's process when the stage is joined; both
+    workers give the same numbers.
 
     :param worker: "thread" or "process" (:func:`resolve_worker`)
     """
@@ -99,121 +127,161 @@ class BackgroundTraining:
         self.worker = worker
         self.pending: PendingSession | None = None
 
-    def start(
-        self,
-        session: Session,
-        train: Callable[[], dict[str, float]],
-        switch_at: int,
-        export: Callable[[dict[str, float]], Any] | None = None,
-        apply: Callable[[Any], dict[str, float]] | None = None,
-    ) -> None:
-        """Start ``train`` (the session's training) in the background.
-
-        :param export: (process worker) run in the worker after ``train`` with what it returned: everything the
-            training changed, as an object ``torch.save`` can write
-        :param apply: (process worker) run at the join in the agent's process with what ``export`` returned; returns
-            what ``train`` returned
-        """
+    def start(self, session: Session, stages: list[Stage], switch_at: int) -> None:
+        """Start the ``stages`` of ``session``'s work in the background; the first one's reward takes over at
+        ``switch_at``."""
         if self.pending is not None:
             raise RuntimeError("a session is training already: join it first")
+        if not stages:
+            raise ValueError("stages must hold at least one stage")
+        pending = PendingSession(session, switch_at, list(stages))
         if self.worker == "process":
-            if export is None or apply is None:
-                raise ValueError("the process worker needs export and apply")
-            self._start_process(session, train, switch_at, export, apply)
-            return
-
-        def work() -> None:
-            assert pending is not None
-            try:
-                pending.result = train()
-            except BaseException as exc:  # re-raised in the main thread at the join
-                pending.error = exc
-
-        thread = threading.Thread(target=work, name="sb3-sequel-reward-training", daemon=True)
-        pending = PendingSession(session, switch_at, thread)
+            context = multiprocessing.get_context("fork")
+            receiver, sender = context.Pipe(duplex=False)
+            for stream in (sys.stdout, sys.stderr):  # else the worker writes the agent's buffered output a second time
+                stream.flush()
+            process = context.Process(target=_worker_main, args=(pending.stages, sender), name="sb3-sequel-worker",
+                                      daemon=True)  # fmt: skip
+            process.start()
+            sender.close()
+            pending.process = (process, receiver)
+        else:
+            events = [threading.Event() for _ in stages]
+            thread = threading.Thread(target=_thread_main, args=(pending, events), name="sb3-sequel-reward-training",
+                                      daemon=True)  # fmt: skip
+            pending.thread = (thread, events)
+            thread.start()
         self.pending = pending
-        thread.start()
 
     def due(self, timestep: int) -> bool:
-        """Whether a pending session's reward is to take over at ``timestep``."""
-        return self.pending is not None and timestep >= self.pending.switch_at
+        """Whether a pending session's reward is to take over at ``timestep`` (and has not yet)."""
+        return self.pending is not None and not self.pending.results and timestep >= self.pending.switch_at
+
+    def reward_taken_over(self) -> bool:
+        """Whether the pending session's reward was joined (:meth:`join_reward`)."""
+        return self.pending is not None and bool(self.pending.results)
+
+    def finished(self) -> bool:
+        """Whether every later stage of the pending session, whose reward was taken over, is done: it can be joined
+        without waiting (the process worker's results that arrived are taken in here; nothing before the reward's)."""
+        pending = self.pending
+        if pending is None or not pending.results:
+            return False
+        if pending.thread is not None:
+            return all(event.is_set() for event in pending.thread[1])
+        assert pending.process is not None
+        receiver = pending.process[1]
+        try:
+            while pending.error is None and len(pending.results) < len(pending.stages) and receiver.poll():
+                result = self._receive(pending)
+                if result is not None:
+                    pending.results.append(pending.stages[len(pending.results)].apply(result))
+        except BaseException as exc:  # raised at the join
+            pending.error = exc
+        return pending.error is not None or len(pending.results) == len(pending.stages)
+
+    def join_reward(self) -> tuple[Session, dict[str, float], float]:
+        """Wait for the pending session's first stage (its reward): (the session, what the stage returned, seconds
+        waited).
+
+        :raises RuntimeError: when the work failed (the error it raised is the cause); the session is dropped
+        """
+        wait = time.perf_counter()
+        pending = self._join(1)
+        return pending.session, dict(pending.results[0]), time.perf_counter() - wait
 
     def join(self) -> tuple[Session, dict[str, float], float]:
-        """Wait for the pending training: (its session, what it returned, seconds waited).
+        """Wait for every stage: (the session, what the stages returned, merged, seconds waited).
 
-        :raises RuntimeError: when the training failed (the error it raised is the cause)
+        :raises RuntimeError: when the work failed (the error it raised is the cause)
         """
+        wait = time.perf_counter()
+        pending = self._join(None)
+        self.pending = None
+        if pending.process is not None:
+            pending.process[1].close()
+            pending.process[0].join()
+        merged: dict[str, float] = {}
+        for result in pending.results:
+            merged.update(result)
+        return pending.session, merged, time.perf_counter() - wait
+
+    def _join(self, stages: int | None) -> PendingSession:
         pending = self.pending
         assert pending is not None
-        wait = time.perf_counter()
-        if pending.process is not None:
-            self._join_process(pending)
-        else:
-            assert pending.thread is not None
-            pending.thread.join()
-        self.pending = None
-        if pending.error is not None:
-            raise RuntimeError("reward training failed; the preference data on disk is complete") from pending.error
-        assert pending.result is not None
-        return pending.session, pending.result, time.perf_counter() - wait
-
-    # ------------------------------------------------------------------------------------------------ process
-    def _start_process(
-        self,
-        session: Session,
-        train: Callable[[], dict[str, float]],
-        switch_at: int,
-        export: Callable[[dict[str, float]], Any],
-        apply: Callable[[Any], dict[str, float]],
-    ) -> None:
-        context = multiprocessing.get_context("fork")
-        receiver, sender = context.Pipe(duplex=False)
-        for stream in (sys.stdout, sys.stderr):  # else the worker writes the agent's buffered output a second time
-            stream.flush()
-        process = context.Process(
-            target=_worker_main, args=(train, export, sender), name="sb3-sequel-reward-training", daemon=True
-        )
-        process.start()
-        sender.close()
-        self.pending = PendingSession(session, switch_at, process=(process, receiver, apply))
-
-    def _join_process(self, pending: PendingSession) -> None:
-        assert pending.process is not None
-        process, receiver, apply = pending.process
+        wanted = len(pending.stages) if stages is None else stages
         try:
-            message = receiver.recv_bytes()  # before the join: a big result fills the pipe until it is read
+            while len(pending.results) < wanted and pending.error is None:  # (an error taken in by finished())
+                k = len(pending.results)
+                if pending.thread is not None:
+                    pending.thread[1][k].wait()
+                    if k >= len(pending.done):  # stage k raised
+                        pending.error = pending.failed
+                        break
+                    pending.results.append(pending.done[k])
+                else:
+                    result = self._receive(pending)
+                    if result is None:  # stage k raised, or the worker died (pending.error)
+                        break
+                    pending.results.append(pending.stages[k].apply(result))
+        except BaseException as exc:
+            pending.error = exc
+        if len(pending.results) < wanted:
+            assert pending.error is not None
+            self.pending = None
+            if pending.process is not None:
+                pending.process[1].close()
+                pending.process[0].join()
+            raise RuntimeError("reward training failed; the preference data on disk is complete") from pending.error
+        return pending
+
+    @staticmethod
+    def _receive(pending: PendingSession) -> Any:
+        """The next stage's export from the worker (None, with ``pending.error`` set, when it failed or died)."""
+        assert pending.process is not None
+        process, receiver = pending.process
+        try:
+            message = receiver.recv_bytes()
         except EOFError:
-            message = None
-        finally:
-            receiver.close()
-        process.join()
-        if message is None:
+            process.join()
             pending.error = WorkerError(f"the worker process ended with exit code {process.exitcode} and sent nothing")
-            return
+            return None
         # the bytes come from this process's own fork through a pipe, not from a file
         kind, payload = torch.load(io.BytesIO(message), weights_only=False)
         if kind == "error":
             pending.error = WorkerError(payload)
-            return
-        try:
-            pending.result = apply(payload)
-        except BaseException as exc:
-            pending.error = exc
+            return None
+        return payload
 
 
-def _worker_main(train: Callable[[], dict[str, float]], export: Callable[[dict[str, float]], Any], sender: Any) -> None:
-    """The worker process: train, export what changed, send it, and leave without running the agent's exit hooks
-    (its open files, loggers and servers are the agent's)."""
+def _thread_main(pending: PendingSession, events: list[threading.Event]) -> None:
+    try:
+        for stage, event in zip(pending.stages, events):
+            pending.done.append(stage.run())
+            event.set()
+    except BaseException as exc:  # re-raised in the agent's thread when that stage is joined
+        pending.failed = exc
+    finally:
+        for event in events:
+            event.set()
+
+
+def _worker_main(stages: list[Stage], sender: Any) -> None:
+    """The worker process: run each stage and send what it changed, then leave without running the agent's exit
+    hooks (its open files, loggers and servers are the agent's)."""
     code = 0
     try:
         torch.set_num_threads(1)  # the agent has the other core; a forked OpenMP pool of several threads would hang
-        try:
-            message: tuple[str, Any] = ("result", export(train()))
-        except BaseException:
-            message, code = ("error", traceback.format_exc()), 1
-        buffer = io.BytesIO()
-        torch.save(message, buffer)
-        sender.send_bytes(buffer.getvalue())
+        for stage in stages:
+            try:
+                message: tuple[str, Any] = ("result", stage.export(stage.run()))
+            except BaseException:
+                message, code = ("error", traceback.format_exc()), 1
+            buffer = io.BytesIO()
+            torch.save(message, buffer)
+            sender.send_bytes(buffer.getvalue())
+            if code:
+                break
         sender.close()
     finally:
         os._exit(code)

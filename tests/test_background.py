@@ -2,6 +2,7 @@
 
 import os
 import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -12,7 +13,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, RewardModel
 from sb3_sequel.augment import SynthesizedPool
-from sb3_sequel.schedule import BackgroundTraining, resolve_worker
+from sb3_sequel.schedule import BackgroundTraining, Stage, resolve_worker
 from sb3_sequel.session import Session
 from sb3_sequel.trainer import PairTensors
 
@@ -100,16 +101,50 @@ def test_a_failure_in_the_worker_is_raised_at_the_join_with_its_traceback_and_th
 def test_a_worker_that_dies_without_a_word_is_an_error_not_a_hang():
     background = BackgroundTraining("process")
     session = Session(index=0, timestep=0, started=0.0, pool=None, n_queries=0)  # type: ignore[arg-type]
-    background.start(session, lambda: os._exit(3), 100, export=lambda out: out, apply=lambda result: result)
+    background.start(session, [Stage(lambda: os._exit(3))], 100)
     assert not background.due(99) and background.due(100)
     with pytest.raises(RuntimeError) as info:
         background.join()
     assert "exit code 3 and sent nothing" in str(info.value.__cause__)
     assert background.pending is None
-    # the next session starts afresh; what the worker returned goes through export and apply
-    background.start(session, lambda: {"loss": 0.5}, 10, export=lambda out: {**out, "pid": os.getpid()},
-                     apply=lambda result: {"loss": result["loss"], "forked": float(result["pid"] != os.getpid())})  # fmt: skip
-    assert background.join()[1] == {"loss": 0.5, "forked": 1.0}
+
+
+@linux_only
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_the_reward_is_joined_first_and_the_later_stage_goes_on(worker, tmp_path):
+    flag = tmp_path / "go"
+
+    def later():
+        while not flag.exists():  # until the test lets it finish
+            time.sleep(0.01)
+        return {"vae_seconds": 2.0, "pid": float(os.getpid())}
+
+    background = BackgroundTraining(worker)
+    session = Session(index=0, timestep=0, started=0.0, pool=None, n_queries=0)  # type: ignore[arg-type]
+    stages = [Stage(lambda: {"loss": 0.5}, lambda out: {**out, "sent": 1.0}, lambda got: {"loss": got["loss"]}),
+              Stage(later)]  # fmt: skip
+    background.start(session, stages, 10)
+    assert background.due(10) and not background.reward_taken_over() and not background.finished()
+    assert background.join_reward()[1] == {"loss": 0.5}  # through export and apply in the process, as is on the thread
+    assert background.reward_taken_over() and not background.due(10)
+    time.sleep(0.2)
+    assert not background.finished()  # the later stage is still waiting
+    flag.touch()
+    deadline = time.time() + 30
+    while not background.finished() and time.time() < deadline:
+        time.sleep(0.01)
+    joined, merged, _ = background.join()
+    assert joined is session and background.pending is None
+    assert merged["loss"] == 0.5 and merged["vae_seconds"] == 2.0
+    assert (merged["pid"] != os.getpid()) == (worker == "process")
+    # a failing stage after the reward: the error comes at the join, the work is dropped
+    background.start(session, [Stage(dict), Stage(lambda: 1 / 0)], 0)
+    background.join_reward()
+    with pytest.raises(RuntimeError, match="reward training failed") as info:
+        background.join()
+    cause = info.value.__cause__  # the exception itself from the thread, its traceback from the process
+    assert isinstance(cause, ZeroDivisionError) if worker == "thread" else "ZeroDivisionError" in str(cause)
+    assert background.pending is None
 
 
 def test_where_the_background_runs_is_checked(monkeypatch):
@@ -117,8 +152,8 @@ def test_where_the_background_runs_is_checked(monkeypatch):
         BackgroundTraining("fork")
     with pytest.raises(ValueError, match=r"background_worker must be one of .*'auto'.*'process'.*'thread'.*got 'fork'"):
         PreferenceCallback(background_worker="fork")
-    with pytest.raises(ValueError, match="the process worker needs export and apply"):
-        BackgroundTraining("process").start(None, dict, 0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="stages must hold at least one stage"):
+        BackgroundTraining("process").start(None, [], 0)  # type: ignore[arg-type]
     assert resolve_worker("thread", "cpu") == "thread"
     if sys.platform.startswith("linux"):
         assert resolve_worker("auto", "cpu") == resolve_worker("process", "cpu") == "process"
