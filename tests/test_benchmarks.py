@@ -100,3 +100,47 @@ def test_the_mutation_table_scores_killed_over_run_mutants_by_module():
         {"module": "segments.py", "mutants": 5, "killed": 2, "survived": 1, "no tests": 1, "not run": 1, "score": 50.0},
         {"module": "wrapper.py", "mutants": 1, "killed": 1, "survived": 0, "no tests": 0, "not run": 0, "score": 100.0},
     ]
+
+
+def test_validate_fast_archives_its_runs_and_keeps_the_rows_of_runs_it_no_longer_has(tmp_path):
+    import csv
+    import json
+
+    import validate_fast
+
+    run_dir = tmp_path / "runs" / "fast" / "ppo" / "Hopper-v5_1"
+    run_dir.mkdir(parents=True)
+    (run_dir / "run_info.json").write_text(json.dumps({"env": "Hopper-v5", "algo": "ppo", "method": "true", "seed": 1}))
+    # two envs' Monitor files: episodes of 50k steps, returns 100, 200, ... in the order they ended
+    for k in range(2):
+        rows = [f"{100.0 * (2 * i + k + 1)},50000,{float(2 * i + k)}" for i in range(10)]
+        (run_dir / f"{k}.monitor.csv").write_text('#{"t_start": 0.0, "env_id": "Hopper-v5"}\nr,l,t\n' + "\n".join(rows) + "\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    old = {"env": "Walker2d-v5", "seed": "0", "settings": "true, ppo.yml (RL Zoo)", "episodes": "7",
+           "return_0_100000": "", "return_100000_200000": "", "return_200000_500000": "", "return_500000_1000000": "3997.0",
+           "timesteps_reached": "999605", "wall_seconds_reached": "1.0"}  # fmt: skip
+    with open(out / "validate.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, list(old))
+        w.writeheader()
+        w.writerow(old)
+    validate_fast.main([str(tmp_path / "runs"), "--out", str(out), "--curves", str(out / "curves")])
+    archived = out / "archive" / "fast" / "ppo" / "Hopper-v5_1"
+    assert sorted(os.listdir(archived)) == ["0.monitor.csv", "1.monitor.csv", "run_info.json"]
+    assert (out / "curves" / "learning_curves.png").is_file()
+    with open(out / "validate.csv", newline="") as f:
+        rows = {(r["env"], r["seed"]): r for r in csv.DictReader(f)}
+    assert rows[("Walker2d-v5", "0")] == old  # its runs are gone: the row stays as it was
+    hopper = rows[("Hopper-v5", "1")]
+    # 20 episodes of 50k steps: 0-100k holds the first two (100, 200), 500k-1M the eleventh to the twentieth
+    assert hopper["settings"] == "true, ppo_fast.yml" and hopper["episodes"] == "20"
+    assert float(hopper["return_0_100000"]) == 150.0 and float(hopper["return_500000_1000000"]) == 1550.0
+    assert hopper["timesteps_reached"] == "1000000"
+    # a second call reads the archive alone once the runs are gone
+    import shutil
+
+    shutil.rmtree(tmp_path / "runs")
+    (tmp_path / "runs").mkdir()
+    validate_fast.main([str(tmp_path / "runs"), "--out", str(out), "--curves", str(out / "curves")])
+    with open(out / "validate.csv", newline="") as f:
+        assert {(r["env"], r["seed"]) for r in csv.DictReader(f)} == {("Walker2d-v5", "0"), ("Hopper-v5", "1")}
