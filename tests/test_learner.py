@@ -3,6 +3,7 @@
 import json
 import os
 import shutil
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -169,3 +170,45 @@ def test_a_checkpoint_of_the_previous_layout_continues_as_that_code_continued_it
     weights = float(sum(p.detach().double().abs().sum() for p in cb.reward_model.ensemble.parameters()))
     assert round(weights, 4) == 35.1036 and (len(cb.dataset), len(cb.holdout)) == (32, 8)
     assert json.loads((run / "progress.json").read_text())["labels_used"] == 40
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the process worker is forked")
+def test_what_a_worker_sends_back_makes_the_learner_the_worker_s():
+    """A session's work in a forked worker (reward training, then the VAE fit and synthesis): what it sends back
+    (reward_result, deferred_result) makes the learner equal to one that did the work itself, D_u overflowing."""
+    from sb3_sequel.schedule import BackgroundTraining, Stage
+
+    torch.set_num_threads(1)  # as the worker
+
+    def learner():
+        built = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, augmentation="sequel", synthesized_capacity=30,
+                                            vae_max_error=1e9, vae_max_steps=5, vae_epochs=1, **SETTINGS)  # fmt: skip
+        built.add_segments(_segments(np.random.default_rng(0), 300, built.stored_length))
+        built.run_session(timestep=1000)
+        return built
+
+    itself, agent = learner(), learner()
+    assert itself.synthesized.total_added == agent.synthesized.total_added > 30  # the first session overflowed D_u
+    done = itself.run_session(timestep=2000)
+    session = agent.open_session(timestep=2000)
+    agent.query(session)
+    agent.augment(session)
+    before = agent.synthesized.total_added
+    stages = [
+        Stage(lambda: agent.train_session(session, deferred=False), agent.reward_result, agent.apply_reward_result),
+        Stage(lambda: agent.run_deferred(session), lambda out: agent.deferred_result(session, out, before),
+              lambda result: agent.apply_deferred_result(session, result)),
+    ]  # fmt: skip
+    background = BackgroundTraining("process")
+    background.start(session, stages, 0)
+    stats = agent.close_session(session, background.join()[1])
+    assert agent.synthesized.total_added == itself.synthesized.total_added > before + 30  # more added than it holds
+    for name in ("f0", "m0", "f1", "m1", "labels"):
+        assert torch.equal(getattr(agent.synthesized.pairs, name), getattr(itself.synthesized.pairs, name)), name
+    a, b = agent.reward_model.state(), itself.reward_model.state()
+    assert a["n_updates"] == b["n_updates"] and all(torch.equal(a["ensemble"][k], b["ensemble"][k]) for k in a["ensemble"])
+    va, vb = agent.vae.state_dict(), itself.vae.state_dict()
+    assert all(torch.equal(va[k], vb[k]) for k in va)
+    assert torch.equal(agent.torch_generator.get_state(), itself.torch_generator.get_state())
+    timeless = {k: v for k, v in stats.items() if "seconds" not in k}
+    assert timeless == {k: v for k, v in done.items() if "seconds" not in k} and timeless["D_u_size"] == 30
