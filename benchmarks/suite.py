@@ -293,9 +293,10 @@ def archive_run(record: dict[str, Any], out: str, archive: str) -> str:
     return target
 
 
-def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
+def execute(run: dict[str, Any], out: str, archive: str | None = None) -> dict[str, Any]:
     """Run one ``sb3-sequel train`` command to its end and record it; a run killed after a checkpoint is continued
-    with ``train --resume``, one killed before any checkpoint is set aside and started again."""
+    with ``train --resume``, one killed before any checkpoint is set aside and started again. A finished run is
+    archived at once (``archive``: see :func:`archive_run`), its archived directory in the record's ``archived``."""
     status_path = os.path.join(out, "status", run_name(run) + ".json")
     cmd = command(run, out)
     folder = run_folder(run, out)
@@ -330,6 +331,8 @@ def execute(run: dict[str, Any], out: str) -> dict[str, Any]:
         os.makedirs(os.path.dirname(status_path), exist_ok=True)
         with open(status_path, "w") as f:
             json.dump(record, f, indent=2)
+        if archive is not None:
+            record["archived"] = archive_run(record, out, archive)
     return record
 
 
@@ -340,8 +343,9 @@ EXECUTORS = ("local", "slurm", "submitit-local")
 
 
 def dispatch(runs: list[dict[str, Any]], out: str, executor: str = "local", jobs: int = 1,
-             slurm: dict[str, Any] | None = None) -> list[dict[str, Any]]:  # fmt: skip
-    """Execute ``runs`` and return their records, in the order given.
+             slurm: dict[str, Any] | None = None, archive: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
+    """Execute ``runs`` and return their records, in the order given; each finished run is archived as it finishes
+    (``archive``).
 
     ``slurm``: submitit parameters for ``executor="slurm"`` (e.g. ``slurm_partition``, ``timeout_min``,
     ``cpus_per_task``); each run is one Slurm job of a job array, at most ``jobs`` running at once.
@@ -350,7 +354,7 @@ def dispatch(runs: list[dict[str, Any]], out: str, executor: str = "local", jobs
         raise ValueError(f"executor must be one of {list(EXECUTORS)}, got {executor!r}")
     if executor == "local":
         with concurrent.futures.ThreadPoolExecutor(jobs) as pool:
-            return list(pool.map(lambda r: execute(r, out), runs))
+            return list(pool.map(lambda r: execute(r, out, archive), runs))
     import cloudpickle
     import submitit
 
@@ -363,7 +367,7 @@ def dispatch(runs: list[dict[str, Any]], out: str, executor: str = "local", jobs
     else:
         engine = submitit.LocalExecutor(folder=folder)
         engine.update_parameters(timeout_min=int((slurm or {}).get("timeout_min", 24 * 60)))
-    submitted = engine.map_array(execute, runs, [out] * len(runs))
+    submitted = engine.map_array(execute, runs, [out] * len(runs), [archive] * len(runs))
     for run, job in zip(runs, submitted):
         print(f"submitted {run_name(run)} as job {job.job_id}", flush=True)
     return [job.result() for job in submitted]
@@ -398,6 +402,12 @@ def main(argv: list[str] | None = None) -> int:
         archive = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "full", "archive")
     archive = None if archive == "none" else archive
     done_in = [out] if archive is None else [out, archive]
+    if archive is not None and not args.dry_run:  # runs that finished without being archived (a suite stopped early)
+        for r in runs:
+            status = os.path.join(out, "status", run_name(r) + ".json")
+            if os.path.isfile(status) and not os.path.isfile(os.path.join(archive, "status", run_name(r) + ".json")):
+                with open(status) as f:
+                    print(f"archived {run_name(r)} as {archive_run(json.load(f), out, archive)}", flush=True)
     todo = [r for r in runs if not any(os.path.exists(os.path.join(d, "status", run_name(r) + ".json")) for d in done_in)]
     # the slowest runs first, so that the last ones to finish are short
     todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
@@ -424,13 +434,13 @@ def main(argv: list[str] | None = None) -> int:
     for batch in (first, [r for r in todo if r["tag"] != "pretrain"]):
         if failed or not batch:
             continue
-        for record in dispatch(batch, out, args.executor, args.jobs, slurm):
+        for record in dispatch(batch, out, args.executor, args.jobs, slurm, archive):
             ok = record["returncode"] == 0
             failed += not ok
             resumed = " (resumed)" if "resumed" in record else ""
-            print(f"{'done' if ok else 'FAILED'} {run_name(record)}{resumed} in {record['wall_seconds']} s", flush=True)
-            if ok and archive is not None:
-                print(f"archived as {archive_run(record, out, archive)}", flush=True)
+            archived = f", archived as {record['archived']}" if "archived" in record else ""
+            print(f"{'done' if ok else 'FAILED'} {run_name(record)}{resumed} in {record['wall_seconds']} s{archived}",
+                  flush=True)  # fmt: skip
     return 1 if failed else 0
 
 

@@ -76,10 +76,11 @@ def test_finished_runs_are_archived_skipped_from_the_archive_and_reported_from_i
 
     out, archive = str(tmp_path / "runs"), str(tmp_path / "archive")
     runs = [dict(env="Pendulum-v1", method="true", seed=0, n=600, pref=[], extra=[], tag=tag) for tag in ("true", "pref")]
-    records = [suite.execute(run, out) for run in runs]
+    records = [suite.execute(runs[0], out, archive), suite.execute(runs[1], out)]
     assert [r["returncode"] for r in records] == [0, 0]
+    assert "archived" not in records[1]  # archived at the start of the next suite (or by hand, here)
     for record in records:
-        target = suite.archive_run(record, out, archive)
+        target = record["archived"] if "archived" in record else suite.archive_run(record, out, archive)
         assert target == os.path.join(suite.run_folder(record, archive), "ppo", "Pendulum-v1_1")
         kept = sorted(os.path.relpath(os.path.join(d, f), target) for d, _, files in os.walk(target) for f in files)
         source = os.path.join(suite.run_folder(record, out), "ppo", "Pendulum-v1_1")
