@@ -335,6 +335,7 @@ def test_surf_and_sequel_train_on_a_known_reward_and_report_heldout_accuracy(aug
         augmentation=augmentation,
         mu=2,
         max_reward_steps=40,
+        background_worker="thread",  # the patched labeler records here, not in a worker process's copy
     )
     model.learn(4096, callback=cb)
     accuracies = [h["eval_accuracy"] for h in cb.history if "eval_accuracy" in h]
