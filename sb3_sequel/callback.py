@@ -265,12 +265,17 @@ class PreferenceCallback(BaseCallback):
         relabel the replay buffer with it; its later work (SEQUEL's VAE fit and synthesis) may go on."""
         session, _, wait = self.background.join_reward()
         session.stats["background_wait_seconds"] = wait
+        self._reward_takes_over(session.stats)
+
+    def _reward_takes_over(self, stats: dict[str, float]) -> None:
+        """The env pays the learned reward from now on, and an off-policy replay buffer is relabelled with it;
+        ``stats`` records when (a first session trained in the foreground was published at once) and how many."""
         model = self.learner.reward_model
         if self.wrapper is not None and model is not None:
-            self.wrapper.publish(model)  # from now on the env pays the learned reward
-        session.stats.setdefault("published_at", float(self.num_timesteps))  # the first session's was paid at once
+            self.wrapper.publish(model)
+        stats.setdefault("published_at", float(self.num_timesteps))
         if isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer:
-            session.stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
+            stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
 
     def _join_background(self) -> None:
         """Finish the pending session: its reward first (if it has not taken over yet), then the rest of its work."""
@@ -281,13 +286,9 @@ class PreferenceCallback(BaseCallback):
         self._finish_session(session, trained, background=True)
 
     def _finish_session(self, session: Session, trained: dict[str, float], background: bool = False) -> dict[str, float]:
-        stats, model = self.learner.close_session(session, trained), self.learner.reward_model
+        stats = self.learner.close_session(session, trained)
         if not background:  # a background session's reward took over at its switch (_take_over_reward)
-            if self.wrapper is not None and model is not None:
-                self.wrapper.publish(model)  # from now on the env pays the learned reward
-            if isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer:
-                stats["relabelled_transitions"] = float(self.relabel_replay_buffer())
-            stats.setdefault("published_at", float(self.num_timesteps))
+            self._reward_takes_over(stats)
         # in the background the session's cost to the agent is the time spent outside the worker
         prepare = stats.pop("prepare_seconds")
         stats["session_seconds"] = (
