@@ -39,6 +39,14 @@ def tag_order(tag: str) -> tuple[int, str]:
     return (ORDER.index(method) if method in ORDER else len(ORDER), tag)
 
 
+def reached_its_end(run) -> bool:
+    """Whether ``run`` (a :class:`sb3_sequel.plotting.Run`) got to its end: RL Zoo saved its final agent
+    (``<env>.zip``, written last), or the archive kept its record (``finished.json``). A run killed before its end,
+    or set aside by the suite (``seed<k>.unfinished-*``, which carries the seed of the run started again after it),
+    has neither."""
+    return any(os.path.isfile(os.path.join(run.path, name)) for name in (f"{run.env}.zip", "finished.json"))
+
+
 def random_return(env_id: str, episodes: int = 20, seed: int = 0) -> float:
     """Mean true return of a uniformly random policy."""
     env = gym.make(env_id)
@@ -72,6 +80,24 @@ def labels_at(run, timesteps: float) -> float | None:
         return None
     used = [h["labels_used"] for h in progress["history"] if h["timesteps"] <= timesteps]
     return float(used[-1]) if used else 0.0
+
+
+def labels_to_reach(runs: list, target: float, smooth: int = 20, points: int = 200) -> int | None:
+    """Labels spent when the seed-mean true-return curve of ``runs`` (:class:`sb3_sequel.plotting.Run`) first reached
+    ``target``, or None if it never did: the curves are ``smooth``-episode moving averages, averaged on ``points``
+    timesteps from 0 to the longest run's end (each seed inside its own range), and the labels the mean over the runs
+    of those spent in the sessions before that timestep. A curve that gets there only after the last session counts
+    every label spent: the question is what the answers bought, not when the sessions ended."""
+    curves = [run.returns(smooth=smooth) for run in runs]
+    curves = [c for c in curves if len(c[0])]
+    if not curves:
+        return None
+    grid = np.linspace(0, max(float(c[0][-1]) for c in curves), points)
+    mean, _, _ = aggregate(curves, grid)
+    hit = np.flatnonzero(mean >= target)
+    if not len(hit):
+        return None
+    return int(np.mean([labels_at(run, grid[hit[0]]) or 0 for run in runs]))
 
 
 def across_envs(rows: list[dict], refs: dict[str, tuple[float, float]], n_boot: int = 2000, seed: int = 0) -> list[dict]:
@@ -125,8 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         if len(ret) == 0:
             continue
         tag = run.method  # the folder's tag, set above
-        if (run.env, tag, run.seed) not in wall:
-            continue  # still running, or failed: only finished runs count
+        if (run.env, tag, run.seed) not in wall or not reached_its_end(run):
+            continue  # still running, failed, or set aside: only finished runs count
         final = float(np.mean(ret[-args.last :]))
         succ = run.successes()
         hist = (run.progress() or {}).get("history", [])
@@ -181,19 +207,10 @@ def main(argv: list[str] | None = None) -> int:
             succ_se = succ.std(ddof=1) / np.sqrt(len(succ)) if len(succ) > 1 else 0.0
             wall_s = [r["wall_seconds"] for r in sel]
             cpu_s = [r["cpu_seconds"] for r in sel if r["cpu_seconds"] != ""]
-            # labels to 80% of the reference: first point where the seed-mean curve reaches it
-            to80 = ""
+            to80: int | str = ""  # labels to 80% of the reference
             if tag != "true" and ref == ref:
-                curves = [run.returns(smooth=10) for run in groups[(env, tag)]]
-                grid = np.linspace(0, max(c[0][-1] for c in curves), 200)
-                mean, _, _ = aggregate(curves, grid)
-                target = rnd + 0.8 * (ref - rnd)
-                hit = np.flatnonzero(mean >= target)
-                if len(hit):
-                    t = grid[hit[0]]
-                    to80 = int(np.mean([labels_at(run, t) or 0 for run in groups[(env, tag)]]))
-                else:
-                    to80 = "not reached"
+                reached = labels_to_reach(groups[(env, tag)], rnd + 0.8 * (ref - rnd))
+                to80 = "not reached" if reached is None else reached
             table.append(
                 {
                     "env": env,

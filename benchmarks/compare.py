@@ -24,7 +24,7 @@ import os
 import sys
 
 import numpy as np
-from analyze import random_return
+from analyze import labels_to_reach, random_return, reached_its_end
 from tables import write_results
 
 from sb3_sequel.plotting import Run, find_runs, summarize
@@ -53,22 +53,6 @@ def stratified_bootstrap(samples: dict[str, np.ndarray], statistic, rng: np.rand
     for _ in range(n):
         values.append(statistic({env: v[rng.integers(0, len(v), len(v))] for env, v in samples.items()}))
     return tuple(float(q) for q in np.percentile(values, [2.5, 97.5]))
-
-
-def labels_to(run_dirs: list[str], target: float) -> int | None:
-    """Labels spent when the seed-mean true return (at the sessions' timesteps) first reached ``target``."""
-    curves = []
-    for path in run_dirs:
-        run = Run(path, "", "", "", None)
-        steps, returns = run.returns(smooth=20)
-        history = (run.progress() or {}).get("history", [])
-        if not len(steps) or not history:
-            return None
-        curves.append([(h["labels_used"], float(np.interp(h["timesteps"], steps, returns))) for h in history])
-    for k in range(min(len(c) for c in curves)):
-        if np.mean([c[k][1] for c in curves]) >= target:
-            return int(curves[0][k][0])
-    return None
 
 
 def keep_other_envs(out: str, rows: list[dict], table: list[str], lines: list[str]) -> tuple[list[dict], list[str], list[str]]:
@@ -108,8 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         logs = os.path.join(suite, "logs")
         for run in find_runs([logs]):
             env, tag = os.path.relpath(run.path, logs).split(os.sep)[:2]
-            # a run stopped before its end has no final agent (RL Zoo saves it last); an archived one has its record
-            if not any(os.path.isfile(os.path.join(run.path, f)) for f in (f"{run.env}.zip", "finished.json")):
+            if not reached_its_end(run):
                 continue
             runs.setdefault((env, tag), {}).setdefault(int(run.seed), run.path)
     rng = np.random.default_rng(0)
@@ -126,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             if not paths:
                 continue
             summaries = [summarize(paths[s]) for s in sorted(paths)]
+            seeds = [Run(paths[s], env, "", tag, s) for s in sorted(paths)]
             scores = np.array([(s["final_return"] - rnd) / (ref - rnd) for s in summaries])
             normalized[tag] = scores
             low, high = stratified_bootstrap({"seeds": scores}, lambda d: iqm(d["seeds"]), rng)
@@ -141,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                 "env": env, "arm": tag, "seeds": len(scores), "iqm_normalized": round(iqm(scores), 3),
                 "ci95_low": round(low, 3), "ci95_high": round(high, 3),
                 "final_return_mean": round(float(np.mean([s["final_return"] for s in summaries])), 1),
-                "labels_to_80": None if tag == "true" else labels_to(list(paths.values()), rnd + 0.8 * (ref - rnd)),
+                "labels_to_80": None if tag == "true" else labels_to_reach(seeds, rnd + 0.8 * (ref - rnd)),
                 "reward_accuracy": round(float(np.mean(accuracy)), 3) if accuracy else None,
                 **agreement,
             })  # fmt: skip

@@ -1,4 +1,4 @@
-"""The statistics the benchmark reports rest on (benchmarks/compare.py), against hand-computed values."""
+"""The statistics and tables of the benchmark reports (benchmarks/compare.py, analyze.py), against hand-computed values."""
 
 import os
 import sys
@@ -144,3 +144,70 @@ def test_validate_fast_archives_its_runs_and_keeps_the_rows_of_runs_it_no_longer
     validate_fast.main([str(tmp_path / "runs"), "--out", str(out), "--curves", str(out / "curves")])
     with open(out / "validate.csv", newline="") as f:
         assert {(r["env"], r["seed"]) for r in csv.DictReader(f)} == {("Walker2d-v5", "0"), ("Hopper-v5", "1")}
+
+
+def _fake_suite_run(suite, tag, seed, returns, history=(), aside=False, finished=True, length=100):
+    """A run as the suite leaves it: logs/<env>/<tag>/seed<k>/ppo/<env>_1 with its Monitor file (episodes of
+    ``length`` steps with ``returns``), run info, session history, final agent, and its status record."""
+    import json
+
+    folder = os.path.join(suite, "logs", "Pendulum-v1", tag, f"seed{seed}" + (".unfinished-20261217T100744" if aside else ""))
+    run_dir = os.path.join(folder, "ppo", "Pendulum-v1_1")
+    os.makedirs(os.path.join(run_dir, "preference"))
+    with open(os.path.join(run_dir, "run_info.json"), "w") as f:
+        json.dump({"algo": "ppo", "env": "Pendulum-v1", "method": tag, "seed": seed}, f)
+    with open(os.path.join(run_dir, "0.monitor.csv"), "w") as f:
+        f.write('#{"t_start": 0, "env_id": "Pendulum-v1"}\nr,l,t\n')
+        f.writelines(f"{r},{length},{k + 1}\n" for k, r in enumerate(returns))
+    with open(os.path.join(run_dir, "preference", "progress.json"), "w") as f:
+        json.dump({"labels_used": history[-1][1] if history else 0, "history": [
+            {"timesteps": t, "labels_used": n, "eval_accuracy": 0.9} for t, n in history]}, f)  # fmt: skip
+    if finished:
+        open(os.path.join(run_dir, "Pendulum-v1.zip"), "wb").close()
+    if not aside:
+        os.makedirs(os.path.join(suite, "status"), exist_ok=True)
+        with open(os.path.join(suite, "status", f"Pendulum-v1__{tag}__seed{seed}.json"), "w") as f:
+            json.dump({"env": "Pendulum-v1", "tag": tag, "seed": seed, "wall_seconds": 10.0, "cpu_seconds": 9.0}, f)
+    return run_dir
+
+
+def test_labels_to_reach_reads_the_seed_mean_curve_and_counts_labels_spent_before_it_got_there(tmp_path):
+    from analyze import labels_to_reach
+
+    from sb3_sequel.plotting import find_runs
+
+    # sessions at 0, 500 and 1000 steps spend 10 labels each; episodes are 100 steps long
+    history = [(0, 10), (500, 20), (1000, 30)]
+    _fake_suite_run(str(tmp_path), "pref", 0, [0] * 6 + [10] * 14, history)  # reaches 10 at the 7th episode, 700 steps
+    _fake_suite_run(str(tmp_path), "pref", 1, [0] * 8 + [10] * 12, history)  # at the 9th, 900 steps
+    runs = find_runs([str(tmp_path / "logs")])
+    assert labels_to_reach(runs, 5.0, smooth=1, points=2001) == 20  # the mean crosses 5 at 700 steps: 20 labels each
+    assert labels_to_reach(runs, 10.0, smooth=1, points=2001) == 20  # both at 10 from 900 steps: 20 labels
+    assert labels_to_reach(runs[:1], 10.0, smooth=2, points=2001) == 20  # a 2-episode mean gets to 10 at 800
+    assert labels_to_reach(runs, 10.5, smooth=1) is None  # never
+    # reached only after the last session: every label spent counts (not "not reached")
+    late = _fake_suite_run(str(tmp_path / "late"), "pref", 0, [0] * 15 + [10] * 5, history)
+    assert labels_to_reach(find_runs([late]), 10.0, smooth=1, points=2001) == 30
+
+
+def test_analyze_and_compare_count_only_runs_that_reached_their_end(tmp_path):
+    import analyze
+    import compare
+
+    suite = str(tmp_path / "suite")
+    history = [(0, 10), (1000, 20)]
+    for seed, final in ((0, -200.0), (1, -300.0)):
+        _fake_suite_run(suite, "true", seed, [-1000.0] * 10 + [final] * 20)
+        _fake_suite_run(suite, "pref", seed, [-1000.0] * 10 + [final + 100] * 20, history)
+    # set aside by the suite: the same seed as a finished run, a far worse return, no final agent
+    _fake_suite_run(suite, "true", 0, [-1500.0] * 30, aside=True, finished=False)
+    # killed, with its status record from an earlier attempt: no final agent either
+    _fake_suite_run(suite, "pref", 2, [0.0] * 30, history, finished=False)
+    assert analyze.main([suite, "--out", str(tmp_path / "analyzed")]) == 0
+    rows = (tmp_path / "analyzed" / "summary.md").read_text().splitlines()
+    assert any(r.startswith("| Pendulum-v1 | true | 2 | -250.0 ± 50.0 | 1.00 |") for r in rows), rows
+    assert any(r.startswith("| Pendulum-v1 | pref | 2 | -150.0 ± 50.0 |") for r in rows), rows
+    assert compare.main([suite, "--out", str(tmp_path / "compared")]) == 0
+    table = (tmp_path / "compared" / "sequel.md").read_text()
+    assert "| Pendulum-v1 | true | 2 |" in table and "| Pendulum-v1 | pref | 2 |" in table
+    assert "| -250.0 |" in table and "| -150.0 |" in table
