@@ -28,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_sequel  # noqa: F401  (registers SocialNav and the Meta-World aliases)
-from sb3_sequel.plotting import aggregate, find_runs, plot
+from sb3_sequel.plotting import find_runs, plot, seed_mean
 
 ORDER = ["true", "pref", "surf", "sequel"]
 
@@ -85,19 +85,18 @@ def labels_at(run, timesteps: float) -> float | None:
 def labels_to_reach(runs: list, target: float, smooth: int = 20, points: int = 200) -> int | None:
     """Labels spent when the seed-mean true-return curve of ``runs`` (:class:`sb3_sequel.plotting.Run`) first reached
     ``target``, or None if it never did: the curves are ``smooth``-episode moving averages, averaged on ``points``
-    timesteps from 0 to the longest run's end (each seed inside its own range), and the labels the mean over the runs
-    of those spent in the sessions before that timestep. A curve that gets there only after the last session counts
-    every label spent: the question is what the answers bought, not when the sessions ended."""
+    timesteps up to the longest run's end, where every run has its curve (``plotting.seed_mean``); the labels are
+    the mean over the runs of those spent in the sessions before that timestep. A curve that gets there only after
+    the last session counts every label spent: the question is what the answers bought, not when sessions ended."""
     curves = [run.returns(smooth=smooth) for run in runs]
     curves = [c for c in curves if len(c[0])]
     if not curves:
         return None
-    grid = np.linspace(0, max(float(c[0][-1]) for c in curves), points)
-    mean, _, _ = aggregate(curves, grid)
+    x, mean, _ = seed_mean(curves, np.linspace(0, max(float(c[0][-1]) for c in curves), points))
     hit = np.flatnonzero(mean >= target)
     if not len(hit):
         return None
-    return int(np.mean([labels_at(run, grid[hit[0]]) or 0 for run in runs]))
+    return int(np.mean([labels_at(run, x[hit[0]]) or 0 for run in runs]))
 
 
 def across_envs(rows: list[dict], refs: dict[str, tuple[float, float]], n_boot: int = 2000, seed: int = 0) -> list[dict]:

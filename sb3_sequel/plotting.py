@@ -172,6 +172,15 @@ def aggregate(curves: Sequence[tuple[np.ndarray, np.ndarray]], grid: np.ndarray)
     return mean, np.where(count > 0, se, np.nan), count
 
 
+def seed_mean(curves: Sequence[tuple[np.ndarray, np.ndarray]], grid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(timesteps, mean, standard error) of ``curves`` at the points of ``grid`` that every curve covers. The seeds of
+    a group end at different steps (their last episodes end where they end); a mean over the seeds that are left
+    would jump to the longest run's value at the end, so the line stops where its shortest run does."""
+    mean, se, count = aggregate(curves, grid)
+    every = count == len(curves)
+    return grid[every], mean[every], se[every]
+
+
 def _line_key(run: Run, several_algos: bool) -> str:
     return f"{run.method}:{run.algo}" if several_algos else run.method
 
@@ -250,18 +259,17 @@ def _plot_panels(
         grid = np.linspace(0.0, end, points)
         for key in _order(data[env]):
             color = colors[key]
-            mean, se, count = aggregate(data[env][key], grid)
-            ok = count > 0
-            marker = "o" if curve != "returns" and ok.sum() < 2 else None
+            x, mean, se = seed_mean(data[env][key], grid)
+            marker = "o" if curve != "returns" and len(x) < 2 else None
             (line,) = ax.plot(
-                grid[ok],
-                mean[ok],
+                x,
+                mean,
                 color=color,
                 marker=marker,
                 label=_line_label(key),
                 linestyle="--" if key.startswith("true") else "-",
             )
-            ax.fill_between(grid[ok], (mean - se)[ok], (mean + se)[ok], color=color, alpha=0.2, linewidth=0)
+            ax.fill_between(x, mean - se, mean + se, color=color, alpha=0.2, linewidth=0)
             handles.setdefault(key, line)
         title = f"{env} ({queries[env]} queries)" if env in queries else env
         ax.set_title(title, fontsize=10)

@@ -211,3 +211,14 @@ def test_analyze_and_compare_count_only_runs_that_reached_their_end(tmp_path):
     table = (tmp_path / "compared" / "sequel.md").read_text()
     assert "| Pendulum-v1 | true | 2 |" in table and "| Pendulum-v1 | pref | 2 |" in table
     assert "| -250.0 |" in table and "| -150.0 |" in table
+
+
+def test_the_seed_mean_stops_where_the_shortest_run_stops():
+    from sb3_sequel.plotting import seed_mean
+
+    long = (np.array([100.0, 1000.0]), np.array([10.0, 10.0]))
+    short = (np.array([100.0, 500.0]), np.array([20.0, 40.0]))  # ends at 500: its seeds' mean must not jump after it
+    x, mean, se = seed_mean([long, short], np.linspace(0, 1000, 11))
+    assert x.tolist() == [100.0, 200.0, 300.0, 400.0, 500.0]
+    assert mean.tolist() == pytest.approx([15.0, 17.5, 20.0, 22.5, 25.0])
+    assert se.tolist() == pytest.approx([5.0, 7.5, 10.0, 12.5, 15.0])  # std of two values / sqrt(2) = half their gap
