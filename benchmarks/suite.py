@@ -245,6 +245,16 @@ def killed_run_dir(folder: str) -> str | None:
     return None
 
 
+#: the full tier's archive (committed: a fresh clone reports and skips the runs of earlier sittings)
+DEFAULT_ARCHIVE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "full", "archive")
+
+
+def checkpoint_timesteps(run_dir: str) -> int:
+    """The timesteps a killed run's last checkpoint holds (where ``train --resume`` continues it)."""
+    with open(os.path.join(run_dir, "preference", "checkpoint", "manifest.json")) as f:
+        return int(json.load(f)["num_timesteps"])
+
+
 def set_aside_unfinished(folder: str) -> str | None:
     """Move a run's folder that holds no finished run and nothing to resume out of the way (renamed, never deleted:
     it may hold answers); returns its new name."""
@@ -301,6 +311,7 @@ def execute(run: dict[str, Any], out: str, archive: str | None = None) -> dict[s
     cmd = command(run, out)
     folder = run_folder(run, out)
     resumed_from = killed_run_dir(folder)
+    resumed_at = None if resumed_from is None else checkpoint_timesteps(resumed_from)
     if resumed_from is not None:
         cmd = ["sb3-sequel", "train", "--resume", resumed_from, "--no-progress", "--num-threads", "1"]
     else:
@@ -326,7 +337,8 @@ def execute(run: dict[str, Any], out: str, archive: str | None = None) -> dict[s
         "machine": {"processor": platform.processor() or platform.machine(), "cores": os.cpu_count()},
     }
     if resumed_from is not None:
-        record["resumed"] = " ".join(cmd)  # wall and CPU time are this sitting's only
+        record["resumed"] = " ".join(cmd)  # wall and CPU time are this sitting's only: those of its last
+        record["resumed_at"] = resumed_at  # n - resumed_at timesteps
     if proc.returncode == 0:
         os.makedirs(os.path.dirname(status_path), exist_ok=True)
         with open(status_path, "w") as f:
@@ -399,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
     archive = args.archive
     if archive is None and args.tier == "full":
-        archive = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "full", "archive")
+        archive = DEFAULT_ARCHIVE
     archive = None if archive == "none" else archive
     done_in = [out] if archive is None else [out, archive]
     if archive is not None and not args.dry_run:  # runs that finished without being archived (a suite stopped early)

@@ -31,6 +31,7 @@ def test_a_killed_run_is_found_by_its_checkpoint_and_a_finished_or_empty_one_is_
     assert suite.killed_run_dir(str(tmp_path / "b")) is None
     _fake_run_dir(str(tmp_path / "c"), checkpoint=False)
     assert suite.killed_run_dir(str(tmp_path / "c")) is None
+    assert suite.checkpoint_timesteps(killed) == 40960  # where it resumes: its status record says so
 
 
 def test_an_unfinished_run_without_a_checkpoint_is_set_aside_not_deleted(tmp_path):
@@ -114,3 +115,31 @@ def test_finished_runs_are_archived_skipped_from_the_archive_and_reported_from_i
     assert "1 runs in tier full, 1 already done, 0 to run" in capsys.readouterr().out
     assert suite.main(["--tier", "full", "--only", name, "--out", out, "--archive", "none", "--dry-run"]) == 0
     assert "1 already done" not in capsys.readouterr().out
+
+
+def test_a_resumed_run_records_where_it_resumed_and_a_failed_one_records_no_status(tmp_path):
+    run = dict(env="Pendulum-v1", method="true", seed=0, n=600, pref=[], extra=[], tag="true")
+    out = str(tmp_path)
+    _fake_run_dir(suite.run_folder(run, out), env="Pendulum-v1")  # killed at 40,960 steps (a checkpoint, no agent)
+    record = suite.execute(run, out)
+    assert record["resumed_at"] == 40960 and record["resumed"].startswith("sb3-sequel train --resume ")
+    assert record["returncode"] != 0  # the fake run directory holds nothing to resume from
+    assert not (tmp_path / "status" / "Pendulum-v1__true__seed0.json").exists()  # a failed run is not done
+    assert "is not an RL Zoo run directory" in (tmp_path / "stdout" / "Pendulum-v1__true__seed0.log").read_text()
+
+
+def test_git_keeps_what_the_archive_holds():
+    """The archive exists so that a fresh clone reports and skips the runs of earlier sittings: its run files must be
+    committed, not ignored like a run's ``logs/`` folder elsewhere."""
+    import shutil
+    import subprocess
+
+    root = os.path.join(os.path.dirname(__file__), "..")
+    if shutil.which("git") is None or not os.path.isdir(os.path.join(root, ".git")):
+        pytest.skip("not a git checkout")
+    archived = os.path.join(suite.DEFAULT_ARCHIVE, "logs", "Hopper-v5", "sequel", "seed0", "ppo", "Hopper-v5_1")
+    kept = ("0.monitor.csv", "run_info.json", os.path.join("preference", "progress.json"), "finished.json")
+    paths = [os.path.relpath(os.path.join(archived, name), root) for name in kept]
+    paths += ["logs/Hopper-v5/x", "benchmarks/runs/x"]  # a run's own folders stay out
+    ignored = subprocess.run(["git", "check-ignore", *paths], cwd=root, capture_output=True, text=True).stdout.split()
+    assert ignored == ["logs/Hopper-v5/x", "benchmarks/runs/x"]
