@@ -272,6 +272,9 @@ class PreferenceCallback(BaseCallback):
         ``stats`` records when (a first session trained in the foreground was published at once) and how many."""
         model = self.learner.reward_model
         if self.wrapper is not None and model is not None:
+            # a snapshot of the weights the session trained: the model's last one is older when its training ran in
+            # the background (the worker's weights are assigned in place, a thread trains them in place)
+            self.learner.publish()
             self.wrapper.publish(model)
         stats.setdefault("published_at", float(self.num_timesteps))
         if isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer:

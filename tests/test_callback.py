@@ -467,3 +467,27 @@ def test_an_agent_without_a_replay_buffer_or_with_an_empty_one_is_left_alone():
     assert relabel_replay_buffer(PPO("MlpPolicy", wrapper, n_steps=64, batch_size=64), wrapper, model) == 0
     sac = SAC("MlpPolicy", wrapper, buffer_size=20, policy_kwargs=dict(net_arch=[8]))
     assert relabel_replay_buffer(sac, wrapper, model) == 0 and np.all(sac.replay_buffer.rewards == 0)
+
+
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_the_env_pays_the_trained_reward_from_the_switch_on(worker):
+    """At ``background_lag`` steps after a session the env pays the weights that session trained, not the ones before
+    it (the worker assigns its weights in place and a thread trains them in place: neither publishes them)."""
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(max_feedback=60, queries_per_session=20, feedback_freq=512, background_lag=256,
+                            background_worker=worker, save_path=None, **SMALL)  # fmt: skip
+    paid, take_over = [], cb._take_over_reward
+
+    def watched():
+        take_over()
+        snapshot = env.reward_snapshot
+        paid.append((cb.num_timesteps, snapshot.version, cb.reward_model.n_updates))
+
+    cb._take_over_reward = watched
+    model.learn(1280, callback=cb)
+    switches = [h["published_at"] for h in cb.history[1:]]  # the first session trained in the foreground
+    assert [t for t, _, _ in paid] == switches and len(paid) == 2  # the last one at the end of training
+    assert switches[0] == cb.history[1]["timesteps"] + 256
+    assert all(version == updates > 0 for _, version, updates in paid), paid
+    assert paid[0][1] < paid[1][1]  # the later session trained on
