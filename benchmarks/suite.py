@@ -56,7 +56,7 @@ import shutil
 import subprocess
 import sys
 import time
-from typing import Any
+from typing import Any, Callable
 
 METHODS = ("true", "pref", "surf", "sequel")
 TIERS = ("first", "quick", "vae", "sequel", "agreement", "full", "ablation", "socialnav")
@@ -355,18 +355,23 @@ EXECUTORS = ("local", "slurm", "submitit-local")
 
 
 def dispatch(runs: list[dict[str, Any]], out: str, executor: str = "local", jobs: int = 1,
-             slurm: dict[str, Any] | None = None, archive: str | None = None) -> list[dict[str, Any]]:  # fmt: skip
+             slurm: dict[str, Any] | None = None, archive: str | None = None,
+             on_done: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """Execute ``runs`` and return their records, in the order given; each finished run is archived as it finishes
-    (``archive``).
+    (``archive``), and ``on_done`` is called with each record as soon as its run ends (in the order they end).
 
     ``slurm``: submitit parameters for ``executor="slurm"`` (e.g. ``slurm_partition``, ``timeout_min``,
     ``cpus_per_task``); each run is one Slurm job of a job array, at most ``jobs`` running at once.
     """
     if executor not in EXECUTORS:
         raise ValueError(f"executor must be one of {list(EXECUTORS)}, got {executor!r}")
+    report = on_done or (lambda record: None)
     if executor == "local":
         with concurrent.futures.ThreadPoolExecutor(jobs) as pool:
-            return list(pool.map(lambda r: execute(r, out, archive), runs))
+            futures = [pool.submit(execute, r, out, archive) for r in runs]
+            for future in concurrent.futures.as_completed(futures):
+                report(future.result())
+            return [future.result() for future in futures]
     import cloudpickle
     import submitit
 
@@ -382,6 +387,8 @@ def dispatch(runs: list[dict[str, Any]], out: str, executor: str = "local", jobs
     submitted = engine.map_array(execute, runs, [out] * len(runs), [archive] * len(runs))
     for run, job in zip(runs, submitted):
         print(f"submitted {run_name(run)} as job {job.job_id}", flush=True)
+    for job in submitit.helpers.as_completed(submitted, poll_frequency=1):
+        report(job.result())
     return [job.result() for job in submitted]
 
 
@@ -446,14 +453,17 @@ def main(argv: list[str] | None = None) -> int:
     for batch in (first, [r for r in todo if r["tag"] != "pretrain"]):
         if failed or not batch:
             continue
-        for record in dispatch(batch, out, args.executor, args.jobs, slurm, archive):
-            ok = record["returncode"] == 0
-            failed += not ok
-            resumed = " (resumed)" if "resumed" in record else ""
-            archived = f", archived as {record['archived']}" if "archived" in record else ""
-            print(f"{'done' if ok else 'FAILED'} {run_name(record)}{resumed} in {record['wall_seconds']} s{archived}",
-                  flush=True)  # fmt: skip
+        records = dispatch(batch, out, args.executor, args.jobs, slurm, archive, on_done=print_done)
+        failed += sum(record["returncode"] != 0 for record in records)
     return 1 if failed else 0
+
+
+def print_done(record: dict[str, Any]) -> None:
+    """The console line of a run that ended (printed as it ends, not when its batch does)."""
+    ok = record["returncode"] == 0
+    resumed = " (resumed)" if "resumed" in record else ""
+    archived = f", archived as {record['archived']}" if "archived" in record else ""
+    print(f"{'done' if ok else 'FAILED'} {run_name(record)}{resumed} in {record['wall_seconds']} s{archived}", flush=True)
 
 
 if __name__ == "__main__":

@@ -60,8 +60,10 @@ def test_the_full_tier_is_the_paper_budget_on_five_envs_with_whole_seeds_first()
 def test_runs_dispatched_to_submitit_s_local_executor_finish_and_record_their_status(tmp_path, capsys):
     pytest.importorskip("submitit")
     runs = [dict(env="Pendulum-v1", method="true", seed=s, n=256, pref=[], extra=[], tag="true") for s in (0, 1)]
-    records = suite.dispatch(runs, str(tmp_path), executor="submitit-local", jobs=2)
+    reported = []
+    records = suite.dispatch(runs, str(tmp_path), executor="submitit-local", jobs=2, on_done=reported.append)
     assert [r["returncode"] for r in records] == [0, 0] and [r["seed"] for r in records] == [0, 1]
+    assert sorted(r["seed"] for r in reported) == [0, 1]  # each once, in the order they ended
     for run in runs:
         status = json.loads((tmp_path / "status" / f"{suite.run_name(run)}.json").read_text())
         assert status["returncode"] == 0 and status["cpu_seconds"] > 0
@@ -70,6 +72,20 @@ def test_runs_dispatched_to_submitit_s_local_executor_finish_and_record_their_st
     assert (tmp_path / "submitit").is_dir()  # submitit's own job files
     with pytest.raises(ValueError, match=r"executor must be one of \['local', 'slurm', 'submitit-local'\], got 'ray'"):
         suite.dispatch(runs, str(tmp_path), executor="ray")
+
+
+def test_each_run_is_reported_when_it_ends_not_when_its_batch_does(tmp_path):
+    runs = [dict(env="Pendulum-v1", method="true", seed=s, n=256, pref=[], extra=[], tag="true") for s in (0, 1)]
+    seen = []
+
+    def on_done(record):  # one job at a time: when the first run is reported the second has not finished
+        later = [r for r in runs if r["seed"] != record["seed"]]
+        finished = [os.path.isfile(tmp_path / "status" / f"{suite.run_name(r)}.json") for r in later]
+        seen.append((record["seed"], finished))
+
+    records = suite.dispatch(runs, str(tmp_path), executor="local", jobs=1, on_done=on_done)
+    assert [r["seed"] for r in records] == [0, 1]  # the records come back in the order given
+    assert seen == [(0, [False]), (1, [True])]
 
 
 def test_finished_runs_are_archived_skipped_from_the_archive_and_reported_from_it(tmp_path, capsys):
