@@ -60,7 +60,7 @@ def keep_other_envs(out: str, rows: list[dict], table: list[str], lines: list[st
     run in one sitting and another's later (the run folders need not be kept); an env run again replaces its rows."""
     import csv
 
-    envs = {r["env"] for r in rows}
+    envs = {r["env"] for r in rows} | {ln[2:].split(":")[0] for ln in lines}  # and those said not reported yet
     path = os.path.join(out, "sequel.csv")
     if not os.path.isfile(path):
         return rows, table, lines
@@ -99,7 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     rows, lines = [], []
     for env in sorted({env for env, _ in runs}):
         reference = runs.get((env, "true"), {})
-        if not reference:
+        if not reference:  # said, not dropped silently: the tier runs the reference last within a seed
+            waiting = ", ".join(f"{tag} {len(runs[env, tag])}" for tag in ARMS if (env, tag) in runs)
+            lines.append(f"- {env}: not reported yet, no finished true-reward run to normalize by (finished: {waiting})")
             continue
         rnd = random_return(env)
         ref = float(np.mean([summarize(p)["final_return"] for p in reference.values()]))

@@ -118,6 +118,13 @@ def test_finished_runs_are_archived_skipped_from_the_archive_and_reported_from_i
     table = (tmp_path / "report" / "sequel.md").read_text()
     assert "| Pendulum-v1 | true | 1 | 1.00 [1.00, 1.00] |" in table
     assert "| Pendulum-v1 | pref | 1 | 1.00 [1.00, 1.00] |" in table
+    # an env whose true-reward run has not finished yet is named as not reported, with what it has
+    shutil.copytree(os.path.join(archive, "logs", "Pendulum-v1", "pref"), os.path.join(archive, "logs", "Other-v0", "pref"))
+    assert compare.main([archive, "--out", str(tmp_path / "report2")]) == 0
+    table = (tmp_path / "report2" / "sequel.md").read_text()
+    assert "- Other-v0: not reported yet, no finished true-reward run to normalize by (finished: pref 1)" in table
+    assert "| Other-v0 |" not in table
+    shutil.rmtree(os.path.join(archive, "logs", "Other-v0"))
     # a run whose folder holds no finished run cannot be archived
     with pytest.raises(FileNotFoundError, match="holds no finished run"):
         suite.archive_run({**runs[0], "seed": 7}, out, archive)
