@@ -14,6 +14,17 @@ or stopped early is reported as far as it got).
 What the table and curves need of each run (its ``run_info.json`` and Monitor files, ~100 kB) is copied to
 ``OUT/archive/<settings>/`` (committed), and runs are read from there too, so a later sitting redraws them without the
 run folders; rows of the existing ``validate.csv`` whose runs are in neither place are kept as they were.
+
+``--full-tier FOLDER`` adds the full tier's true-reward runs (``benchmarks/suite.py --tier full`` runs
+``sb3-sequel train --method true --conf-file hyperparams/ppo_fast.yml --eval-freq -1 --num-threads 1 --seed K``, the
+validation command itself: its seed-0 runs of Hopper-v5 and HalfCheetah-v5 gave the validation runs' table to the
+last digit), read from the suite's layout ``logs/<env>/true/seed<K>/`` (its run folder or its committed archive).
+They are taken as runs of today's ``ppo_fast.yml``, or of RL Zoo's settings where the env's entries in the two files
+are the same (Walker2d-v5); a validation run of the same settings, env and seed is preferred (the same run).
+
+``summary.md`` compares the settings per env on the mean return over the last window (500k-1M steps): each seed's
+value, the IQM over seeds with a 95% bootstrap interval and P(ppo_fast.yml > RL Zoo's) with its interval, computed
+as in ``benchmarks/compare.py``.
 """
 
 from __future__ import annotations
@@ -25,7 +36,12 @@ import glob
 import os
 import shutil
 
+import numpy as np
+from compare import iqm, probability_of_improvement, stratified_bootstrap
+
 from sb3_sequel.plotting import find_runs, plot
+
+HYPERPARAMS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "hyperparams")
 
 #: run folders under the validation folder, and their label; "fast_generic" holds the HalfCheetah and Walker2d runs of
 #: the first ppo_fast.yml (SB3's defaults with 8 envs for every env), replaced there by RL Zoo's settings, vectorized
@@ -46,6 +62,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", required=True)
     parser.add_argument("--windows", nargs="+", type=float, default=[1e5, 2e5, 5e5, 1e6])
     parser.add_argument("--curves", default=None, help="folder of the learning curves (default: --out)")
+    parser.add_argument("--full-tier", nargs="*", default=[], metavar="FOLDER",
+                        help="the full tier's run folder or archive (benchmarks/results/full/archive): its "
+                        "true-reward runs are runs of ppo_fast.yml too")  # fmt: skip
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     runs, seen = [], set()
@@ -57,6 +76,11 @@ def main(argv: list[str] | None = None) -> None:
             if (key, run.env, run.seed) not in seen:
                 seen.add((key, run.env, run.seed))
                 runs.append(dataclasses.replace(run, method=f"true, {label}"))
+    for run in full_tier_runs(args.full_tier):
+        key = "zoo" if same_settings(run.env) else "fast"
+        if (key, run.env, run.seed) not in seen:
+            seen.add((key, run.env, run.seed))
+            runs.append(dataclasses.replace(run, method=f"true, {SETTINGS[key]}"))
     plot([args.out], out_dir=args.curves or args.out, runs=runs, smooth=20)
     rows = []
     edges = [0.0, *args.windows]
@@ -80,6 +104,67 @@ def main(argv: list[str] | None = None) -> None:
         w.writerows(rows)
     for r in rows:
         print(r)
+    summary = summarize_settings(rows, f"return_{int(edges[-2]):d}_{int(edges[-1]):d}")
+    with open(os.path.join(args.out, "summary.md"), "w") as f:
+        f.write("\n".join(summary) + "\n")
+    print("\n".join(summary))
+
+
+def full_tier_runs(folders: list[str]) -> list:
+    """The true-reward runs below ``folders`` in the suite's layout (``logs/<env>/true/seed<K>/``)."""
+    runs = []
+    for folder in folders:
+        for env_dir in sorted(glob.glob(os.path.join(folder, "logs", "*", "true"))):
+            runs += [r for r in find_runs([env_dir]) if r.method == "true"]
+    return runs
+
+
+#: entry keys that are not PPO's settings: the budget and the preference loop (unused by a true-reward run)
+NOT_PPO = ("n_timesteps", "callback", "vec_env_wrapper")
+
+
+def same_settings(env: str, fast: str = "ppo_fast.yml", zoo: str = "ppo.yml") -> bool:
+    """Whether ``hyperparams/<fast>`` and ``hyperparams/<zoo>`` give ``env`` the same PPO settings."""
+    import yaml
+
+    entries = []
+    for name in (fast, zoo):
+        with open(os.path.join(HYPERPARAMS, name)) as f:
+            entry = yaml.safe_load(f).get(env)
+        entries.append(None if entry is None else {k: v for k, v in entry.items() if k not in NOT_PPO})
+    return entries[0] is not None and entries[0] == entries[1]
+
+
+def summarize_settings(rows: list[dict], column: str, seed: int = 0) -> list[str]:
+    """Markdown lines comparing ``ppo_fast.yml`` with RL Zoo's settings per env on ``column`` (runs that reached it)."""
+    fast, zoo = f"true, {SETTINGS['fast']}", f"true, {SETTINGS['zoo']}"
+    rng = np.random.default_rng(seed)
+    lines = [
+        f"Mean true return over {column.replace('return_', '').replace('_', '-')} steps, per seed; IQM over seeds [95% "
+        "bootstrap interval]; P(ppo_fast.yml > RL Zoo's) [95% interval].",
+        "",
+        "| env | ppo_fast.yml: seeds | RL Zoo's: seeds | ppo_fast.yml IQM | RL Zoo's IQM | P(fast > RL Zoo's) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for env in sorted({r["env"] for r in rows}):
+        values = {}
+        for settings in (fast, zoo):
+            got = sorted((int(r["seed"]), float(r[column])) for r in rows
+                         if r["env"] == env and r["settings"] == settings and r.get(column) not in (None, ""))  # fmt: skip
+            values[settings] = got
+        if not values[fast] or not values[zoo]:
+            continue
+        x, y = (np.array([v for _, v in values[k]]) for k in (fast, zoo))
+        cells = []
+        for k in (fast, zoo):
+            cells.append(", ".join(f"{s}: {v:,.0f}" for s, v in values[k]))
+        for v in (x, y):
+            low, high = stratified_bootstrap({"seeds": v}, lambda d: iqm(d["seeds"]), rng)
+            cells.append(f"{iqm(v):,.0f} [{low:,.0f}, {high:,.0f}]")
+        low, high = stratified_bootstrap({"x": x, "y": y}, lambda d: probability_of_improvement(d["x"], d["y"]), rng)
+        cells.append(f"{probability_of_improvement(x, y):.2f} [{low:.2f}, {high:.2f}]")
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def archive_run(run_dir: str, target: str) -> None:

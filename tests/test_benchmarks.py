@@ -146,6 +146,52 @@ def test_validate_fast_archives_its_runs_and_keeps_the_rows_of_runs_it_no_longer
         assert {(r["env"], r["seed"]) for r in csv.DictReader(f)} == {("Walker2d-v5", "0"), ("Hopper-v5", "1")}
 
 
+def _monitor_run(run_dir, env, seed, returns, method="true"):
+    """A run folder with its run info and one Monitor file: an episode of 100k steps per return."""
+    import json
+
+    os.makedirs(run_dir)
+    with open(os.path.join(run_dir, "run_info.json"), "w") as f:
+        json.dump({"env": env, "algo": "ppo", "method": method, "seed": seed}, f)
+    rows = [f"{r},100000,{float(i)}" for i, r in enumerate(returns)]
+    with open(os.path.join(run_dir, "0.monitor.csv"), "w") as f:
+        f.write(f'#{{"t_start": 0.0, "env_id": "{env}"}}\nr,l,t\n' + "\n".join(rows) + "\n")
+
+
+def test_validate_fast_reads_the_full_tiers_true_reward_runs_as_runs_of_their_settings(tmp_path):
+    import csv
+
+    import validate_fast
+
+    # the validation's own runs: Hopper with both settings, seed 0
+    _monitor_run(str(tmp_path / "runs" / "fast" / "ppo" / "Hopper-v5_1"), "Hopper-v5", 0, [10.0] * 10)
+    _monitor_run(str(tmp_path / "runs" / "zoo" / "ppo" / "Hopper-v5_1"), "Hopper-v5", 0, [5.0] * 10)
+    # the full tier: Hopper seeds 0 (the same run as the validation's; ignored), 1 and 2, a Walker2d seed (ppo_fast.yml
+    # gives Walker2d RL Zoo's own settings) and a SEQUEL run (not a true-reward run)
+    tier = tmp_path / "full" / "logs"
+    for seed, value in [(0, 999.0), (1, 30.0), (2, 20.0)]:
+        _monitor_run(str(tier / "Hopper-v5" / "true" / f"seed{seed}" / "ppo" / "Hopper-v5_1"), "Hopper-v5", seed, [value] * 10)
+    _monitor_run(str(tier / "Walker2d-v5" / "true" / "seed3" / "ppo" / "Walker2d-v5_1"), "Walker2d-v5", 3, [7.0] * 10)
+    _monitor_run(str(tier / "Hopper-v5" / "sequel" / "seed4" / "ppo" / "Hopper-v5_1"), "Hopper-v5", 4, [1.0] * 10, "sequel")
+    out = tmp_path / "out"
+    validate_fast.main([str(tmp_path / "runs"), "--out", str(out), "--full-tier", str(tmp_path / "full")])
+    with open(out / "validate.csv", newline="") as f:
+        rows = {(r["env"], r["settings"], r["seed"]): float(r["return_500000_1000000"]) for r in csv.DictReader(f)}
+    assert rows == {
+        ("Hopper-v5", "true, ppo_fast.yml", "0"): 10.0,  # the validation's run, not the full tier's copy
+        ("Hopper-v5", "true, ppo_fast.yml", "1"): 30.0,
+        ("Hopper-v5", "true, ppo_fast.yml", "2"): 20.0,
+        ("Hopper-v5", "true, ppo.yml (RL Zoo)", "0"): 5.0,
+        ("Walker2d-v5", "true, ppo.yml (RL Zoo)", "3"): 7.0,
+    }
+    assert not (out / "archive" / "fast" / "ppo" / "Hopper-v5_2").exists()  # the full tier's runs stay in its archive
+    summary = (out / "summary.md").read_text().splitlines()
+    hopper = [ln for ln in summary if ln.startswith("| Hopper-v5 |")]
+    # IQM of 10, 20, 30 (a quarter cut at each end of three runs: 20); every fast seed beats the one RL Zoo seed
+    assert hopper == ["| Hopper-v5 | 0: 10, 1: 30, 2: 20 | 0: 5 | 20 [10, 30] | 5 [5, 5] | 1.00 [1.00, 1.00] |"]
+    assert not any(ln.startswith("| Walker2d-v5 |") for ln in summary)  # one setting only: nothing to compare
+
+
 def _fake_suite_run(suite, tag, seed, returns, history=(), aside=False, finished=True, length=100):
     """A run as the suite leaves it: logs/<env>/<tag>/seed<k>/ppo/<env>_1 with its Monitor file (episodes of
     ``length`` steps with ``returns``), run info, session history, final agent, and its status record."""
