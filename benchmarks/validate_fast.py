@@ -136,7 +136,10 @@ def same_settings(env: str, fast: str = "ppo_fast.yml", zoo: str = "ppo.yml") ->
 
 
 def summarize_settings(rows: list[dict], column: str, seed: int = 0) -> list[str]:
-    """Markdown lines comparing ``ppo_fast.yml`` with RL Zoo's settings per env on ``column`` (runs that reached it)."""
+    """Markdown lines comparing ``ppo_fast.yml`` with RL Zoo's settings per env on ``column`` (``return_<lo>_<hi>``),
+    over the runs that reached 99% of ``hi`` (each env's last episode ends before the budget does): a run still going
+    is left out, not compared on the part of the window it has."""
+    end = float(column.rsplit("_", 1)[1])
     fast, zoo = f"true, {SETTINGS['fast']}", f"true, {SETTINGS['zoo']}"
     rng = np.random.default_rng(seed)
     lines = [
@@ -150,7 +153,8 @@ def summarize_settings(rows: list[dict], column: str, seed: int = 0) -> list[str
         values = {}
         for settings in (fast, zoo):
             got = sorted((int(r["seed"]), float(r[column])) for r in rows
-                         if r["env"] == env and r["settings"] == settings and r.get(column) not in (None, ""))  # fmt: skip
+                         if r["env"] == env and r["settings"] == settings and r.get(column) not in (None, "")
+                         and float(r["timesteps_reached"]) >= 0.99 * end)  # fmt: skip
             values[settings] = got
         if not values[fast] or not values[zoo]:
             continue

@@ -173,6 +173,8 @@ def test_validate_fast_reads_the_full_tiers_true_reward_runs_as_runs_of_their_se
         _monitor_run(str(tier / "Hopper-v5" / "true" / f"seed{seed}" / "ppo" / "Hopper-v5_1"), "Hopper-v5", seed, [value] * 10)
     _monitor_run(str(tier / "Walker2d-v5" / "true" / "seed3" / "ppo" / "Walker2d-v5_1"), "Walker2d-v5", 3, [7.0] * 10)
     _monitor_run(str(tier / "Hopper-v5" / "sequel" / "seed4" / "ppo" / "Hopper-v5_1"), "Hopper-v5", 4, [1.0] * 10, "sequel")
+    # and an RL Zoo run still going: 600k steps, in the table as far as it got but not compared
+    _monitor_run(str(tmp_path / "runs" / "zoo" / "ppo" / "Hopper-v5_2"), "Hopper-v5", 1, [50.0] * 6)
     out = tmp_path / "out"
     validate_fast.main([str(tmp_path / "runs"), "--out", str(out), "--full-tier", str(tmp_path / "full")])
     with open(out / "validate.csv", newline="") as f:
@@ -182,6 +184,7 @@ def test_validate_fast_reads_the_full_tiers_true_reward_runs_as_runs_of_their_se
         ("Hopper-v5", "true, ppo_fast.yml", "1"): 30.0,
         ("Hopper-v5", "true, ppo_fast.yml", "2"): 20.0,
         ("Hopper-v5", "true, ppo.yml (RL Zoo)", "0"): 5.0,
+        ("Hopper-v5", "true, ppo.yml (RL Zoo)", "1"): 50.0,
         ("Walker2d-v5", "true, ppo.yml (RL Zoo)", "3"): 7.0,
     }
     assert not (out / "archive" / "fast" / "ppo" / "Hopper-v5_2").exists()  # the full tier's runs stay in its archive
