@@ -13,7 +13,8 @@ episodes) with a 95% stratified-bootstrap interval (seeds resampled within each 
 spent when the seed-mean curve first reached 80% of the reference, the last reward accuracy on fresh queries, and
 the label agreement of synthesized / pseudo-labeled pairs (``true_reward="auto"``); then the probability of
 improvement P(SEQUEL > X) (Agarwal et al. 2021: the chance that a run of SEQUEL beats a run of X, ties counted
-half) with its bootstrap interval. The statistics follow "Deep RL at the edge of the statistical precipice"; they are
+half) with its bootstrap interval. Each env's resamples are drawn afresh from seed 0, so its intervals do not
+change when another env's runs come in. The statistics follow "Deep RL at the edge of the statistical precipice"; they are
 computed here because rliable 1.2 does not import with pandas 3 (its dependency ``arch`` fails).
 """
 
@@ -95,9 +96,9 @@ def main(argv: list[str] | None = None) -> int:
             if not reached_its_end(run):
                 continue
             runs.setdefault((env, tag), {}).setdefault(int(run.seed), run.path)
-    rng = np.random.default_rng(0)
     rows, lines = [], []
     for env in sorted({env for env, _ in runs}):
+        rng = np.random.default_rng(0)  # per env: an env's intervals depend on its own runs, not on the others'
         reference = runs.get((env, "true"), {})
         if not reference:  # said, not dropped silently: the tier runs the reference last within a seed
             waiting = ", ".join(f"{tag} {len(runs[env, tag])}" for tag in ARMS if (env, tag) in runs)

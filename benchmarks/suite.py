@@ -56,7 +56,8 @@ import shutil
 import subprocess
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 METHODS = ("true", "pref", "surf", "sequel")
 TIERS = ("first", "quick", "vae", "sequel", "agreement", "full", "ablation", "socialnav")

@@ -195,28 +195,28 @@ def test_validate_fast_reads_the_full_tiers_true_reward_runs_as_runs_of_their_se
     assert not any(ln.startswith("| Walker2d-v5 |") for ln in summary)  # one setting only: nothing to compare
 
 
-def _fake_suite_run(suite, tag, seed, returns, history=(), aside=False, finished=True, length=100):
+def _fake_suite_run(suite, tag, seed, returns, history=(), aside=False, finished=True, length=100, env="Pendulum-v1"):
     """A run as the suite leaves it: logs/<env>/<tag>/seed<k>/ppo/<env>_1 with its Monitor file (episodes of
     ``length`` steps with ``returns``), run info, session history, final agent, and its status record."""
     import json
 
-    folder = os.path.join(suite, "logs", "Pendulum-v1", tag, f"seed{seed}" + (".unfinished-20261217T100744" if aside else ""))
-    run_dir = os.path.join(folder, "ppo", "Pendulum-v1_1")
+    folder = os.path.join(suite, "logs", env, tag, f"seed{seed}" + (".unfinished-20261217T100744" if aside else ""))
+    run_dir = os.path.join(folder, "ppo", f"{env}_1")
     os.makedirs(os.path.join(run_dir, "preference"))
     with open(os.path.join(run_dir, "run_info.json"), "w") as f:
-        json.dump({"algo": "ppo", "env": "Pendulum-v1", "method": tag, "seed": seed}, f)
+        json.dump({"algo": "ppo", "env": env, "method": tag, "seed": seed}, f)
     with open(os.path.join(run_dir, "0.monitor.csv"), "w") as f:
-        f.write('#{"t_start": 0, "env_id": "Pendulum-v1"}\nr,l,t\n')
+        f.write('#{"t_start": 0, "env_id": "' + env + '"}\nr,l,t\n')
         f.writelines(f"{r},{length},{k + 1}\n" for k, r in enumerate(returns))
     with open(os.path.join(run_dir, "preference", "progress.json"), "w") as f:
         json.dump({"labels_used": history[-1][1] if history else 0, "history": [
             {"timesteps": t, "labels_used": n, "eval_accuracy": 0.9} for t, n in history]}, f)  # fmt: skip
     if finished:
-        open(os.path.join(run_dir, "Pendulum-v1.zip"), "wb").close()
+        open(os.path.join(run_dir, f"{env}.zip"), "wb").close()
     if not aside:
         os.makedirs(os.path.join(suite, "status"), exist_ok=True)
-        with open(os.path.join(suite, "status", f"Pendulum-v1__{tag}__seed{seed}.json"), "w") as f:
-            json.dump({"env": "Pendulum-v1", "tag": tag, "seed": seed, "wall_seconds": 10.0, "cpu_seconds": 9.0}, f)
+        with open(os.path.join(suite, "status", f"{env}__{tag}__seed{seed}.json"), "w") as f:
+            json.dump({"env": env, "tag": tag, "seed": seed, "wall_seconds": 10.0, "cpu_seconds": 9.0}, f)
     return run_dir
 
 
@@ -260,6 +260,28 @@ def test_analyze_and_compare_count_only_runs_that_reached_their_end(tmp_path):
     table = (tmp_path / "compared" / "sequel.md").read_text()
     assert "| Pendulum-v1 | true | 2 |" in table and "| Pendulum-v1 | pref | 2 |" in table
     assert "| -250.0 |" in table and "| -150.0 |" in table
+
+
+def test_an_envs_intervals_do_not_depend_on_the_other_envs_in_the_report(tmp_path):
+    import compare
+
+    def arms(suite, env, base):
+        for seed, spread in enumerate((0.0, 70.0, 15.0, 110.0, 40.0, 95.0, 5.0)):
+            for tag, gain in (("true", 0.0), ("pref", 40.0), ("sequel", 60.0)):
+                _fake_suite_run(suite, tag, seed, [base] * 10 + [base + gain + spread * (1 + len(tag))] * 20, env=env)
+
+    suite = str(tmp_path / "suite")
+    arms(suite, "Pendulum-v1", -300.0)
+    assert compare.main([suite, "--out", str(tmp_path / "alone"), "--replace"]) == 0
+    arms(suite, "Acrobot-v1", -400.0)  # reported first (the envs are sorted), so its bootstrap comes first
+    assert compare.main([suite, "--out", str(tmp_path / "both"), "--replace"]) == 0
+
+    def pendulum(out):
+        return [ln for ln in (tmp_path / out / "sequel.md").read_text().splitlines() if "Pendulum-v1" in ln]
+
+    assert len(pendulum("alone")) == 4 and any(ln.startswith("- Pendulum-v1: P(SEQUEL > pref)") for ln in pendulum("alone"))
+    assert pendulum("both") == pendulum("alone")
+    assert any("| Acrobot-v1 | sequel | 7 |" in ln for ln in (tmp_path / "both" / "sequel.md").read_text().splitlines())
 
 
 def test_the_seed_mean_stops_where_the_shortest_run_stops():
