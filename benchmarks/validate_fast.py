@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import glob
 import os
 import shutil
@@ -123,6 +124,7 @@ def full_tier_runs(folders: list[str]) -> list:
 NOT_PPO = ("n_timesteps", "callback", "vec_env_wrapper")
 
 
+@functools.cache
 def same_settings(env: str, fast: str = "ppo_fast.yml", zoo: str = "ppo.yml") -> bool:
     """Whether ``hyperparams/<fast>`` and ``hyperparams/<zoo>`` give ``env`` the same PPO settings."""
     import yaml
@@ -141,7 +143,6 @@ def summarize_settings(rows: list[dict], column: str, seed: int = 0) -> list[str
     is left out, not compared on the part of the window it has."""
     end = float(column.rsplit("_", 1)[1])
     fast, zoo = f"true, {SETTINGS['fast']}", f"true, {SETTINGS['zoo']}"
-    rng = np.random.default_rng(seed)
     lines = [
         f"Mean true return over {column.replace('return_', '').replace('_', '-')} steps, per seed; IQM over seeds [95% "
         "bootstrap interval]; P(ppo_fast.yml > RL Zoo's) [95% interval].",
@@ -150,6 +151,7 @@ def summarize_settings(rows: list[dict], column: str, seed: int = 0) -> list[str
         "|---|---|---|---|---|---|",
     ]
     for env in sorted({r["env"] for r in rows}):
+        rng = np.random.default_rng(seed)  # per env, as in compare.py: an env's intervals depend on its runs alone
         values = {}
         for settings in (fast, zoo):
             got = sorted((int(r["seed"]), float(r[column])) for r in rows
