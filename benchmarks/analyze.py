@@ -101,24 +101,27 @@ def labels_to_reach(runs: list, target: float, smooth: int = 20, points: int = 2
 
 def across_envs(rows: list[dict], refs: dict[str, tuple[float, float]], n_boot: int = 2000, seed: int = 0) -> list[dict]:
     """Mean normalized return of each method over the envs where it and the reference ran (each env weighted
-    equally), with a 95% bootstrap interval that resamples the seeds within every env; methods that ran in fewer
-    than two such envs are left out."""
+    equally), with a 95% bootstrap interval that resamples the seeds within every env, and the seeds it has in each
+    env (they may differ: a tier run in chunks); methods that ran in fewer than two such envs are left out. Each
+    method's resamples are drawn afresh from ``seed``: its interval does not depend on the other methods' runs."""
     tags = sorted({r["method"] for r in rows if r["method"] != "true"}, key=tag_order)
-    rng = np.random.default_rng(seed)
     out = []
     for tag in tags:
-        per_env = []
+        per_env, seeds = [], []
         for env in sorted(refs):
             rnd, ref = refs[env]
             finals = np.array([r["final_return"] for r in rows if r["env"] == env and r["method"] == tag])
             if len(finals):
                 per_env.append((finals - rnd) / (ref - rnd))
+                seeds.append(f"{env} {len(finals)}")
         if len(per_env) < 2:
             continue
+        rng = np.random.default_rng(seed)
         mean = float(np.mean([v.mean() for v in per_env]))
         boot = np.mean([[rng.choice(v, len(v)).mean() for v in per_env] for _ in range(n_boot)], axis=1)
         low, high = np.percentile(boot, [2.5, 97.5])
-        out.append({"method": tag, "envs": len(per_env), "normalized": f"{mean:.2f}", "ci95": f"[{low:.2f}, {high:.2f}]"})
+        out.append({"method": tag, "envs": len(per_env), "seeds": ", ".join(seeds), "normalized": f"{mean:.2f}",
+                    "ci95": f"[{low:.2f}, {high:.2f}]"})  # fmt: skip
     return out
 
 
@@ -254,10 +257,10 @@ def main(argv: list[str] | None = None) -> int:
         if overall:
             f.write(
                 "\nAcross environments (normalized return, each env weighted equally; 95% bootstrap interval over "
-                "seeds):\n\n| method | envs | mean normalized return | 95% interval |\n|---|---|---|---|\n"
+                "seeds):\n\n| method | envs | seeds per env | mean normalized return | 95% interval |\n|---|---|---|---|---|\n"
             )
             for o in overall:
-                f.write(f"| {o['method']} | {o['envs']} | {o['normalized']} | {o['ci95']} |\n")
+                f.write(f"| {o['method']} | {o['envs']} | {o['seeds']} | {o['normalized']} | {o['ci95']} |\n")
     done = [run for run in runs if (run.env, run.method, run.seed) in wall]
     # a single panel (an ablation) gets more room for its many lines
     plot([args.out], out_dir=args.out, runs=done, panel_size=(8.0, 4.5) if len(envs) == 1 else (4.0, 3.0))

@@ -13,9 +13,10 @@ episodes) with a 95% stratified-bootstrap interval (seeds resampled within each 
 spent when the seed-mean curve first reached 80% of the reference, the last reward accuracy on fresh queries, and
 the label agreement of synthesized / pseudo-labeled pairs (``true_reward="auto"``); then the probability of
 improvement P(SEQUEL > X) (Agarwal et al. 2021: the chance that a run of SEQUEL beats a run of X, ties counted
-half) with its bootstrap interval. Each env's resamples are drawn afresh from seed 0, so its intervals do not
-change when another env's runs come in. The statistics follow "Deep RL at the edge of the statistical precipice"; they are
-computed here because rliable 1.2 does not import with pandas 3 (its dependency ``arch`` fails).
+half) with its bootstrap interval. Every interval's resamples are drawn afresh from seed 0, so an interval depends on
+the runs it describes only: it does not change when another arm's or another env's runs come in. The statistics
+follow "Deep RL at the edge of the statistical precipice"; they are computed here because rliable 1.2 does not import
+with pandas 3 (its dependency ``arch`` fails).
 """
 
 from __future__ import annotations
@@ -98,7 +99,6 @@ def main(argv: list[str] | None = None) -> int:
             runs.setdefault((env, tag), {}).setdefault(int(run.seed), run.path)
     rows, lines = [], []
     for env in sorted({env for env, _ in runs}):
-        rng = np.random.default_rng(0)  # per env: an env's intervals depend on its own runs, not on the others'
         reference = runs.get((env, "true"), {})
         if not reference:  # said, not dropped silently: the tier runs the reference last within a seed
             waiting = ", ".join(f"{tag} {len(runs[env, tag])}" for tag in ARMS if (env, tag) in runs)
@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
             seeds = [Run(paths[s], env, "", tag, s) for s in sorted(paths)]
             scores = np.array([(s["final_return"] - rnd) / (ref - rnd) for s in summaries])
             normalized[tag] = scores
-            low, high = stratified_bootstrap({"seeds": scores}, lambda d: iqm(d["seeds"]), rng)
+            # drawn afresh for every interval: it depends on its own runs only, not on the other arms or envs
+            low, high = stratified_bootstrap({"seeds": scores}, lambda d: iqm(d["seeds"]), np.random.default_rng(0))
             agreement = {}
             for key in ("synthesized_label_agreement", "pseudo_label_agreement"):
                 vals = []
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                     x, y = normalized["sequel"], normalized[other]
                     p = probability_of_improvement(x, y)
                     low, high = stratified_bootstrap(
-                        {"x": x, "y": y}, lambda d: probability_of_improvement(d["x"], d["y"]), rng
+                        {"x": x, "y": y}, lambda d: probability_of_improvement(d["x"], d["y"]), np.random.default_rng(0)
                     )
                     lines.append(f"- {env}: P(SEQUEL > {other}) = {p:.2f} [{low:.2f}, {high:.2f}] "
                                  f"({len(x)} and {len(y)} seeds)")  # fmt: skip

@@ -284,6 +284,27 @@ def test_an_envs_intervals_do_not_depend_on_the_other_envs_in_the_report(tmp_pat
     assert any("| Acrobot-v1 | sequel | 7 |" in ln for ln in (tmp_path / "both" / "sequel.md").read_text().splitlines())
 
 
+def test_an_arms_interval_does_not_depend_on_the_other_arms_of_its_env(tmp_path):
+    import compare
+
+    suite = str(tmp_path / "suite")
+    for seed, spread in enumerate((0.0, 70.0, 15.0, 110.0, 40.0)):
+        for tag, gain in (("true", 0.0), ("pref", 40.0), ("sequel", 60.0)):
+            _fake_suite_run(suite, tag, seed, [-300.0] * 10 + [-300.0 + gain + spread * (1 + len(tag))] * 20)
+    assert compare.main([suite, "--out", str(tmp_path / "without"), "--replace"]) == 0
+    for seed, spread in enumerate((30.0, 5.0, 90.0, 60.0, 10.0)):  # "surf" sorts between pref and sequel in ARMS
+        _fake_suite_run(suite, "surf", seed, [-300.0] * 10 + [-300.0 + spread] * 20)
+    assert compare.main([suite, "--out", str(tmp_path / "with"), "--replace"]) == 0
+
+    def lines(out):
+        return (tmp_path / out / "sequel.md").read_text().splitlines()
+
+    kept = [ln for ln in lines("with") if "surf" not in ln and "Pendulum" in ln]
+    assert kept == [ln for ln in lines("without") if "Pendulum" in ln] and len(kept) == 4
+    assert any(ln.startswith("| Pendulum-v1 | surf | 5 |") for ln in lines("with"))
+    assert any(ln.startswith("- Pendulum-v1: P(SEQUEL > surf)") for ln in lines("with"))
+
+
 def test_the_seed_mean_stops_where_the_shortest_run_stops():
     from sb3_sequel.plotting import seed_mean
 
@@ -293,3 +314,18 @@ def test_the_seed_mean_stops_where_the_shortest_run_stops():
     assert x.tolist() == [100.0, 200.0, 300.0, 400.0, 500.0]
     assert mean.tolist() == pytest.approx([15.0, 17.5, 20.0, 22.5, 25.0])
     assert se.tolist() == pytest.approx([5.0, 7.5, 10.0, 12.5, 15.0])  # std of two values / sqrt(2) = half their gap
+
+
+def test_the_across_env_table_says_each_envs_seeds_and_a_methods_interval_is_its_own():
+    import analyze
+
+    refs = {"A-v0": (0.0, 100.0), "B-v0": (-50.0, 50.0)}
+    rows = [{"env": "A-v0", "method": "pref", "final_return": v} for v in (80.0, 95.0, 60.0, 110.0, 70.0)]
+    rows += [{"env": "B-v0", "method": "pref", "final_return": v} for v in (40.0, 10.0)]
+    (alone,) = analyze.across_envs(rows, refs)
+    assert alone["method"] == "pref" and alone["envs"] == 2 and alone["seeds"] == "A-v0 5, B-v0 2"
+    assert alone["normalized"] == f"{(0.83 + 0.75) / 2:.2f}"  # A: mean 83 of 100; B: (40 + 10) / 2 + 50 = 75 of 100
+    surf = [{"env": e, "method": "surf", "final_return": v} for e in refs for v in (5.0, 45.0, 25.0)]
+    both = analyze.across_envs(rows + surf, refs)
+    assert [o["method"] for o in both] == ["pref", "surf"] and both[0] == alone
+    assert both[1]["seeds"] == "A-v0 3, B-v0 3"
