@@ -11,6 +11,15 @@ Absorbing steps (padding after an episode terminated, see :mod:`sb3_sequel.segme
 (both segments have the same length), and the absorbing state is then worth exactly 0, which is what a policy
 receives after its episode ends. Dying early is therefore neither rewarded nor punished by the sign of the
 reward, only by what the labels said about segments that end in a fall (REFERENCE §3b).
+
+An env whose episodes never terminate (HalfCheetah, Swimmer, Reacher: only time limits) gives no absorbing step, so
+``r̂_abs`` is never trained and the offset of ``r̂`` is whatever the Bradley-Terry training left (it does not see it).
+That offset is not harmless: on Swimmer-v5 (γ = 0.9999) PPO on a frozen learned reward whose per-step reward
+correlates 0.91 with the true one stayed at a true return of ~0 over 300k steps, and on the same reward minus its
+mean it reached 303 (``benchmarks/results/full/learned_return/``). So until a labeled segment has ended in a
+termination, the wrapper pays ``r̂(s, a)`` minus each member's mean reward over the real steps of its last labeled
+batch (measured after every gradient step): the reward is centred on what the policy does now. Once a labeled
+segment has terminated, the absorbing reward is the offset for good, as above.
 """
 
 from __future__ import annotations
@@ -63,6 +72,10 @@ class RewardEnsemble(nn.Module):
         self.layers = nn.ModuleList(EnsembleLinear(n_members, a, b, gen) for a, b in zip(sizes[:-1], sizes[1:]))
         # Absorbing-state reward, kept in (-1, 1) like the step rewards.
         self.absorbing_logit = nn.Parameter(torch.zeros(n_members))
+        # What the paid reward is measured from (see the module's docstring): set by RewardModel.train_step; in the
+        # state dict, so saved, restored and sent back from a worker process with the weights.
+        self.register_buffer("terminations_seen", torch.zeros((), dtype=torch.bool))
+        self.register_buffer("step_mean", torch.zeros(n_members))
         self.n_members = n_members
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -74,6 +87,11 @@ class RewardEnsemble(nn.Module):
 
     def absorbing_reward(self) -> torch.Tensor:
         return torch.tanh(self.absorbing_logit)
+
+    def paid_offset(self) -> torch.Tensor:
+        """(M,) what each member's paid reward is measured from: the absorbing reward once a labeled segment has ended
+        in a termination, else the member's mean reward over the real steps of its last labeled batch."""
+        return self.absorbing_reward() if bool(self.terminations_seen) else self.step_mean
 
     def segment_returns(self, features: torch.Tensor, mask: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted returns R̂ of segments.
@@ -145,12 +163,12 @@ class RewardSnapshot:
     torch's; and a snapshot never changes, so the ensemble can train on another thread while the env pays it.
 
     :param layers: (weight (M, in, out), bias (M, 1, out)) of every layer
-    :param absorbing: (M,) the members' absorbing-state rewards
+    :param offset: (M,) what each member's reward is paid from (:meth:`RewardEnsemble.paid_offset`)
     :param version: the ensemble's ``n_updates`` when the snapshot was taken
     """
 
     layers: tuple[tuple[np.ndarray, np.ndarray], ...]
-    absorbing: np.ndarray
+    offset: np.ndarray
     version: int
 
     @classmethod
@@ -161,24 +179,24 @@ class RewardSnapshot:
                 (_frozen(layer.weight), _frozen(layer.bias))  # type: ignore[arg-type]
                 for layer in ensemble.layers
             )
-            absorbing = ensemble.absorbing_reward().cpu().numpy().astype(np.float32)
-        absorbing.setflags(write=False)
-        return cls(layers, absorbing, version)
+            offset = ensemble.paid_offset().cpu().numpy().astype(np.float32)
+        offset.setflags(write=False)
+        return cls(layers, offset, version)
 
     def member_rewards(self, x: np.ndarray) -> np.ndarray:
-        """(M, B) rewards minus the absorbing reward of every member for (B, obs_dim + act_dim) rows."""
+        """(M, B) rewards minus the paid offset of every member for (B, obs_dim + act_dim) rows."""
         h = x
         last = len(self.layers) - 1
         for i, (w, b) in enumerate(self.layers):
             h = h @ w + b  # (B, in) @ (M, in, out) broadcasts to (M, B, out)
             if i < last:
                 h = np.maximum(h, 0.01 * h)
-        return np.tanh(h[..., 0]) - self.absorbing[:, None]
+        return np.tanh(h[..., 0]) - self.offset[:, None]
 
     def predict(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Ensemble-mean reward minus the absorbing reward for a batch of flat (obs, action) rows: (B,) float32."""
+        """Ensemble-mean reward minus the paid offset for a batch of flat (obs, action) rows: (B,) float32."""
         x = np.concatenate([np.asarray(obs, dtype=np.float32), np.asarray(actions, dtype=np.float32)], axis=1)
-        return self.member_rewards(x).sum(axis=0) * np.float32(1.0 / len(self.absorbing))
+        return self.member_rewards(x).sum(axis=0) * np.float32(1.0 / len(self.offset))
 
 
 def _frozen(parameter: torch.Tensor) -> np.ndarray:
@@ -277,7 +295,7 @@ class RewardModel:
         return self.snapshot
 
     def predict_reward(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Ensemble-mean reward minus the absorbing reward of the current weights (published first when they changed
+        """Ensemble-mean reward minus the paid offset of the current weights (published first when they changed
         since the last snapshot) for a batch of flat (obs, action) rows: (B,) float32."""
         if self.snapshot.version != self.n_updates:
             self.publish()
@@ -351,11 +369,32 @@ class RewardModel:
         self.optimizer.step()
         self.n_updates += 1
         with torch.no_grad():
+            self._measure_offset(labeled)
             agree = ((logits_l > 0) == (labeled.labels > 0.5)).float()
             decided = (labeled.labels != 0.5).float().expand_as(agree)
             info["train_accuracy"] = float((agree * decided).sum() / decided.sum().clamp(min=1))
         info["loss"] = float(loss.detach()) / self.n_members
         return info
+
+    #: labeled pairs per member whose real steps give the mean reward a non-terminating env is paid from
+    OFFSET_PAIRS = 16
+
+    def _measure_offset(self, labeled: PairBatch) -> None:
+        """After a gradient step: note whether a labeled segment ended in a termination, and each member's mean reward
+        (new weights) over the real steps of its first :attr:`OFFSET_PAIRS` labeled pairs (no draw, no gradient)."""
+        ens = self.ensemble
+        if not bool(ens.terminations_seen) and bool((labeled.m0 < 0.5).any() or (labeled.m1 < 0.5).any()):
+            ens.terminations_seen.fill_(True)
+        if bool(ens.terminations_seen):
+            return
+        k = self.OFFSET_PAIRS
+        feats = torch.cat([labeled.f0[..., :k, :, :], labeled.f1[..., :k, :, :]], dim=-3)  # ([M,] 2k, L, D)
+        real = torch.cat([labeled.m0[..., :k, :], labeled.m1[..., :k, :]], dim=-2).to(feats.dtype)
+        if feats.dim() == 3:  # one batch for all members
+            r, real = ens(feats.reshape(-1, feats.shape[-1])), real.reshape(1, -1)
+        else:
+            r, real = ens(feats.reshape(feats.shape[0], -1, feats.shape[-1])), real.reshape(feats.shape[0], -1)
+        ens.step_mean.copy_((r * real).sum(-1) / real.sum(-1).clamp(min=1.0))  # r: (M, rows)
 
     # ----------------------------------------------------------------------------------------------- save/load
     def config(self) -> dict[str, Any]:
@@ -406,7 +445,11 @@ class RewardModel:
         config = self.config()
         if state["config"] != config:
             raise ValueError(f"the state is of a reward model with config {state['config']}, this one has {config}")
-        self.ensemble.load_state_dict(state["ensemble"])
+        ensemble = dict(state["ensemble"])
+        if "terminations_seen" not in ensemble:  # written before the offset was measured: paid from r̂_abs, as then
+            ensemble["terminations_seen"] = torch.ones((), dtype=torch.bool)
+            ensemble["step_mean"] = torch.zeros(self.n_members)
+        self.ensemble.load_state_dict(ensemble)
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self.generator.set_state(state["generator"])
         self.n_updates = int(state["n_updates"])

@@ -329,3 +329,99 @@ def test_the_across_env_table_says_each_envs_seeds_and_a_methods_interval_is_its
     both = analyze.across_envs(rows + surf, refs)
     assert [o["method"] for o in both] == ["pref", "surf"] and both[0] == alone
     assert both[1]["seeds"] == "A-v0 3, B-v0 3"
+
+
+def test_learned_return_scores_each_arms_final_agent_by_every_reward_model_of_its_seed(tmp_path):
+    import contextlib
+    import io
+
+    import gymnasium as gym
+    import learned_return
+    from stable_baselines3 import PPO
+
+    from sb3_sequel import RewardModel, cli
+
+    suite = tmp_path / "suite"
+    tiny = ["--pref", "hidden_sizes:[32,32]", "max_reward_steps:5", "vae_max_steps:5", "vae_epochs:1",
+            "eval_queries:20", "feedback_freq:256", "min_segments:4", "queries_per_session:10",
+            "--max-feedback", "20"]  # fmt: skip
+    algo = ["--hyperparams", "n_steps:256", "policy_kwargs:dict(net_arch=[32,32])", "normalize:True"]
+    for arm in ("true", "sequel"):
+        with contextlib.redirect_stdout(io.StringIO()):
+            code = cli.main(["train", "--no-progress", "--verbose", "0", "--env", "Pendulum-v1", "--method", arm,
+                             "--seed", "3", "-n", "512", "-f", str(suite / "logs" / "Pendulum-v1" / arm / "seed3"),
+                             *algo, *([] if arm == "true" else tiny)])  # fmt: skip
+        assert code == 0
+    out = tmp_path / "out"
+    args = [str(suite), "--env", "Pendulum-v1", "--seeds", "3", "--episodes", "2", "--out", str(out)]
+    assert learned_return.main(args) == 0
+    rows = (out / "learned_return.csv").read_text().splitlines()
+    assert rows[0] == "seed,policy,true_return,learned_return_sequel" and len(rows) == 3  # no pref or surf arm here
+    first = (out / "learned_return.md").read_text()
+    assert learned_return.main(args) == 0 and (out / "learned_return.md").read_text() == first  # deterministic
+
+    # the same numbers, played here by hand: each agent's episodes (env seeds 100, 101) under sequel's reward model
+    model = RewardModel.load(os.path.join(learned_return.run_dir(str(suite), "Pendulum-v1", "sequel", 3),
+                                          "preference", "reward_model.pt"))  # fmt: skip
+    env = gym.make("Pendulum-v1")
+    every_env_r, every_learned = [], []
+    for line, arm in zip(rows[1:], ("true", "sequel")):
+        folder = learned_return.run_dir(str(suite), "Pendulum-v1", arm, 3)
+        agent = PPO.load(os.path.join(folder, "Pendulum-v1.zip"), device="cpu")
+        _, normalize = learned_return.load_agent(folder, "Pendulum-v1")
+        true, learned = [], []
+        for k in (100, 101):
+            obs, _ = env.reset(seed=k)
+            ret, pred = 0.0, 0.0
+            for _ in range(200):  # Pendulum's time limit
+                act = np.clip(agent.predict(normalize.normalize_obs(obs[None]), deterministic=True)[0][0], -2.0, 2.0)
+                step = float(model.predict_reward(obs[None].astype(np.float32), act[None].astype(np.float32))[0])
+                obs, r, *_ = env.step(act)
+                ret, pred = ret + float(r), pred + step
+                every_env_r.append(float(r))
+                every_learned.append(step)
+            true.append(ret)
+            learned.append(pred)
+        cells = line.split(",")
+        assert cells[:2] == ["3", arm]
+        assert float(cells[2]) == pytest.approx(np.mean(true), abs=0.01)
+        assert float(cells[3]) == pytest.approx(np.mean(learned), abs=0.02)
+    above = float(rows[1].split(",")[3]) > float(rows[2].split(",")[3])
+    assert f"- sequel's reward scores the true-reward agent above sequel's own agent in {int(above)} of 1 seeds" in first
+    r = np.corrcoef(every_env_r, every_learned)[0, 1]
+    assert f"over every step played: Pearson r {r:.2f} (seeds 3)" in first
+
+    with pytest.raises(SystemExit):
+        learned_return.main([str(suite), "--env", "Pendulum-v1", "--episodes", "0"])
+
+
+def test_frozen_reward_trains_on_a_saved_reward_as_paid_and_minus_its_random_policy_mean(tmp_path):
+    import frozen_reward
+
+    from sb3_sequel import RewardModel
+
+    path = tmp_path / "reward_model.pt"
+    RewardModel(3, 1, n_members=2, hidden_sizes=(16,), seed=4).save(path)
+    conf = tmp_path / "ppo.yml"
+    conf.write_text("Pendulum-v1:\n  n_envs: 2\n  normalize: true\n  n_steps: 100\n  batch_size: 50\n  gamma: 0.9\n")
+    out = tmp_path / "out"
+    args = [str(path), "--env", "Pendulum-v1", "--conf-file", str(conf), "--timesteps", "800", "--every", "400",
+            "--random-steps", "300", "--seed", "2", "--out", str(out)]  # fmt: skip
+    assert frozen_reward.main(args) == 0
+    rows = (out / "frozen_reward.csv").read_text().splitlines()
+    assert rows[0] == "reward,constant,timesteps,true_return" and len(rows) == 5
+    constant = frozen_reward.random_policy_mean(RewardModel.load(path), "Pendulum-v1", 300, 2)
+    assert constant != 0.0
+    assert [r.split(",")[:3] for r in rows[1:]] == [["as saved", "0.0", "400"], ["as saved", "0.0", "800"],
+                                                    ["centred", str(round(constant, 4)), "400"],
+                                                    ["centred", str(round(constant, 4)), "800"]]  # fmt: skip
+    # true returns of 200-step Pendulum episodes: each in [-16.3 × 200, 0]
+    assert all(-3300.0 < float(r.split(",")[3]) < 0.0 for r in rows[1:])
+    md = (out / "frozen_reward.md").read_text()
+    assert f"Centred: minus {constant:.4f}" in md and "| reward paid | 400 | 800 |" in md
+
+    conf.write_text("Pendulum-v1:\n  n_steps: 100\n  policy_kwargs: dict(net_arch=[8])\n")
+    with pytest.raises(SystemExit):
+        frozen_reward.main([str(path), "--env", "Pendulum-v1", "--conf-file", str(conf)])
+    with pytest.raises(SystemExit):
+        frozen_reward.main([str(path), "--env", "Nope-v0", "--conf-file", str(conf)])

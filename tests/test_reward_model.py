@@ -28,14 +28,69 @@ def test_segment_returns_use_the_absorbing_reward_on_padded_steps():
     torch.testing.assert_close(model.ensemble.segment_returns(feats, mask)[:, 0], expected)
 
 
-def test_wrapper_reward_is_shifted_by_the_absorbing_reward():
-    model = RewardModel(3, 2, n_members=3, hidden_sizes=(16, 16))
-    obs, act = np.random.randn(5, 3).astype(np.float32), np.random.randn(5, 2).astype(np.float32)
+def _batch(rng, m=3, n=40, length=6, dim=5, terminated=()):
+    """A per-member labeled batch; the pairs in ``terminated`` end σ0 in a termination (its last 2 steps absorbing)."""
+    f0, f1 = (torch.from_numpy(rng.normal(size=(m, n, length, dim)).astype(np.float32)) for _ in range(2))
+    m0, m1 = torch.ones(m, n, length), torch.ones(m, n, length)
+    for i in terminated:
+        m0[:, i, -2:] = 0.0
+        f0[:, i, -2:] = 0.0
+    return PairBatch(f0, m0, f1, m1, torch.from_numpy((rng.random((m, n)) > 0.5).astype(np.float32)))
+
+
+def test_wrapper_reward_is_shifted_by_the_absorbing_reward_once_a_labeled_segment_terminated():
+    rng = np.random.default_rng(0)
+    model = RewardModel(3, 2, n_members=3, hidden_sizes=(16, 16), lr=1e-2)
+    obs, act = rng.normal(size=(5, 3)).astype(np.float32), rng.normal(size=(5, 2)).astype(np.float32)
     x = torch.from_numpy(np.concatenate([obs, act], 1))
+    model.train_step(_batch(rng, terminated=(30,)))  # one absorbing step among 40 pairs is enough
+    model.train_step(_batch(rng))  # and for good: a later batch without one changes nothing
+    assert bool(model.ensemble.terminations_seen) and float(model.ensemble.absorbing_reward().detach().abs().min()) > 0
     with torch.no_grad():
         expected = (model.ensemble(x) - model.ensemble.absorbing_reward()[:, None]).mean(0).numpy()
     np.testing.assert_allclose(model.predict_reward(obs, act), expected, rtol=1e-6)
     np.testing.assert_allclose(model.predict_reward_chunked(obs, act, chunk=2), expected, rtol=1e-6)
+
+
+def test_without_terminations_the_reward_is_paid_from_each_members_mean_over_its_labeled_steps():
+    rng = np.random.default_rng(0)
+    model = RewardModel(3, 2, n_members=3, hidden_sizes=(16, 16), lr=1e-2)
+    obs, act = rng.normal(size=(5, 3)).astype(np.float32), rng.normal(size=(5, 2)).astype(np.float32)
+    x = torch.from_numpy(np.concatenate([obs, act], 1))
+    with torch.no_grad():  # untrained: paid from 0, as the absorbing reward starts
+        np.testing.assert_allclose(model.predict_reward(obs, act), model.ensemble(x).mean(0).numpy(), rtol=1e-6)
+    for _ in range(3):
+        batch = _batch(rng)
+        model.train_step(batch)
+    assert not bool(model.ensemble.terminations_seen)
+    with torch.no_grad():  # the last batch's first 16 pairs, both segments, every step: 3 × 192 rows, new weights
+        rows = torch.cat([batch.f0[:, :16], batch.f1[:, :16]], dim=1).reshape(3, -1, 5)
+        mean = model.ensemble(rows).mean(-1)
+        torch.testing.assert_close(model.ensemble.step_mean, mean)
+        assert float(mean.abs().min()) > 1e-3  # not 0: the shift is real
+        expected = (model.ensemble(x) - mean[:, None]).mean(0).numpy()
+    np.testing.assert_allclose(model.predict_reward(obs, act), expected, rtol=1e-5, atol=1e-7)
+    # the rows the mean was taken over are paid 0 on average, per member
+    paid = model.snapshot.member_rewards(rows[0].numpy())
+    assert abs(float(paid[0].mean())) < 1e-5
+    # saved, loaded and taken over with the weights
+    loaded = RewardModel.from_state(model.state())
+    assert not bool(loaded.ensemble.terminations_seen)
+    np.testing.assert_array_equal(loaded.predict_reward(obs, act), model.predict_reward(obs, act))
+
+
+def test_a_reward_model_written_before_the_offset_was_measured_pays_as_it_did():
+    from pathlib import Path
+
+    path = Path(__file__).parent / "data" / "run_v1_surf" / "reward_model.pt"
+    model = RewardModel.load(path)
+    assert bool(model.ensemble.terminations_seen)  # paid from its absorbing reward, as when it was written
+    obs = np.zeros((2, model.obs_dim), np.float32)
+    act = np.zeros((2, model.act_dim), np.float32)
+    with torch.no_grad():
+        x = torch.zeros(2, model.input_dim)
+        expected = (model.ensemble(x) - model.ensemble.absorbing_reward()[:, None]).mean(0).numpy()
+    np.testing.assert_allclose(model.predict_reward(obs, act), expected, rtol=1e-6)
 
 
 def _toy_pairs(n, rng, length=10):
