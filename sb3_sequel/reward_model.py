@@ -15,8 +15,8 @@ reward, only by what the labels said about segments that end in a fall (REFERENC
 An env whose episodes never terminate (HalfCheetah, Swimmer, Reacher: only time limits) gives no absorbing step, so
 ``r̂_abs`` is never trained and the offset of ``r̂`` is whatever the Bradley-Terry training left (it does not see it).
 That offset is not harmless: on Swimmer-v5 (γ = 0.9999) PPO on a frozen learned reward whose per-step reward
-correlates 0.91 with the true one stayed at a true return of ~0 over 300k steps, and on the same reward minus its
-mean it reached 303 (``benchmarks/results/full/learned_return/``). So until a labeled segment has ended in a
+correlates 0.91 with the true one reached a true return of 3.3 in 300k steps, and on the same reward minus its mean
+over random-policy steps 301 (``benchmarks/frozen_reward.py``). So until a labeled segment has ended in a
 termination, the wrapper pays ``r̂(s, a)`` minus each member's mean reward over the real steps of its last labeled
 batch (measured after every gradient step): the reward is centred on what the policy does now. Once a labeled
 segment has terminated, the absorbing reward is the offset for good, as above.
