@@ -276,6 +276,9 @@ class PreferenceCallback(BaseCallback):
             # the background (the worker's weights are assigned in place, a thread trains them in place)
             self.learner.publish()
             self.wrapper.publish(model)
+        if model is not None:  # what the paid reward is measured from (reward_model.py): its mean over the members
+            stats["reward_offset"] = float(model.snapshot.offset.mean())
+            stats["reward_offset_absorbing"] = float(bool(model.ensemble.terminations_seen))
         stats.setdefault("published_at", float(self.num_timesteps))
         if isinstance(self.model, OffPolicyAlgorithm) and self.config.run.relabel_buffer:
             stats["relabelled_transitions"] = float(self.relabel_replay_buffer())

@@ -56,6 +56,10 @@ def test_schedule_budget_and_run_directory(tmp_path):
     rm = RewardModel.load(tmp_path / "reward_model.pt")
     obs, act = np.random.randn(4, 3).astype(np.float32), np.random.randn(4, 1).astype(np.float32)
     np.testing.assert_array_equal(rm.predict_reward(obs, act), cb.reward_model.predict_reward(obs, act))
+    # Pendulum never terminates: every session's reward was paid from the members' mean over their labeled steps
+    assert [h["reward_offset_absorbing"] for h in cb.history] == [0.0, 0.0, 0.0]
+    assert cb.history[-1]["reward_offset"] == pytest.approx(float(cb.reward_model.snapshot.offset.mean()))
+    assert len({h["reward_offset"] for h in cb.history}) == 3 and 0.0 not in {h["reward_offset"] for h in cb.history}
     # sessions 2 and 3 measured the model that the sessions before them trained, on fresh pairs (session 1 had none)
     assert "eval_accuracy" not in cb.history[0] and len(by_hand) == 2
     assert [h["eval_accuracy"] for h in cb.history[1:]] == pytest.approx(by_hand, abs=1e-9)
@@ -217,6 +221,7 @@ def test_a_random_policy_cannot_beat_a_good_one_by_dying():
     RewardTrainer(model, length, epochs=100, max_steps=400, target_accuracy=2.0).train(
         PairTensors.from_numpy(s0.features(), s0.mask, s1.features(), s1.mask, labels), []
     )
+    assert bool(model.ensemble.terminations_seen)  # so it is paid from the absorbing reward
     # the reward the policy sees is positive on alive states: dying (worth 0 afterwards) only loses reward
     alive = model.predict_reward(obs[mask][:500], np.zeros((500, 1), np.float32))
     assert (alive > 0).mean() > 0.95
