@@ -93,6 +93,7 @@ class PreferenceCallback(BaseCallback):
         reward_batch_size: int | None = None,
         reward_epochs: float = 50.0,
         max_reward_steps: int | None = None,
+        reward_input_scaling: bool = False,
         vae_latent_dim: int = 32,
         vae_beta: float = 0.1,
         vae_epochs: int = 50,

@@ -278,6 +278,11 @@ class RewardConfig:
     :param max_reward_steps: cap on reward gradient steps per session: it bounds the wall-clock cost of a session
         (one step of a 3 × 3×256 ensemble on 128 pairs of 50 steps takes ~0.5 s on one CPU core, ~5× that with μ = 4
         unlabeled pairs per labeled one); None: the profile's
+    :param reward_input_scaling: before each session's training, standardize every input dimension of the reward
+        networks by its mean and deviation over the labeled steps (:meth:`~sb3_sequel.RewardModel.scale_inputs`,
+        which keeps the reward the env pays unchanged at that moment). Off by default (SURF and B-Pref feed raw
+        observations, and the benchmark tables were measured so); observations whose entries differ in scale by
+        orders of magnitude need it (Reacher-v5, see the README)
     """
 
     n_members: int = 3
@@ -287,9 +292,11 @@ class RewardConfig:
     reward_batch_size: int | None = None
     reward_epochs: float = 50.0
     max_reward_steps: int | None = None
+    reward_input_scaling: bool = False
 
     def __post_init__(self) -> None:
         check_range("n_members", self.n_members, 1, None, integer=True)
+        check_bool("reward_input_scaling", self.reward_input_scaling)
         check_choice("reward_profile", self.reward_profile, ["auto", *REWARD_PROFILES])
         check_range("reward_lr", self.reward_lr, 0.0, None, low_inclusive=False, finite=True)
         check_range("reward_epochs", self.reward_epochs, 0.0, None, low_inclusive=False, finite=True)

@@ -435,6 +435,8 @@ class PreferenceLearner:
         model = self._models()[0]
         labeled = self.labeled_pairs() if labeled is None else labeled
         config = self.config
+        if config.reward.reward_input_scaling and len(labeled):
+            model.scale_inputs(torch.cat([labeled.f0, labeled.f1]), torch.cat([labeled.m0, labeled.m1]))
         mu, lambda_u = config.augmentation.mu, config.augmentation.lambda_u
         l, w = self.segment_length, self.margin
         if epochs is None:

@@ -63,6 +63,7 @@ def fit_reward_model(
     vae_latent_dim: int = 32,
     vae_epochs: int = 50,
     vae_max_error: float = 0.5,
+    input_scaling: bool = False,
     device: str = "cpu",
 ) -> tuple[RewardModel, dict[str, Any]]:
     """Fit a reward model on ``dataset`` and measure it on a held-out split; returns (model, report).
@@ -86,6 +87,8 @@ def fit_reward_model(
     :param vae_epochs: VAE passes over the training segments
     :param vae_max_error: synthesize only when the VAE's reconstruction error (MSE in normalized units; 1 is what the
         mean segment gets) is at most this, as the callback does
+    :param input_scaling: standardize the reward networks' inputs over the training steps first
+        (``reward_input_scaling`` of the callback)
     :param device: torch device
     """
     from sb3_sequel.augment.latent_interpolation import zeta_schedule
@@ -130,6 +133,7 @@ def fit_reward_model(
     settings: dict[str, Any] = dict(augmentation=augmentation, tau=tau, mu=mu, lambda_u=lambda_u, seed=seed,
                                     unlabeled_ratio=unlabeled_ratio, vae_latent_dim=vae_latent_dim,
                                     vae_epochs=vae_epochs, vae_max_error=vae_max_error, device=device,
+                                    reward_input_scaling=input_scaling,
                                     buffer_capacity=2, save_path=None, verbose=0)  # fmt: skip
     cropped = w > 0 and any(part.needs_margin for part in parts.parts)  # the data's margin lets the crop move
     settings.update(temporal_crop=cropped, crop_window=w if cropped else 0, segment_length=max(2, seg_len))
@@ -179,6 +183,7 @@ def fit_reward_model(
         "crop_window": w,
         "n_members": model.n_members,
         "hidden_sizes": list(model.hidden_sizes),
+        "input_scaling": bool(input_scaling),
         "train_accuracy": accuracy(train),
         "heldout_accuracy": accuracy(held),
         "train_loss": _finite_or_none(stats.get("loss_labeled", float("nan"))),
@@ -228,6 +233,11 @@ def add_reward_fit_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--vae-max-error", type=float, default=0.5, help="SEQUEL: synthesize only below this VAE error (default: %(default)s)"
     )
+    parser.add_argument(
+        "--input-scaling",
+        action="store_true",
+        help="standardize each input dimension of the reward networks over the training steps first",
+    )
     parser.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
@@ -255,6 +265,7 @@ def run_reward_fit(args: argparse.Namespace) -> int:
             crop_window=args.crop_window,
             vae_epochs=args.vae_epochs,
             vae_max_error=args.vae_max_error,
+            input_scaling=args.input_scaling,
             device=args.device,
         )
     except (ValueError, FileNotFoundError) as exc:

@@ -20,6 +20,13 @@ over random-policy steps 301 (``benchmarks/frozen_reward.py``). So until a label
 termination, the wrapper pays ``r̂(s, a)`` minus each member's mean reward over the real steps of its last labeled
 batch (measured after every gradient step): the reward is centred on what the policy does now. Once a labeled
 segment has terminated, the absorbing reward is the offset for good, as above.
+
+Input scaling (``reward_input_scaling``, off by default): the networks see raw observations, and an observation
+whose entries differ in scale by orders of magnitude (Reacher-v5: joint velocities up to ~125 beside a
+fingertip-to-target vector within ±0.4) is hard for them to fit. :meth:`RewardModel.scale_inputs` standardizes
+each input dimension by its mean and standard deviation over the real steps of the labeled segments, changing the
+first layer so that the function the ensemble computes is unchanged at that moment; the env's snapshot folds the
+scaling into the first layer's weights (no extra work when paying).
 """
 
 from __future__ import annotations
@@ -76,11 +83,14 @@ class RewardEnsemble(nn.Module):
         # state dict, so saved, restored and sent back from a worker process with the weights.
         self.register_buffer("terminations_seen", torch.zeros((), dtype=torch.bool))
         self.register_buffer("step_mean", torch.zeros(n_members))
+        # The input standardization x ↦ (x − input_shift) · input_scale (identity until RewardModel.scale_inputs).
+        self.register_buffer("input_shift", torch.zeros(input_dim))
+        self.register_buffer("input_scale", torch.ones(input_dim))
         self.n_members = n_members
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Per-member step rewards: x (B, D) or (M, B, D) → (M, B)."""
-        h = x
+        h = (x - self.input_shift) * self.input_scale
         for layer in self.layers[:-1]:
             h = F.leaky_relu(layer(h))
         return torch.tanh(self.layers[-1](h)).squeeze(-1)
@@ -175,10 +185,13 @@ class RewardSnapshot:
     def of(cls, ensemble: RewardEnsemble, version: int) -> RewardSnapshot:
         """A snapshot of ``ensemble``'s current weights."""
         with torch.no_grad():
-            layers = tuple(
-                (_frozen(layer.weight), _frozen(layer.bias))  # type: ignore[arg-type]
-                for layer in ensemble.layers
-            )
+            weights = [layer.weight for layer in ensemble.layers]
+            biases = [layer.bias for layer in ensemble.layers]
+            # the input scaling folded into the first layer: ((x − s) · c) W + b = x (c W) + (b − (s · c) W)
+            shift, scale = ensemble.input_shift, ensemble.input_scale
+            weights[0] = scale[:, None] * weights[0]
+            biases[0] = biases[0] - torch.matmul(shift * scale, ensemble.layers[0].weight).unsqueeze(1)
+            layers = tuple((_frozen(w), _frozen(b)) for w, b in zip(weights, biases))
             offset = ensemble.paid_offset().cpu().numpy().astype(np.float32)
         offset.setflags(write=False)
         return cls(layers, offset, version)
@@ -348,6 +361,30 @@ class RewardModel:
         return float(np.mean((p > 0.5) == (labels[keep] > 0.5)))
 
     # ------------------------------------------------------------------------------------------------ training
+    @torch.no_grad()
+    def scale_inputs(self, features: torch.Tensor, mask: torch.Tensor, min_std: float = 1e-6) -> None:
+        """Standardize each input dimension by its mean and standard deviation over the real steps of ``features``
+        (N, L, D) (``mask`` (N, L) > 0.5). Once the model has been trained, the function the ensemble computes is
+        kept: the first layer is changed so that every input gives the reward it gave before (the env's reward does
+        not jump between sessions). Before its first gradient step the weights are left as initialized, so that the
+        first layer starts on standardized inputs (kept, an untrained model's weights on raw inputs would carry the
+        raw scales over). A dimension whose deviation is below ``min_std`` is only shifted. The Adam moments are left
+        as they are."""
+        rows = self._tensor(features).reshape(-1, self.input_dim)[self._tensor(mask).reshape(-1) > 0.5]
+        if rows.shape[0] < 2:
+            return
+        ens, first = self.ensemble, self.ensemble.layers[0]
+        shift = rows.mean(0)
+        std = rows.std(0)
+        scale = torch.where(std > min_std, 1.0 / std.clamp(min=min_std), torch.ones_like(std))
+        if self.n_updates > 0:
+            old_shift, old_scale = ens.input_shift.clone(), ens.input_scale.clone()
+            # ((x − s_o) c_o) W_o + b_o = ((x − s_n) c_n) W_n + b_n: W_n = (c_o / c_n) W_o, b_n = b_o + ((s_n − s_o) c_o) W_o
+            first.bias.add_(torch.matmul((shift - old_shift) * old_scale, first.weight).unsqueeze(1))
+            first.weight.mul_((old_scale / scale)[:, None])
+        ens.input_shift.copy_(shift)
+        ens.input_scale.copy_(scale)
+
     def member_indices(self, n_pairs: int, batch_size: int) -> torch.Tensor:
         """(M, batch) indices: every member draws its own batch (its own shuffle of the data)."""
         return torch.randint(0, n_pairs, (self.n_members, batch_size), generator=self.generator)
@@ -449,6 +486,9 @@ class RewardModel:
         if "terminations_seen" not in ensemble:  # written before the offset was measured: paid from r̂_abs, as then
             ensemble["terminations_seen"] = torch.ones((), dtype=torch.bool)
             ensemble["step_mean"] = torch.zeros(self.n_members)
+        if "input_shift" not in ensemble:  # written before input scaling existed: unscaled inputs
+            ensemble["input_shift"] = torch.zeros(self.input_dim)
+            ensemble["input_scale"] = torch.ones(self.input_dim)
         self.ensemble.load_state_dict(ensemble)
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self.generator.set_state(state["generator"])

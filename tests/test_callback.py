@@ -6,6 +6,7 @@ from types import SimpleNamespace
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium import spaces
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.buffers import DictReplayBuffer
@@ -496,3 +497,32 @@ def test_the_env_pays_the_trained_reward_from_the_switch_on(worker):
     assert switches[0] == cb.history[1]["timesteps"] + 256
     assert all(version == updates > 0 for _, version, updates in paid), paid
     assert paid[0][1] < paid[1][1]  # the later session trained on
+
+
+def test_reward_input_scaling_standardizes_the_labeled_steps_each_session_and_the_env_pays_it(tmp_path):
+    def run(scaling):
+        env = PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"))]))
+        model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+        cb = PreferenceCallback(max_feedback=40, queries_per_session=20, feedback_freq=500, save_path=None,
+                                background_training=False, reward_input_scaling=scaling, **SMALL)  # fmt: skip
+        model.learn(1024, callback=cb)
+        return cb, env
+
+    plain, _ = run(False)
+    assert torch.equal(plain.reward_model.ensemble.input_scale, torch.ones(4))
+    assert torch.equal(plain.reward_model.ensemble.input_shift, torch.zeros(4))
+    cb, env = run(True)
+    assert [h["labels_used"] for h in cb.history] == [20, 40]
+    # the statistics are those of the real steps of D_l (stored segments) after the last session's labels
+    ds = cb.dataset
+    feats = np.concatenate([ds.segments(0).features(), ds.segments(1).features()]).reshape(-1, 4)
+    real = np.concatenate([ds.segments(0).mask, ds.segments(1).mask]).reshape(-1)
+    np.testing.assert_allclose(cb.reward_model.ensemble.input_shift.numpy(), feats[real].mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(cb.reward_model.ensemble.input_scale.numpy(), 1.0 / feats[real].std(0, ddof=1), rtol=1e-3)
+    # Pendulum's angular velocity (obs[2], up to ±8) is scaled down, cos θ (within ±1) up
+    assert float(cb.reward_model.ensemble.input_scale[2]) < 1.0 < float(cb.reward_model.ensemble.input_scale[0])
+    obs, act = feats[:5, :3].astype(np.float32), feats[:5, 3:].astype(np.float32)
+    with torch.no_grad():
+        by_hand = cb.reward_model.ensemble(torch.from_numpy(feats[:5].astype(np.float32)))
+        by_hand = (by_hand - cb.reward_model.ensemble.paid_offset()[:, None]).mean(0).numpy()
+    np.testing.assert_allclose(env.reward_snapshot.predict(obs, act), by_hand, rtol=1e-5, atol=1e-6)

@@ -39,6 +39,7 @@ def test_flat_settings_round_trip_and_resolve_in_their_groups():
         ({"max_feedback": 10}, r"^max_feedback \(10\) must be at least queries_per_session \(50\)"),
         ({"background_lag": 30_000}, r"^background_lag must be in \[0, 20000\], got 30000"),
         ({"hidden_sizes": []}, r"^hidden_sizes must be a non-empty list of positive widths, got \[\]"),
+        ({"reward_input_scaling": "false"}, r"^reward_input_scaling must be True or False, got 'false'"),
     ],
 )
 def test_a_wrong_value_is_named_by_the_config_and_by_the_callback(flat, message):

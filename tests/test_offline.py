@@ -5,6 +5,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from stable_baselines3 import PPO
 
 from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, RecordedTeacher, RewardModel
@@ -294,3 +295,17 @@ def test_dataset_command(tmp_path, capsys):
     capsys.readouterr()
     assert dataset_main(["merge", str(tmp_path / "x"), str(tmp_path / "a"), str(tmp_path / "other")]) == 2
     assert "cannot merge datasets with different obs_dim" in capsys.readouterr().err
+
+
+def test_reward_fit_scales_the_inputs_when_asked(tmp_path):
+    pendulum_dataset(60).save(tmp_path / "preferences")
+    reports = {}
+    for flag in ([], ["--input-scaling"]):
+        out = tmp_path / f"rm{len(flag)}.pt"
+        assert reward_fit_main([str(tmp_path / "preferences"), "--out", str(out), "--epochs", "5", "--hidden-sizes", "8",
+                                "--quiet", *flag]) == 0  # fmt: skip
+        reports[bool(flag)] = (json.loads(out.with_suffix(".json").read_text()), RewardModel.load(out).ensemble)
+    assert reports[False][0]["input_scaling"] is False and torch.equal(reports[False][1].input_scale, torch.ones(4))
+    assert reports[True][0]["input_scaling"] is True
+    # Pendulum's angular velocity (obs[2], ±8) is scaled down; statistics of the training queries' real steps
+    assert float(reports[True][1].input_scale[2]) < 1.0 and float(reports[True][1].input_shift.abs().sum()) > 0

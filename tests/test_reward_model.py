@@ -326,3 +326,82 @@ def test_from_state_restores_the_weights_optimizer_generator_and_update_count():
     for a, b in zip(model.ensemble.parameters(), again.ensemble.parameters()):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert again.snapshot.version == 1  # published as loaded, before the extra step
+
+
+def _scaled_pairs(n, rng, length=10):
+    """Reacher-like scales: the step reward is −|obs[0]| with obs[0] ~ N(0, 0.1²) beside obs[1] ~ N(0, 50²), which
+    the reward ignores; labels from the true returns."""
+    scale = np.array([0.1, 50.0], np.float32)
+    obs0, obs1 = (rng.normal(size=(n, length, 2)).astype(np.float32) * scale for _ in range(2))
+    act = np.zeros((n, length, 1), np.float32)
+    s0 = Segments(obs0, act, -np.abs(obs0[..., 0]), np.ones((n, length), bool))
+    s1 = Segments(obs1, act.copy(), -np.abs(obs1[..., 0]), np.ones((n, length), bool))
+    return s0, s1, (s1.returns() > s0.returns()).astype(np.float32)
+
+
+def _fit(model, s0, s1, y, steps):
+    f0, f1 = torch.tensor(s0.features()), torch.tensor(s1.features())
+    m0, m1 = torch.tensor(s0.mask, dtype=torch.float32), torch.tensor(s1.mask, dtype=torch.float32)
+    for _ in range(steps):
+        i = model.member_indices(len(y), model.batch_size)
+        model.train_step(PairBatch(f0[i], m0[i], f1[i], m1[i], torch.tensor(y)[i]))
+
+
+def test_scaled_inputs_fit_a_reward_hidden_beside_a_large_feature():
+    rng = np.random.default_rng(0)
+    s0, s1, y = _scaled_pairs(400, rng)
+    t0, t1, ty = _scaled_pairs(500, np.random.default_rng(1))
+    accuracy = {}
+    for scaled in (False, True):
+        model = RewardModel(2, 1, n_members=3, hidden_sizes=(32, 32), lr=3e-4, batch_size=64, seed=0)
+        if scaled:
+            features = np.concatenate([s0.features(), s1.features()])
+            model.scale_inputs(torch.tensor(features), torch.ones(features.shape[:2]))
+            shift, scale = model.ensemble.input_shift.numpy(), model.ensemble.input_scale.numpy()
+            np.testing.assert_allclose(shift, features.reshape(-1, 3).mean(0), rtol=1e-4, atol=1e-3)
+            # obs[0], obs[1] standardized; the action is constant 0: shifted only, its scale left at 1
+            np.testing.assert_allclose(scale[:2], 1.0 / features.reshape(-1, 3)[:, :2].std(0, ddof=1), rtol=1e-3)
+            assert scale[2] == 1.0
+        _fit(model, s0, s1, y, 300)
+        accuracy[scaled] = model.accuracy(t0, t1, ty)
+    # data and model seeds 0-2 (held-out pairs of other seeds): 0.47-0.51 raw, 0.94-0.96 standardized; chance is 0.5
+    assert accuracy[False] < 0.65 and accuracy[True] > 0.85
+
+
+def test_scaling_the_inputs_of_a_trained_model_keeps_the_reward_it_pays():
+    rng = np.random.default_rng(0)
+    s0, s1, y = _scaled_pairs(100, rng)
+    model = RewardModel(2, 1, n_members=3, hidden_sizes=(16, 16), lr=1e-2, batch_size=32, seed=0)
+    _fit(model, s0, s1, y, 5)
+    obs = rng.normal(size=(50, 2)).astype(np.float32) * np.array([0.1, 50.0], np.float32)
+    act = rng.normal(size=(50, 1)).astype(np.float32)
+    before = model.predict_reward(obs, act)
+    with torch.no_grad():
+        members_before = model.ensemble(torch.from_numpy(np.concatenate([obs, act], 1)))
+    for spread in (1.0, 7.0):  # twice: the second time from scaled inputs
+        model.scale_inputs(torch.from_numpy(rng.normal(size=(20, 10, 3)).astype(np.float32) * spread + 3.0),
+                           torch.ones(20, 10))  # fmt: skip
+        assert float(model.ensemble.input_scale[0]) == pytest.approx(1.0 / spread, rel=0.2)
+        with torch.no_grad():
+            members = model.ensemble(torch.from_numpy(np.concatenate([obs, act], 1)))
+        torch.testing.assert_close(members, members_before, rtol=1e-4, atol=1e-5)
+        model.publish()  # the snapshot folds the scaling into its first layer
+        np.testing.assert_allclose(model.predict_reward(obs, act), before, rtol=1e-4, atol=1e-5)
+    _fit(model, s0, s1, y, 1)  # the scaling is used by training and by the env's snapshot alike
+    with torch.no_grad():
+        by_hand = model.ensemble(torch.from_numpy(np.concatenate([obs, act], 1))) - model.ensemble.paid_offset()[:, None]
+    np.testing.assert_allclose(model.predict_reward(obs, act), by_hand.mean(0).numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_the_input_scaling_is_saved_and_a_file_without_it_loads_unscaled(tmp_path):
+    model = RewardModel(2, 1, n_members=2, hidden_sizes=(8,), seed=0)
+    model.scale_inputs(torch.randn(4, 5, 3) * 9.0, torch.ones(4, 5))
+    model.save(tmp_path / "rm.pt")
+    loaded = RewardModel.load(tmp_path / "rm.pt")
+    torch.testing.assert_close(loaded.ensemble.input_scale, model.ensemble.input_scale)
+    torch.testing.assert_close(loaded.ensemble.input_shift, model.ensemble.input_shift)
+    state = model.state()
+    for key in ("input_shift", "input_scale"):
+        del state["ensemble"][key]
+    old = RewardModel.from_state(state)
+    assert torch.equal(old.ensemble.input_shift, torch.zeros(3)) and torch.equal(old.ensemble.input_scale, torch.ones(3))
