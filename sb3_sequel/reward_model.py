@@ -24,9 +24,9 @@ segment has terminated, the absorbing reward is the offset for good, as above.
 Input scaling (``reward_input_scaling``, off by default): the networks see raw observations, and an observation
 whose entries differ in scale by orders of magnitude (Reacher-v5: joint velocities up to ~125 beside a
 fingertip-to-target vector within ±0.4) is hard for them to fit. :meth:`RewardModel.scale_inputs` standardizes
-each input dimension by its mean and standard deviation over the real steps of the labeled segments, changing the
-first layer so that the function the ensemble computes is unchanged at that moment; the env's snapshot folds the
-scaling into the first layer's weights (no extra work when paying).
+each input dimension by its mean and standard deviation over the real steps of the labeled segments; once the model
+has been trained it changes the first layer too, so that the function the ensemble computes is unchanged at that
+moment. The env's snapshot folds the scaling into the first layer's weights (no extra work when paying).
 """
 
 from __future__ import annotations
@@ -366,10 +366,10 @@ class RewardModel:
         """Standardize each input dimension by its mean and standard deviation over the real steps of ``features``
         (N, L, D) (``mask`` (N, L) > 0.5). Once the model has been trained, the function the ensemble computes is
         kept: the first layer is changed so that every input gives the reward it gave before (the env's reward does
-        not jump between sessions). Before its first gradient step the weights are left as initialized, so that the
-        first layer starts on standardized inputs (kept, an untrained model's weights on raw inputs would carry the
-        raw scales over). A dimension whose deviation is below ``min_std`` is only shifted. The Adam moments are left
-        as they are."""
+        not jump between sessions). Before its first gradient step the weights are left as initialized: an untrained
+        first layer is meant for standardized inputs, and keeping its function would carry the raw scales over into
+        its weights. A dimension whose deviation is below ``min_std`` is only shifted. The Adam moments are left as
+        they are."""
         rows = self._tensor(features).reshape(-1, self.input_dim)[self._tensor(mask).reshape(-1) > 0.5]
         if rows.shape[0] < 2:
             return
