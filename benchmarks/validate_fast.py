@@ -151,7 +151,6 @@ def summarize_settings(rows: list[dict], column: str, seed: int = 0) -> list[str
         "|---|---|---|---|---|---|",
     ]
     for env in sorted({r["env"] for r in rows}):
-        rng = np.random.default_rng(seed)  # per env, as in compare.py: an env's intervals depend on its runs alone
         values = {}
         for settings in (fast, zoo):
             got = sorted((int(r["seed"]), float(r[column])) for r in rows
@@ -165,9 +164,12 @@ def summarize_settings(rows: list[dict], column: str, seed: int = 0) -> list[str
         for k in (fast, zoo):
             cells.append(", ".join(f"{s}: {v:,.0f}" for s, v in values[k]))
         for v in (x, y):
-            low, high = stratified_bootstrap({"seeds": v}, lambda d: iqm(d["seeds"]), rng)
+            # a fresh generator per interval, as in compare.py: an interval depends on its own runs alone
+            low, high = stratified_bootstrap({"seeds": v}, lambda d: iqm(d["seeds"]), np.random.default_rng(seed))
             cells.append(f"{iqm(v):,.0f} [{low:,.0f}, {high:,.0f}]")
-        low, high = stratified_bootstrap({"x": x, "y": y}, lambda d: probability_of_improvement(d["x"], d["y"]), rng)
+        low, high = stratified_bootstrap(
+            {"x": x, "y": y}, lambda d: probability_of_improvement(d["x"], d["y"]), np.random.default_rng(seed)
+        )
         cells.append(f"{probability_of_improvement(x, y):.2f} [{low:.2f}, {high:.2f}]")
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
     return lines

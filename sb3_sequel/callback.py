@@ -268,14 +268,16 @@ class PreferenceCallback(BaseCallback):
         session.stats["background_wait_seconds"] = wait
         self._reward_takes_over(session.stats)
 
-    def _reward_takes_over(self, stats: dict[str, float]) -> None:
+    def _reward_takes_over(self, stats: dict[str, float], published: bool = False) -> None:
         """The env pays the learned reward from now on, and an off-policy replay buffer is relabelled with it;
-        ``stats`` records when (a first session trained in the foreground was published at once) and how many."""
+        ``stats`` records when (a first session trained in the foreground was published at once) and how many.
+        ``published``: the model's snapshot is already of the session's weights (the foreground end just took it)."""
         model = self.learner.reward_model
         if self.wrapper is not None and model is not None:
             # a snapshot of the weights the session trained: the model's last one is older when its training ran in
             # the background (the worker's weights are assigned in place, a thread trains them in place)
-            self.learner.publish()
+            if not published:
+                self.learner.publish()
             self.wrapper.publish(model)
         if model is not None:  # what the paid reward is measured from (reward_model.py): its mean over the members
             stats["reward_offset"] = float(model.snapshot.offset.mean())
@@ -293,9 +295,9 @@ class PreferenceCallback(BaseCallback):
         self._finish_session(session, trained, background=True)
 
     def _finish_session(self, session: Session, trained: dict[str, float], background: bool = False) -> dict[str, float]:
-        stats = self.learner.close_session(session, trained)
+        stats = self.learner.close_session(session, trained)  # publishes the session's weights
         if not background:  # a background session's reward took over at its switch (_take_over_reward)
-            self._reward_takes_over(stats)
+            self._reward_takes_over(stats, published=True)
         # in the background the session's cost to the agent is the time spent outside the worker
         prepare = stats.pop("prepare_seconds")
         stats["session_seconds"] = (

@@ -158,6 +158,28 @@ def _monitor_run(run_dir, env, seed, returns, method="true"):
         f.write(f'#{{"t_start": 0.0, "env_id": "{env}"}}\nr,l,t\n' + "\n".join(rows) + "\n")
 
 
+def test_validate_fast_draws_each_interval_from_its_own_runs_alone():
+    import validate_fast
+
+    def rows(fast_seeds):
+        out = []
+        fast, zoo = [5200.0, 4100.0, 5900.0, 4900.0, 5500.0][:fast_seeds], [5100.0, 4000.0, 4800.0, 4700.0, 4300.0]
+        for key, values in (("fast", fast), ("zoo", zoo)):
+            settings = f"true, {validate_fast.SETTINGS[key]}"
+            out += [{"env": "HalfCheetah-v5", "settings": settings, "seed": str(seed), "return_500000_1000000": str(v),
+                     "timesteps_reached": "1000000"} for seed, v in enumerate(values)]  # fmt: skip
+        return out
+
+    def cells(fast_seeds):
+        line = validate_fast.summarize_settings(rows(fast_seeds), "return_500000_1000000")[-1]
+        return [c.strip() for c in line.strip("|").split("|")]
+
+    three, five = cells(3), cells(5)
+    assert three[0] == five[0] == "HalfCheetah-v5" and three[1] != five[1]
+    assert three[4] == five[4] and three[4].startswith("4,600 [")  # RL Zoo's IQM and interval: its own five seeds
+    assert three[3] != five[3]
+
+
 def test_validate_fast_reads_the_full_tiers_true_reward_runs_as_runs_of_their_settings(tmp_path):
     import csv
 

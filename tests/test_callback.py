@@ -499,6 +499,25 @@ def test_the_env_pays_the_trained_reward_from_the_switch_on(worker):
     assert paid[0][1] < paid[1][1]  # the later session trained on
 
 
+def test_a_foreground_session_publishes_its_reward_once_and_the_env_pays_that_snapshot(monkeypatch):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(max_feedback=40, queries_per_session=20, feedback_freq=500, save_path=None,
+                            background_training=False, **SMALL)  # fmt: skip
+    taken, publish = [], RewardModel.publish
+
+    def counted(self):
+        snapshot = publish(self)
+        taken.append(snapshot)
+        return snapshot
+
+    monkeypatch.setattr(RewardModel, "publish", counted)
+    model.learn(1024, callback=cb)
+    versions = [snapshot.version for snapshot in taken]  # the untrained model's, then one per session, none twice
+    assert len(cb.history) == 2 and len(versions) == 3 and versions[0] == 0 < versions[1] < versions[2], versions
+    assert env.reward_snapshot is taken[-1] and versions[-1] == cb.reward_model.n_updates
+
+
 def test_reward_input_scaling_standardizes_the_labeled_steps_each_session_and_the_env_pays_it(tmp_path):
     def run(scaling):
         env = PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"))]))
