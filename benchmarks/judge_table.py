@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     for run in find_runs([args.folder]):
         judge = os.path.relpath(run.path, args.folder).split(os.sep)[0]
         for k, h in enumerate((run.progress() or {}).get("history", []), start=1):
+            k = int(h.get("sessions", k))  # the number the session logged
             rows.append({"judge": judge, "session": k, "timesteps": int(h["timesteps"]),
                          **{key: round(float(h[key]), 3) if key in h else None for key in KEYS}})  # fmt: skip
     if not rows:

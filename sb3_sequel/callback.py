@@ -125,6 +125,8 @@ class PreferenceCallback(BaseCallback):
         self.schedule = Schedule()
         self.background = BackgroundTraining()
         self.history: list[dict[str, float]] = []
+        #: trainings of a resume on the answers of sessions the checkpoint had not seen (see _train_on_recovered_answers)
+        self.recoveries: list[dict[str, float]] = []
         #: what the unsupervised pre-training did (``pretrain_steps``), once it ended
         self.pretraining: dict[str, float] | None = None
         self._training_ended = False
@@ -324,7 +326,7 @@ class PreferenceCallback(BaseCallback):
     # ------------------------------------------------------------------------------------------- run directory
     def _progress(self) -> dict[str, Any]:
         return {**self.learner.progress(), "next_session_at": self.next_session_at, "num_timesteps": self.num_timesteps,
-                "history": self.history}  # fmt: skip
+                "history": self.history, "recoveries": self.recoveries}  # fmt: skip
 
     def _save_dataset(self) -> None:
         learner = self.learner
@@ -364,6 +366,7 @@ class PreferenceCallback(BaseCallback):
         learner = self.learner
         self.schedule.next_session_at = position["next_session_at"]
         self.history = list(progress["history"])
+        self.recoveries = list(progress.get("recoveries", []))
         assert learner.reward_model is not None
         if learner.reward_model.n_updates > 0:
             self.wrapper.publish(learner.reward_model)
@@ -371,6 +374,36 @@ class PreferenceCallback(BaseCallback):
             # RL Zoo restarts the step counter when it continues an agent; the run's clock must not restart
             self.model.num_timesteps = int(progress["num_timesteps"])
         self._resumed, self._restore_pending = True, False
+        self._train_on_recovered_answers(position["sessions"] - int(progress["sessions"]))
+
+    def _train_on_recovered_answers(self, recovered: int) -> None:
+        """Sessions whose answers reached the disk after the checkpoint (the run was killed between a session's answers
+        and its checkpoint) count as asked (:func:`~sb3_sequel.rundir.resumed_position`), and their answers are trained
+        on here, before the agent's first step: D_l alone, one session's training budget (their synthesized pairs
+        or pseudo-labels are not made again). Otherwise the agent would be paid a reward that has not seen them
+        until the next session. ``recoveries`` (saved with the progress, beside the sessions' ``history``) records it."""
+        learner = self.learner
+        if recovered <= 0 or learner.dataset is None or not len(learner.dataset):
+            return
+        start = time.perf_counter()
+        trained = learner.train()
+        now = float(self.model.num_timesteps)  # the callback's own counter is set at the agent's first step
+        stats: dict[str, float] = {
+            "timesteps": now,
+            "published_at": now,
+            "recovered_sessions": float(recovered),
+            "labels_used": float(learner.labels_used),
+            "labels_left": float(learner.labels_left),
+            **trained,
+            "train_seconds": time.perf_counter() - start,
+            "sessions": float(learner.n_sessions),
+        }
+        self._reward_takes_over(stats)
+        self.recoveries.append(stats)
+        if self.verbose:
+            accuracy = stats.get("train_accuracy", float("nan"))
+            print(f"[sb3-sequel] resumed: the answers of {recovered} session(s) saved after the checkpoint trained on "
+                  f"({int(learner.labels_used)} labels), train acc {accuracy:.3f}")  # fmt: skip
 
     @classmethod
     def load(

@@ -120,7 +120,9 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
         out["final_success"] = float(successes[1][-min(last, len(successes[1])) :].mean())
     progress = run.progress() or {}
     # NaN or absent: no model yet (session 1), or every fresh pair was a tie (e.g. a solved task)
-    measured = [(k, float(h["eval_accuracy"])) for k, h in enumerate(progress.get("history", []), start=1)
+    # a session's number is the one it logged: a resumed run's history lacks a session killed before its stats
+    history = progress.get("history", [])
+    measured = [(int(h.get("sessions", k)), float(h["eval_accuracy"])) for k, h in enumerate(history, start=1)
                 if isinstance(h.get("eval_accuracy"), (int, float)) and math.isfinite(h["eval_accuracy"])]  # fmt: skip
     out["labels_used"] = progress.get("labels_used")
     out["max_feedback"] = progress.get("max_feedback")

@@ -53,6 +53,10 @@ def test_agreement_groups_sessions_and_weights_agreement_by_pairs_added():
     # weighted by pairs: (100·0.9 + 300·0.98 + 100·0.9) / 500
     assert late["synthesized_label_agreement"] == pytest.approx(0.948, abs=1e-3)
     assert late["pseudo_label_acceptance"] is None
+    # a resumed run whose session 2 was killed before its statistics: its third entry is session 3, not session 2
+    resumed = [dict(h, sessions=float(k)) for k, h in ((1, history[0]), (3, history[2]), (4, history[3]))]
+    assert group_stats([resumed], 1, 2)["sessions"] == 1
+    assert group_stats([resumed], 3, 3)["synthesized_per_query"] == 2.0
 
 
 def test_compare_keeps_the_rows_of_envs_run_in_an_earlier_sitting(tmp_path):

@@ -228,6 +228,12 @@ def test_summarize_reads_final_and_best_return_from_the_monitor_files(tmp_path):
     summary = plotting.summarize(tmp_path)
     # the last session whose fresh pairs were not all ties; session 1 had no model to measure
     assert (summary["final_accuracy"], summary["accuracy_session"], summary["labels_used"]) == (0.9, 3, 30)
+    # a resumed run's history lacks the session killed before its statistics: each entry says its own number
+    numbered = [{"timesteps": 5, "sessions": 1}, {"timesteps": 20, "eval_accuracy": 0.7, "sessions": 3}]
+    (tmp_path / "preference" / "progress.json").write_text(
+        json.dumps({"labels_used": 30, "max_feedback": 50, "sessions": 3, "history": numbered})
+    )
+    assert plotting.summarize(tmp_path)["accuracy_session"] == 3
 
 
 def test_train_ends_with_a_summary_a_person_can_read(tmp_path):

@@ -12,7 +12,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from sb3_sequel import PreferenceCallback, PreferenceDataset, PreferenceRewardWrapper, Teacher
-from sb3_sequel.checkpoint import read_manifest
+from sb3_sequel.checkpoint import read_manifest, read_run
 from sb3_sequel.wrapper import EnvWorkerDiedError
 
 SCRIPT = os.path.join(os.path.dirname(__file__), "scripts", "train_pendulum.py")
@@ -425,12 +425,30 @@ def test_answers_saved_after_the_last_checkpoint_are_kept_and_counted_on_resume(
     monkeypatch.undo()
     on_disk = PreferenceDataset.load(run / "preferences")
     assert len(on_disk) == 40 and read_manifest(str(run / "checkpoint"))["labels_used"] == 20
+    checkpoint_updates = read_run(run).reward_model.n_updates
     resumed = PreferenceCallback.load(run)
-    agent = load_agent(run, PPO, PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
+    wrapper = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    agent = load_agent(run, PPO, wrapper)
+    paid_at_restore, recover = [], resumed._train_on_recovered_answers
+
+    def watched(recovered):
+        recover(recovered)
+        paid_at_restore.append((recovered, wrapper.reward_snapshot.version, resumed.reward_model.n_updates))
+
+    resumed._train_on_recovered_answers = watched
     # the agent restarts from the checkpoint (256 steps); the schedule from the answers (next session at 768)
     agent.learn(512, callback=resumed, reset_num_timesteps=False)
     # session 2's answers are in D_l and in the budget: the budget is spent by exactly one more session
     assert resumed.labels_used == 60 and len(resumed.dataset) == 60
+    # and they were trained on before the agent's first step, and paid from then on (not only from session 3 on)
+    ((recovered, paid, updates),) = paid_at_restore
+    assert recovered == 1 and paid == updates > checkpoint_updates
+    ((recovery,),) = [resumed.recoveries]
+    assert recovery["timesteps"] == recovery["published_at"] == 256 and recovery["labels_used"] == 40
+    assert recovery["recovered_sessions"] == 1 and 0 < recovery["train_accuracy"] <= 1
+    assert [h["timesteps"] for h in resumed.history] == [256, 768] and resumed.history[-1]["sessions"] == 3
+    with open(run / "progress.json") as f:
+        assert json.load(f)["recoveries"] == [json.loads(json.dumps(recovery))]
     after = PreferenceDataset.load(run / "preferences")
     np.testing.assert_array_equal(after.arrays()["labels"][:40], on_disk.arrays()["labels"])
     np.testing.assert_array_equal(after.arrays()["seg0_obs"][:40], on_disk.arrays()["seg0_obs"])
