@@ -368,8 +368,10 @@ class RewardModel:
         kept: the first layer is changed so that every input gives the reward it gave before (the env's reward does
         not jump between sessions). Before its first gradient step the weights are left as initialized: an untrained
         first layer is meant for standardized inputs, and keeping its function would carry the raw scales over into
-        its weights. A dimension whose deviation is below ``min_std`` is only shifted. The Adam moments are left as
-        they are."""
+        its weights. A dimension whose deviation is below ``min_std`` is only shifted. The Adam moments of the first
+        layer's weights are rescaled with its inputs (its gradients scale with them): Adam goes on with the steps it
+        would take had it trained on the new scale, rather than steps shrunk or grown until its second moments adapt
+        (β₂ = 0.999: ~1,000 steps)."""
         rows = self._tensor(features).reshape(-1, self.input_dim)[self._tensor(mask).reshape(-1) > 0.5]
         if rows.shape[0] < 2:
             return
@@ -382,6 +384,11 @@ class RewardModel:
             # ((x − s_o) c_o) W_o + b_o = ((x − s_n) c_n) W_n + b_n: W_n = (c_o / c_n) W_o, b_n = b_o + ((s_n − s_o) c_o) W_o
             first.bias.add_(torch.matmul((shift - old_shift) * old_scale, first.weight).unsqueeze(1))
             first.weight.mul_((old_scale / scale)[:, None])
+            moments = self.optimizer.state.get(first.weight, {})
+            if "exp_avg" in moments:  # the gradient of W_n is (c_n / c_o) times that of W_o, row by row
+                ratio = (scale / old_scale)[:, None]
+                moments["exp_avg"].mul_(ratio)
+                moments["exp_avg_sq"].mul_(ratio**2)
         ens.input_shift.copy_(shift)
         ens.input_scale.copy_(scale)
 

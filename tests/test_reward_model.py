@@ -393,6 +393,33 @@ def test_scaling_the_inputs_of_a_trained_model_keeps_the_reward_it_pays():
     np.testing.assert_allclose(model.predict_reward(obs, act), by_hand.mean(0).numpy(), rtol=1e-5, atol=1e-6)
 
 
+def test_after_a_rescaling_adam_takes_the_step_it_would_have_taken_on_the_old_scale():
+    """A pure change of scale (same shift) reparametrizes the first layer exactly; with its moments rescaled, Adam's
+    next step moves every parameter as much as the unscaled twin's does (with stale moments the first layer's would
+    be about half: its gradients halve with the inputs' scale)."""
+    s0, s1, y = _scaled_pairs(64, np.random.default_rng(0))
+    features = torch.tensor(np.concatenate([s0.features(), s1.features()]))
+    mask = torch.ones(features.shape[:2])
+    twins = [RewardModel(2, 1, n_members=2, hidden_sizes=(16, 16), lr=1e-3, batch_size=32, seed=0) for _ in range(2)]
+    for model in twins:
+        model.scale_inputs(features, mask)  # untrained: the statistics only
+        _fit(model, s0, s1, y, 20)
+    mean = features.reshape(-1, 3).mean(0)
+    twins[1].scale_inputs(mean + 2.0 * (features - mean), mask)  # the same shift, half the scale
+    scale, twin_scale = twins[1].ensemble.input_scale, twins[0].ensemble.input_scale
+    torch.testing.assert_close(scale[:2], twin_scale[:2] / 2, rtol=1e-4, atol=0)  # the action is constant: scale 1
+    i = torch.arange(32).expand(2, 32)  # one fixed batch for both
+    f0, f1 = torch.tensor(s0.features()), torch.tensor(s1.features())
+    m = torch.ones(64, 10)
+    steps = []
+    for model in twins:
+        before = [p.detach().clone() for p in model.ensemble.parameters()]
+        model.train_step(PairBatch(f0[i], m[i], f1[i], m[i], torch.tensor(y)[i]))
+        steps.append([p.detach() - b for p, b in zip(model.ensemble.parameters(), before)])
+    for plain, rescaled in zip(*steps):
+        torch.testing.assert_close(rescaled, plain, rtol=2e-3, atol=2e-6)
+
+
 def test_the_input_scaling_is_saved_and_a_file_without_it_loads_unscaled(tmp_path):
     model = RewardModel(2, 1, n_members=2, hidden_sizes=(8,), seed=0)
     model.scale_inputs(torch.randn(4, 5, 3) * 9.0, torch.ones(4, 5))
