@@ -107,6 +107,7 @@ class PreferenceCallback(BaseCallback):
         background_worker: str = "auto",
         pretrain_steps: int = 0,
         pretrain_k: int = 5,
+        checkpoint_freq: int | None = None,
         save_path: str | os.PathLike | None = "auto",
         resume_from: str | os.PathLike | None = None,
         seed: int = 0,
@@ -130,6 +131,8 @@ class PreferenceCallback(BaseCallback):
         #: what the unsupervised pre-training did (``pretrain_steps``), once it ended
         self.pretraining: dict[str, float] | None = None
         self._training_ended = False
+        #: the timestep of the last checkpoint (checkpoint_freq counts from it)
+        self._checkpointed_at = 0
         self._resumed = False
         #: True until the run of resume_from is restored: nothing may be written over it before (see save())
         self._restore_pending = resume_from is not None
@@ -205,6 +208,9 @@ class PreferenceCallback(BaseCallback):
             if self.background.pending is not None:
                 self._join_background()
             self.run_session()
+        every = self.config.schedule.checkpoint_every
+        if every and self.background.pending is None and self.num_timesteps - self._checkpointed_at >= every:
+            self.checkpoint()  # between sessions, e.g. once the budget is spent (a session has written its own)
 
     def _on_training_end(self) -> None:
         # RL Zoo calls this a second time from a `finally`: the second call must do nothing.
@@ -355,6 +361,7 @@ class PreferenceCallback(BaseCallback):
         """Write a crash-safe checkpoint of the whole run into ``save_path/checkpoint`` (see :mod:`sb3_sequel.checkpoint`)."""
         if self.save_path is None or not self.learner.built or self._restore_pending:
             return None
+        self._checkpointed_at = self.num_timesteps
         progress = self._progress()
         state = {"config": self.config.to_dict(), "progress": progress, **self.learner.state()}
         extra = {key: progress[key] for key in ("labels_used", "num_timesteps", "sessions")}
@@ -373,6 +380,7 @@ class PreferenceCallback(BaseCallback):
         if self.model.num_timesteps < progress["num_timesteps"]:
             # RL Zoo restarts the step counter when it continues an agent; the run's clock must not restart
             self.model.num_timesteps = int(progress["num_timesteps"])
+        self._checkpointed_at = int(progress["num_timesteps"])
         self._resumed, self._restore_pending = True, False
         self._train_on_recovered_answers(position["sessions"] - int(progress["sessions"]))
 

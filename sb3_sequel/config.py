@@ -73,6 +73,10 @@ class ScheduleConfig:
         pays a k-nearest-neighbour state-entropy reward (:mod:`sb3_sequel.exploration`) and no session runs; then an
         off-policy agent's critic is re-initialized and the first session starts (0: off)
     :param pretrain_k: the neighbour of the state-entropy estimate (PEBBLE: 5)
+    :param checkpoint_freq: a checkpoint (what ``train --resume`` continues from) is written at the first rollout end
+        at least this many timesteps after the last one, besides the one every session writes: a run killed after
+        its label budget is spent (in the full tier, 400k of 1M steps) loses at most this many steps, not all since
+        its last session. None: ``feedback_freq`` (while sessions come, they alone write them); 0: at sessions only
     """
 
     max_feedback: int = 1000
@@ -84,6 +88,7 @@ class ScheduleConfig:
     background_worker: str = "auto"
     pretrain_steps: int = 0
     pretrain_k: int = 5
+    checkpoint_freq: int | None = None
 
     def __post_init__(self) -> None:
         check_range("max_feedback", self.max_feedback, 1, None, integer=True)
@@ -102,6 +107,9 @@ class ScheduleConfig:
         check_choice("background_worker", self.background_worker, BACKGROUND_WORKERS)
         check_range("pretrain_steps", self.pretrain_steps, 0, None, integer=True)
         check_range("pretrain_k", self.pretrain_k, 1, None, integer=True)
+        if self.checkpoint_freq is not None:
+            check_range("checkpoint_freq", self.checkpoint_freq, 0, None, integer=True)
+            _set(self, "checkpoint_freq", int(self.checkpoint_freq))
         for name in ("max_feedback", "queries_per_session", "feedback_freq", "min_segments", "pretrain_steps", "pretrain_k"):
             _set(self, name, int(getattr(self, name)))
         _set(self, "background_training", bool(self.background_training))
@@ -110,6 +118,11 @@ class ScheduleConfig:
     def lag(self) -> int:
         """Timesteps between a background session and the switch to its reward model."""
         return self.feedback_freq // 2 if self.background_lag is None else self.background_lag
+
+    @property
+    def checkpoint_every(self) -> int:
+        """Timesteps between checkpoints when no session writes one (0: none but the sessions')."""
+        return self.feedback_freq if self.checkpoint_freq is None else self.checkpoint_freq
 
 
 @dataclass(frozen=True)

@@ -405,3 +405,28 @@ def test_load_agent_rebuilds_the_generation_it_read_even_when_the_manifest_moves
     newer = VecNormalize.load(str(run / "checkpoint" / newest["files"]["vecnormalize"]), _base_env())
     assert not np.array_equal(saved.obs_rms.mean, newer.obs_rms.mean)
     np.testing.assert_array_equal(agent.get_env().obs_rms.mean, saved.obs_rms.mean)
+
+
+@pytest.mark.parametrize("freq, last_at", [(None, 1280), (256, 1280), (0, 256)])
+def test_checkpoints_go_on_after_the_budget_is_spent_every_checkpoint_freq_steps(tmp_path, freq, last_at):
+    """One session at 256 spends the budget; then a checkpoint at the first rollout end ``checkpoint_freq`` (default
+    ``feedback_freq``, 384) steps after the last one: a run killed late resumes near where it stopped."""
+    from stable_baselines3 import PPO
+
+    run = tmp_path / "run"
+    env = _base_env()
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, n_epochs=1, seed=0, policy_kwargs=dict(net_arch=[8]))
+    cb = PreferenceCallback(max_feedback=20, queries_per_session=20, feedback_freq=384, segment_length=20,
+                            hidden_sizes=[8], min_segments=5, max_reward_steps=5, eval_queries=20, save_path=run,
+                            checkpoint_freq=freq, verbose=0)  # fmt: skip
+    written = []
+    checkpoint = cb.checkpoint
+    cb.checkpoint = lambda: written.append(cb.num_timesteps) or checkpoint()
+    model.learn(1280, callback=cb)
+    assert [h["timesteps"] for h in cb.history] == [256]
+    expected = {None: [256, 768, 1280], 256: [256, 512, 768, 1024, 1280], 0: [256]}[freq]
+    assert written == expected
+    manifest = read_manifest(str(run / "checkpoint"))
+    assert manifest["num_timesteps"] == last_at and manifest["sessions"] == 1
+    resumed = load_agent(run, PPO, _base_env())
+    assert resumed.num_timesteps == last_at
