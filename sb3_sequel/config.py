@@ -76,7 +76,9 @@ class ScheduleConfig:
     :param checkpoint_freq: a checkpoint (what ``train --resume`` continues from) is written at the first rollout end
         at least this many timesteps after the last one, besides the one every session writes: a run killed after
         its label budget is spent (in the full tier, 400k of 1M steps) loses at most this many steps, not all since
-        its last session. None: ``feedback_freq`` (while sessions come, they alone write them); 0: at sessions only
+        its last session. None: ``feedback_freq`` (while sessions come, they alone write them); 0: at sessions only.
+        An off-policy agent's checkpoint holds its replay buffer (hundreds of MB at 1M transitions): raise it there if
+        the writes cost too much
     """
 
     max_feedback: int = 1000
