@@ -16,6 +16,10 @@ or right about it (it scores them above: the policy did not find what its reward
 exploration problem)? ``learned_return.md`` has one row per (seed, policy) and, per reward model, the seeds where it
 scores the true-reward agent above its own arm's agent and the share of the true-reward agent's learned return that
 its own agent reaches, and the Pearson correlation of its per-step reward with the env's over every step played.
+Each row has the agent's mean episode length too (does it fall?), and on an env whose ``info`` reports
+``x_velocity`` (the MuJoCo locomotion tasks) every reward, the env's included, is fitted per step as a + b·v against
+the forward velocity v over every step played of a seed: a / b is the speed that one step alive is worth, so a
+reward that pays staying up less against speed than the env does (a smaller a / b) shows there.
 """
 
 from __future__ import annotations
@@ -57,13 +61,14 @@ def load_agent(folder: str, env_id: str):
     return agent, normalize
 
 
-def play(env_id: str, agent, normalize, episodes: int, first_seed: int = 100) -> list[tuple[np.ndarray, ...]]:
-    """``episodes`` deterministic episodes: (raw observations, actions as the env took them, the env's rewards) each."""
+def play(env_id: str, agent, normalize, episodes: int, first_seed: int = 100) -> list[tuple[np.ndarray | None, ...]]:
+    """``episodes`` deterministic episodes: (raw observations, actions as the env took them, the env's rewards, the
+    forward velocity its ``info["x_velocity"]`` reported at each step, ``None`` for an env that reports none) each."""
     env = gym.make(env_id)
     out = []
     for k in range(episodes):
         obs, _ = env.reset(seed=first_seed + k)
-        observations, actions, rewards, done = [], [], [], False
+        observations, actions, rewards, velocities, done = [], [], [], [], False
         while not done:
             seen = normalize.normalize_obs(obs[None]) if normalize is not None else obs[None]
             action = agent.predict(seen, deterministic=True)[0][0]
@@ -71,12 +76,23 @@ def play(env_id: str, agent, normalize, episodes: int, first_seed: int = 100) ->
                 action = np.clip(action, env.action_space.low, env.action_space.high)
             observations.append(np.asarray(obs, dtype=np.float32).ravel())
             actions.append(np.asarray(action, dtype=np.float32).ravel())
-            obs, reward, terminated, truncated, _ = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
             rewards.append(float(reward))
+            velocities.append(info.get("x_velocity"))
             done = terminated or truncated
-        out.append((np.stack(observations), np.stack(actions), np.array(rewards)))
+        speed = None if any(v is None for v in velocities) else np.array(velocities, dtype=float)
+        out.append((np.stack(observations), np.stack(actions), np.array(rewards), speed))
     env.close()
     return out
+
+
+def speed_fit(reward: np.ndarray, velocity: np.ndarray) -> tuple[float, float]:
+    """Least squares ``reward ≈ a + b·velocity`` over steps: ``(a, b)``. For a locomotion reward, ``a / b`` is how many
+    m/s of forward speed one step of staying alive is worth (the env's own reward: its healthy bonus over its
+    forward weight, less the mean control cost)."""
+    design = np.stack([np.ones_like(velocity), velocity], axis=1)
+    (a, b), *_ = np.linalg.lstsq(design, np.asarray(reward, dtype=float), rcond=None)
+    return float(a), float(b)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--episodes must be at least 1, got {args.episodes}")
     torch.set_num_threads(1)
     rows, steps = [], {}  # steps[(seed, reward arm)]: (env rewards, learned rewards) of every step played
+    velocities = {}  # velocities[(seed, "env" or reward arm)]: (rewards, info["x_velocity"]) of every step played
     for seed in args.seeds:
         folders = {arm: run_dir(args.suite, args.env, arm, seed) for arm in ARMS}
         models = {}
@@ -106,13 +123,26 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             agent, normalize = load_agent(folders[arm], args.env)
             played = play(args.env, agent, normalize, args.episodes)
-            row = {"seed": seed, "policy": arm, "true_return": round(float(np.mean([r.sum() for _, _, r in played])), 2)}
+            row = {
+                "seed": seed,
+                "policy": arm,
+                "true_return": round(float(np.mean([r.sum() for _, _, r, _ in played])), 2),
+                "episode_length": round(float(np.mean([len(r) for _, _, r, _ in played])), 1),
+            }
+            if all(v is not None for *_, v in played):
+                env_r, speed = velocities.setdefault((seed, "env"), ([], []))
+                env_r += [r for _, _, r, _ in played]
+                speed += [v for *_, v in played]
             for name, model in models.items():
-                learned = [model.predict_reward(o, a) for o, a, _ in played]
+                learned = [model.predict_reward(o, a) for o, a, _, _ in played]
                 row[f"learned_return_{name}"] = round(float(np.mean([p.sum() for p in learned])), 2)
                 env_r, got = steps.setdefault((seed, name), ([], []))
-                env_r += [r for _, _, r in played]
+                env_r += [r for _, _, r, _ in played]
                 got += learned
+                if all(v is not None for *_, v in played):
+                    paid, speed = velocities.setdefault((seed, name), ([], []))
+                    paid += learned
+                    speed += [v for *_, v in played]
             rows.append(row)
     if not rows:
         return 1
@@ -126,12 +156,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.env}: mean over {args.episodes} deterministic episodes of each final agent (env seeds 100-"
         f"{99 + args.episodes}).",
         "",
-        "| seed | policy | true return | " + " | ".join(names) + " |",
-        "|---|---|---|" + "---|" * len(names),
+        "| seed | policy | true return | episode length | " + " | ".join(names) + " |",
+        "|---|---|---|---|" + "---|" * len(names),
     ]
     for r in rows:
         cells = ["" if r[c] is None else f"{r[c]:,.1f}" for c in columns]
-        text.append(f"| {r['seed']} | {r['policy']} | {r['true_return']:,.1f} | " + " | ".join(cells) + " |")
+        text.append(f"| {r['seed']} | {r['policy']} | {r['true_return']:,.1f} | {r['episode_length']:,.1f} | "
+                    + " | ".join(cells) + " |")  # fmt: skip
     text.append("")
     for c in columns:
         arm = c.rsplit("_", 1)[1]
@@ -153,6 +184,14 @@ def main(argv: list[str] | None = None) -> int:
             text.append(f"- {arm}'s reward, per step, against the env's reward over every step played: Pearson r "
                         + ", ".join(f"{c:.2f}" for c in corr) + " (seeds " + ", ".join(str(s) for s, a in steps if a == arm)
                         + ")")  # fmt: skip
+    for seed in args.seeds:
+        fits = {name: speed_fit(*(np.concatenate(v) for v in velocities[seed, name]))
+                for name in ("env", *PREFERENCE_ARMS) if (seed, name) in velocities}  # fmt: skip
+        if fits:
+            text.append(f"- seed {seed}, every step played, reward ≈ a + b·v against the forward velocity v (info "
+                        "x_velocity): " + "; ".join(
+                            f"{'the env' if name == 'env' else name}'s a = {a:.3f}, b = {b:.3f} (a / b = {a / b:.2f} m/s)"
+                            for name, (a, b) in fits.items()))  # fmt: skip
     from tables import write_results
 
     write_results(args.out, "learned_return", rows, "\n".join(text))

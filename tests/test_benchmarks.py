@@ -382,7 +382,8 @@ def test_learned_return_scores_each_arms_final_agent_by_every_reward_model_of_it
     args = [str(suite), "--env", "Pendulum-v1", "--seeds", "3", "--episodes", "2", "--out", str(out)]
     assert learned_return.main(args) == 0
     rows = (out / "learned_return.csv").read_text().splitlines()
-    assert rows[0] == "seed,policy,true_return,learned_return_sequel" and len(rows) == 3  # no pref or surf arm here
+    assert rows[0] == "seed,policy,true_return,episode_length,learned_return_sequel"  # no pref or surf arm here
+    assert len(rows) == 3 and [r.split(",")[3] for r in rows[1:]] == ["200.0", "200.0"]  # Pendulum's time limit
     first = (out / "learned_return.md").read_text()
     assert learned_return.main(args) == 0 and (out / "learned_return.md").read_text() == first  # deterministic
 
@@ -411,14 +412,25 @@ def test_learned_return_scores_each_arms_final_agent_by_every_reward_model_of_it
         cells = line.split(",")
         assert cells[:2] == ["3", arm]
         assert float(cells[2]) == pytest.approx(np.mean(true), abs=0.01)
-        assert float(cells[3]) == pytest.approx(np.mean(learned), abs=0.02)
-    above = float(rows[1].split(",")[3]) > float(rows[2].split(",")[3])
+        assert float(cells[4]) == pytest.approx(np.mean(learned), abs=0.02)
+    above = float(rows[1].split(",")[4]) > float(rows[2].split(",")[4])
     assert f"- sequel's reward scores the true-reward agent above sequel's own agent in {int(above)} of 1 seeds" in first
     r = np.corrcoef(every_env_r, every_learned)[0, 1]
     assert f"over every step played: Pearson r {r:.2f} (seeds 3)" in first
+    assert "x_velocity" not in first  # Pendulum reports no forward velocity: no speed fit
 
     with pytest.raises(SystemExit):
         learned_return.main([str(suite), "--env", "Pendulum-v1", "--episodes", "0"])
+
+
+def test_speed_fit_recovers_what_one_step_alive_is_worth_in_forward_speed():
+    import learned_return
+
+    velocity = np.random.default_rng(0).uniform(-1.0, 4.0, size=500)
+    a, b = learned_return.speed_fit(1.0 + 1.0 * velocity, velocity)  # Walker2d's own reward, without control cost
+    assert (a, b) == (pytest.approx(1.0), pytest.approx(1.0))
+    a, b = learned_return.speed_fit(0.5 + 0.1 * velocity, velocity)  # staying up worth 5 m/s of forward speed
+    assert (a, b, a / b) == (pytest.approx(0.5), pytest.approx(0.1), pytest.approx(5.0))
 
 
 def test_frozen_reward_trains_on_a_saved_reward_as_paid_and_minus_its_random_policy_mean(tmp_path):
