@@ -25,20 +25,14 @@ from typing import Any
 import numpy as np
 from tables import write_results
 
-from sb3_sequel.plotting import find_runs
+from sb3_sequel.plotting import find_runs, numbered_sessions
 
 #: session groups of the table: (name, first session, last session or None)
 GROUPS = (("1-2", 1, 2), ("3", 3, 3), ("3+", 3, None))
 
 
-def numbered(history: list[dict[str, float]]) -> list[tuple[int, dict[str, float]]]:
-    """(session number, statistics) of each logged session: the number it logged (a resumed run's history lacks a
-    session killed before its statistics were written), else its place."""
-    return [(int(h.get("sessions", k)), h) for k, h in enumerate(history, start=1)]
-
-
 def _finite(history: list[dict[str, float]], key: str) -> list[tuple[int, float]]:
-    return [(k, float(h[key])) for k, h in numbered(history) if key in h and np.isfinite(h[key])]
+    return [(k, float(h[key])) for k, h in numbered_sessions(history) if key in h and np.isfinite(h[key])]
 
 
 def group_stats(histories: list[list[dict[str, float]]], first: int, last: int | None) -> dict[str, Any]:
@@ -52,7 +46,7 @@ def group_stats(histories: list[list[dict[str, float]]], first: int, last: int |
     synth_agree, synth_weight, pseudo_agree, pseudo_weight = [], [], [], []
     split: dict[str, tuple[list[float], list[float]]] = {"confident": ([], []), "below_tau": ([], [])}
     for history in histories:
-        for k, h in numbered(history):
+        for k, h in numbered_sessions(history):
             if not within(k):
                 continue
             sessions += 1
@@ -85,7 +79,7 @@ def group_stats(histories: list[list[dict[str, float]]], first: int, last: int |
     def weighted(x: list[float], w: list[float]) -> float | None:
         return round(float(np.average(x, weights=w)), 3) if x else None
 
-    vae = [h["vae_heldout_error"] for history in histories for k, h in numbered(history)
+    vae = [h["vae_heldout_error"] for history in histories for k, h in numbered_sessions(history)
            if within(k) and np.isfinite(h.get("vae_heldout_error", float("nan")))]  # fmt: skip
     return {
         "sessions": sessions,

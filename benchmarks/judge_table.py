@@ -15,7 +15,7 @@ import sys
 
 from tables import write_results
 
-from sb3_sequel.plotting import find_runs
+from sb3_sequel.plotting import find_runs, numbered_sessions
 
 KEYS = ("synthesized_per_query", "zeta_reached", "synthesized_label_agreement", "vae_heldout_error", "eval_accuracy")
 
@@ -28,8 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for run in find_runs([args.folder]):
         judge = os.path.relpath(run.path, args.folder).split(os.sep)[0]
-        for k, h in enumerate((run.progress() or {}).get("history", []), start=1):
-            k = int(h.get("sessions", k))  # the number the session logged
+        for k, h in numbered_sessions((run.progress() or {}).get("history", [])):
             rows.append({"judge": judge, "session": k, "timesteps": int(h["timesteps"]),
                          **{key: round(float(h[key]), 3) if key in h else None for key in KEYS}})  # fmt: skip
     if not rows:

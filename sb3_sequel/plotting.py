@@ -120,9 +120,7 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
         out["final_success"] = float(successes[1][-min(last, len(successes[1])) :].mean())
     progress = run.progress() or {}
     # NaN or absent: no model yet (session 1), or every fresh pair was a tie (e.g. a solved task)
-    # a session's number is the one it logged: a resumed run's history lacks a session killed before its stats
-    history = progress.get("history", [])
-    measured = [(int(h.get("sessions", k)), float(h["eval_accuracy"])) for k, h in enumerate(history, start=1)
+    measured = [(k, float(h["eval_accuracy"])) for k, h in numbered_sessions(progress.get("history", []))
                 if isinstance(h.get("eval_accuracy"), (int, float)) and math.isfinite(h["eval_accuracy"])]  # fmt: skip
     out["labels_used"] = progress.get("labels_used")
     out["max_feedback"] = progress.get("max_feedback")
@@ -130,6 +128,13 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
     out["final_accuracy"] = measured[-1][1] if measured else None
     out["accuracy_session"] = measured[-1][0] if measured else None
     return out
+
+
+def numbered_sessions(history: list[dict[str, Any]]) -> list[tuple[int, dict[str, Any]]]:
+    """(session number, statistics) of each session in a ``progress.json`` history: the number it logged
+    (``sessions``; a resumed run's history lacks a session killed before its statistics were written), else its
+    place (histories written before sessions logged their number)."""
+    return [(int(h.get("sessions", k)), h) for k, h in enumerate(history, start=1)]
 
 
 def moving_average(values: np.ndarray, window: int) -> np.ndarray:

@@ -75,6 +75,27 @@ def test_compare_keeps_the_rows_of_envs_run_in_an_earlier_sitting(tmp_path):
     assert lines == ["- A-v0: P(SEQUEL > pref) = 0.6", "- B-v0: P(SEQUEL > pref) = 0.7"]
 
 
+def test_judge_table_numbers_each_session_by_the_number_it_logged(tmp_path):
+    import json
+
+    import judge_table
+
+    for judge, history in (
+        ("trained", [{"timesteps": 100, "sessions": 1}, {"timesteps": 300, "sessions": 3, "eval_accuracy": 0.8}]),
+        ("paper", [{"timesteps": 100, "synthesized_per_query": 2.5}, {"timesteps": 200}]),  # written before `sessions`
+    ):
+        run = tmp_path / "runs" / judge / "ppo" / "X_1"
+        (run / "preference").mkdir(parents=True)
+        (run / "run_info.json").write_text(json.dumps({"env": "X", "algo": "ppo", "seed": 0, "method": "sequel"}))
+        (run / "preference" / "progress.json").write_text(json.dumps({"history": history}))
+    assert judge_table.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 0
+    rows = (tmp_path / "out" / "judge.csv").read_text().splitlines()[1:]
+    # a resumed run lacks session 2 (killed before its statistics): its last entry is session 3, not 2
+    assert [r.split(",")[:4] for r in rows] == [["paper", "1", "100", "2.5"], ["paper", "2", "200", ""],
+                                                ["trained", "1", "100", ""], ["trained", "3", "300", ""]]  # fmt: skip
+    assert "| trained | 3 | 300 | – | – | – | – | 0.8 |" in (tmp_path / "out" / "judge.md").read_text()
+
+
 def test_agreement_splits_confident_pairs_from_stopping_pairs_by_their_counts():
     from agreement import group_stats
 
