@@ -235,11 +235,21 @@ def run_folder(run: dict[str, Any], out: str) -> str:
     return os.path.join(out, "logs", run["env"], run["tag"], f"seed{run['seed']}")
 
 
+#: where a run directory's checkpoint is: the PreferenceCallback's, or the RunCheckpoint's of a true-reward run
+CHECKPOINTS = (os.path.join("preference", "checkpoint"), "checkpoint")
+
+
+def _manifest(run_dir: str) -> str | None:
+    found = [os.path.join(run_dir, c, "manifest.json") for c in CHECKPOINTS]
+    return next((path for path in found if os.path.isfile(path)), None)
+
+
 def killed_run_dir(folder: str) -> str | None:
     """The RL Zoo run directory of a run that was killed after its first checkpoint (``train --resume`` continues
     it), else None. A run directory without a checkpoint, or whose agent was saved at the end, is not one."""
-    for manifest in sorted(glob.glob(os.path.join(folder, "*", "*_*", "preference", "checkpoint", "manifest.json"))):
-        run_dir = os.path.dirname(os.path.dirname(os.path.dirname(manifest)))
+    for run_dir in sorted(glob.glob(os.path.join(folder, "*", "*_*"))):
+        if _manifest(run_dir) is None:
+            continue
         env_folder = os.path.basename(run_dir).rsplit("_", 1)[0]
         if not os.path.isfile(os.path.join(run_dir, env_folder + ".zip")):
             return run_dir
@@ -252,7 +262,9 @@ DEFAULT_ARCHIVE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "resu
 
 def checkpoint_timesteps(run_dir: str) -> int:
     """The timesteps a killed run's last checkpoint holds (where ``train --resume`` continues it)."""
-    with open(os.path.join(run_dir, "preference", "checkpoint", "manifest.json")) as f:
+    manifest = _manifest(run_dir)
+    assert manifest is not None, f"{run_dir} holds no checkpoint"
+    with open(manifest) as f:
         return int(json.load(f)["num_timesteps"])
 
 

@@ -4,6 +4,7 @@ from sb3_sequel.callback import PreferenceCallback
 from sb3_sequel.dataset import PreferenceDataset
 from sb3_sequel.envs import register_envs
 from sb3_sequel.reward_model import RewardModel
+from sb3_sequel.run_checkpoint import RunCheckpoint
 from sb3_sequel.segments import Segments
 from sb3_sequel.teachers import RecordedTeacher, ScriptedTeacher, Teacher
 from sb3_sequel.version import __version__
@@ -20,6 +21,7 @@ __all__ = [
     "PreferenceRewardWrapper",
     "RecordedTeacher",
     "RewardModel",
+    "RunCheckpoint",
     "ScriptedTeacher",
     "Segments",
     "Teacher",

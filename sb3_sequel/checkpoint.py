@@ -1,5 +1,7 @@
 """Crash-safe checkpoints of a preference run: everything needed to continue after the process was killed.
 
+(A run without preferences writes the same format with the agent's files only: :class:`sb3_sequel.RunCheckpoint`.)
+
 Layout of ``RUN/checkpoint/`` (``RUN`` is the callback's ``save_path``)::
 
     manifest.json            {"format": "sb3_sequel.checkpoint", "version": 1, "generation": G, "files": {...}, ...}
@@ -229,7 +231,9 @@ def load_agent(run_dir: str | os.PathLike, algo_class: type, venv: Any, device: 
 
     :param run_dir: the callback's ``save_path`` of the run
     :param algo_class: the SB3 algorithm class (``PPO``, ``SAC``, …)
-    :param venv: the training env stack *below* VecNormalize (it must contain the PreferenceRewardWrapper)
+    :param venv: the training env stack *below* VecNormalize (a preference run's must contain the
+        PreferenceRewardWrapper; a :class:`~sb3_sequel.RunCheckpoint`'s run continues with
+        ``learn(total, callback=RunCheckpoint(run_dir, resume_from=run_dir))``)
     """
     from stable_baselines3.common.vec_env import VecNormalize
 

@@ -37,9 +37,13 @@ from typing import Any
 from sb3_sequel.augment import registry
 from sb3_sequel.version import __version__
 
-#: ``--method`` → the callback's ``augmentation`` (``true``: no wrapper and no callback, the true-reward reference);
+#: ``--method`` → the callback's ``augmentation`` (``true``: no wrapper and no PreferenceCallback, the true-reward
+#: reference, checkpointed by a :class:`~sb3_sequel.RunCheckpoint`);
 #: derived from the augmentation registry (:mod:`sb3_sequel.augment.registry`), so a registered one is a method too.
 METHODS = registry.METHODS
+#: ``--method true`` adds a :class:`~sb3_sequel.RunCheckpoint` (``<run>/checkpoint``) every this many timesteps
+#: (``--checkpoint-freq``), unless its entry lists one itself.
+RUN_CHECKPOINT_FREQ = 20_000
 #: The B-Pref teachers (:data:`sb3_sequel.teachers.scripted.PRESETS`), listed here to keep ``--help`` light.
 TEACHERS = ("oracle", "mistake", "noisy", "skip", "myopic", "equal")
 #: Modules that register more subcommands when imported.
@@ -49,7 +53,7 @@ RUN_SETTINGS: dict[str, Any] = {
     "env": None, "method": "sequel", "algo": "ppo", "seed": 0, "n_timesteps": None, "max_feedback": None, "teacher": None,
     "log_folder": "logs", "conf_file": None, "pref": None, "hyperparams": None, "eval_freq": None,
     "trained_agent": None, "gym_packages": (), "tensorboard_log": "", "track": False, "vec_env": "dummy",
-    "n_eval_envs": None,
+    "n_eval_envs": None, "checkpoint_freq": None,
 }  # fmt: skip
 
 
@@ -285,6 +289,14 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--eval-freq", type=int, default=None, help="RL Zoo's evaluation period (-1: none)")
     parser.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        default=None,
+        metavar="N",
+        help="timesteps between two checkpoints (what --resume continues from; default: the YAML's checkpoint_freq, "
+        "else feedback_freq; --method true: 20000). 0: at feedback sessions only; --method true: none",
+    )
+    parser.add_argument(
         "-i",
         "--trained-agent",
         metavar="AGENT_ZIP",
@@ -319,6 +331,7 @@ def train(args: argparse.Namespace) -> int:
     """Resolve method, teacher and budget into RL Zoo ``--hyperparams`` and run ``rl_zoo3.train``."""
     from sb3_sequel import zoo
     from sb3_sequel.config import PreferenceConfig
+    from sb3_sequel.run_checkpoint import RunCheckpoint
 
     if args.resume is not None:
         return resume(args)
@@ -337,12 +350,22 @@ def train(args: argparse.Namespace) -> int:
     pref = parse_pairs(args.pref, "--pref")
     where = f"{conf_file} [{args.env}]: "
     items = list(args.hyperparams or ())
+    if args.checkpoint_freq is not None and args.checkpoint_freq < 0:
+        raise CLIError(f"--checkpoint-freq must be a number of timesteps (0 or more), got {args.checkpoint_freq}")
     if METHODS[args.method] is None:
         if pref or args.teacher or args.max_feedback is not None:
             raise CLIError("--pref, --teacher and --max-feedback need a preference method, not --method true")
         stripped = zoo.strip_preference(entry)
+        kept = [(name, kwargs) for name, kwargs in zoo._items(stripped.get("callback"), "callback", "")
+                if not issubclass(zoo._resolve_class(name) or object, RunCheckpoint)]  # fmt: skip
+        listed = zoo.callback_settings(stripped, RunCheckpoint) or {}
+        searching = any(a in ("-optimize", "--optimize", "--optimize-hyperparameters") for a in args.passthrough)
+        if args.checkpoint_freq != 0 and not searching:  # so that --resume continues it (the entry's settings kept)
+            every = args.checkpoint_freq or listed.get("checkpoint_freq", RUN_CHECKPOINT_FREQ)
+            kept.append(("sb3_sequel.RunCheckpoint", {"save_path": "auto", **listed, "checkpoint_freq": every}))
+        stripped["callback"] = zoo._spec(kept) or None
         for key in ("vec_env_wrapper", "callback"):
-            if key in entry and stripped[key] != entry[key]:
+            if key in stripped and stripped[key] != entry.get(key):
                 items.append(f"{key}:{stripped[key]!r}")
         entry = stripped
     else:
@@ -357,6 +380,10 @@ def train(args: argparse.Namespace) -> int:
             overrides["teacher"] = args.teacher
         if args.max_feedback is not None:
             overrides["max_feedback"] = args.max_feedback
+        if args.checkpoint_freq is not None:
+            if "checkpoint_freq" in pref:
+                raise CLIError("give the checkpoint period once: --checkpoint-freq or --pref checkpoint_freq:N")
+            overrides["checkpoint_freq"] = args.checkpoint_freq
         overrides.update(pref)
         budget = {**PreferenceConfig().to_dict(), **settings, **overrides}
         if (

@@ -20,6 +20,7 @@ import gymnasium as gym
 from sb3_sequel.augment import registry
 from sb3_sequel.callback import PreferenceCallback
 from sb3_sequel.config import check_settings
+from sb3_sequel.run_checkpoint import RunCheckpoint
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
 #: Top-level hyperparameter whose dict overrides the PreferenceCallback's settings.
@@ -109,8 +110,12 @@ def resolve_hyperparams(
 
     callbacks = _items(out.get("callback"), "callback", where)
     save_paths = []  # one per PreferenceCallback
+    run_checkpoints = 0
     for i, (name, kwargs) in enumerate(callbacks):
         cls = _resolve_class(name)
+        if cls is not None and issubclass(cls, RunCheckpoint):
+            _check_keys(cls, kwargs or {}, f"{where}callback {name}", skip=())
+            run_checkpoints += 1
         if cls is None or not issubclass(cls, PreferenceCallback):
             continue
         kwargs = copy.deepcopy(kwargs or {})
@@ -131,6 +136,13 @@ def resolve_hyperparams(
         raise PreferenceConfigError(
             f"{where}{PREFERENCE_KEY} overrides {sorted(overrides)} but the entry has no PreferenceCallback"
         )
+    if run_checkpoints and save_paths:
+        raise PreferenceConfigError(
+            f"{where}callback lists sb3_sequel.RunCheckpoint beside a PreferenceCallback, which checkpoints its run "
+            "itself (its checkpoint_freq): drop RunCheckpoint"
+        )
+    if run_checkpoints > 1:
+        raise PreferenceConfigError(f"{where}callback lists sb3_sequel.RunCheckpoint {run_checkpoints} times")
     if callbacks:
         out["callback"] = _spec(callbacks)
 
@@ -194,23 +206,33 @@ def strip_preference(hyperparams: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def preference_settings(hyperparams: dict[str, Any]) -> dict[str, Any] | None:
-    """The PreferenceCallback settings of an entry (None when it has none)."""
+def callback_settings(hyperparams: dict[str, Any], base: type) -> dict[str, Any] | None:
+    """The settings of an entry's (first) callback of class ``base`` (None when it has none)."""
     for name, kwargs in _items(hyperparams.get("callback"), "callback", ""):
         cls = _resolve_class(name)
-        if cls is not None and issubclass(cls, PreferenceCallback):
+        if cls is not None and issubclass(cls, base):
             return dict(kwargs or {})
     return None
 
 
-def with_preference_settings(hyperparams: dict[str, Any], change: Any) -> dict[str, Any]:
-    """A copy of the entry whose (first) PreferenceCallback's settings are ``change(settings)``."""
+def with_callback_settings(hyperparams: dict[str, Any], base: type, change: Any) -> dict[str, Any]:
+    """A copy of the entry whose (first) callback of class ``base`` has the settings ``change(settings)``."""
     out = dict(hyperparams)
     items = _items(out.get("callback"), "callback", "")
     for i, (name, kwargs) in enumerate(items):
         cls = _resolve_class(name)
-        if cls is not None and issubclass(cls, PreferenceCallback):
+        if cls is not None and issubclass(cls, base):
             items[i] = (name, change(dict(kwargs or {})))
             out["callback"] = _spec(items)
             break
     return out
+
+
+def preference_settings(hyperparams: dict[str, Any]) -> dict[str, Any] | None:
+    """The PreferenceCallback settings of an entry (None when it has none)."""
+    return callback_settings(hyperparams, PreferenceCallback)
+
+
+def with_preference_settings(hyperparams: dict[str, Any], change: Any) -> dict[str, Any]:
+    """A copy of the entry whose (first) PreferenceCallback's settings are ``change(settings)``."""
+    return with_callback_settings(hyperparams, PreferenceCallback, change)

@@ -39,12 +39,15 @@ from sb3_sequel.entries import (  # noqa: F401  (public names of this module bef
     _items,
     _resolve_class,
     _spec,
+    callback_settings,
     method_of,
     preference_settings,
     resolve_hyperparams,
     strip_preference,
+    with_callback_settings,
     with_preference_settings,
 )
+from sb3_sequel.run_checkpoint import RunCheckpoint
 from sb3_sequel.runinfo import (  # noqa: F401  (public names of this module before the split)
     RUN_INFO_FILE,
     agent_timesteps,
@@ -117,7 +120,8 @@ class ResumePlan:
     :param config_file: ``<env>/config.yml``, the run's hyperparameters as RL Zoo saved them
     :param hyperparams: those hyperparameters, with the PreferenceCallback told to ``resume_from`` its checkpoint
     :param n_timesteps: the timesteps the run was started for
-    :param preference_dir: the callback's ``save_path`` (``<run>/preference``)
+    :param preference_dir: the PreferenceCallback's ``save_path`` (``<run>/preference``); None for a run checkpointed
+        by a :class:`~sb3_sequel.RunCheckpoint` (``<run>/checkpoint``)
     :param agent: the checkpoint's agent, given to RL Zoo as ``--trained-agent``
     :param replay_buffer: the checkpoint's replay buffer (off-policy algorithms)
     :param vecnormalize: the checkpoint's VecNormalize statistics
@@ -132,7 +136,7 @@ class ResumePlan:
     config_file: str
     hyperparams: dict[str, Any]
     n_timesteps: int
-    preference_dir: str
+    preference_dir: str | None
     agent: str
     replay_buffer: str | None
     vecnormalize: str | None
@@ -172,24 +176,33 @@ def plan_resume(run_dir: str | os.PathLike) -> ResumePlan:
     if args.get("optimize_hyperparameters"):
         raise ResumeError(f"{run_dir} is a hyperparameter search (-optimize), which cannot be resumed")
     settings = preference_settings(hyperparams)
-    if settings is None:
-        raise ResumeError(f"{run_dir} holds no checkpoint: it was trained without a PreferenceCallback (--method true)")
-    save_path = settings.get("save_path", "auto")
+    plain = callback_settings(hyperparams, RunCheckpoint) if settings is None else None
+    if settings is None and plain is None:
+        raise ResumeError(
+            f"{run_dir} holds no checkpoint: it was trained without a PreferenceCallback or a RunCheckpoint (a "
+            "true-reward run started before --method true added one)"
+        )
+    save_path = (settings if settings is not None else plain).get("save_path", "auto")
     if save_path is None:
         raise ResumeError(f"{run_dir} holds no checkpoint: its PreferenceCallback had save_path None")
-    preference_dir = os.path.join(run_dir, "preference") if save_path == "auto" else os.fspath(save_path)
-    checkpoint = os.path.join(preference_dir, "checkpoint")
+    if settings is not None:
+        preference_dir: str | None = os.path.join(run_dir, "preference") if save_path == "auto" else os.fspath(save_path)
+        state_dir = preference_dir
+    else:  # RunCheckpoint: save_path is the run directory
+        preference_dir, state_dir = None, run_dir if save_path == "auto" else os.fspath(save_path)
+    checkpoint = os.path.join(state_dir, "checkpoint")
     manifest = read_manifest(checkpoint, missing_ok=True, verify=False)  # a corrupted one raises ValueError
     if manifest is None:
+        every = "feedback session" if settings is not None else f"{plain.get('checkpoint_freq', 'checkpoint_freq')} timesteps"
         raise ResumeError(
             f"{run_dir} holds no checkpoint (no {os.path.join(checkpoint, 'manifest.json')}): the callback writes one "
-            "after each feedback session"
+            f"after each {every}"
         )
     try:  # every file the callback will restore, read and checked before RL Zoo writes anything
-        data = read_run(preference_dir)
+        manifest = read_run(state_dir).manifest if settings is not None else read_manifest(checkpoint)
     except (OSError, ValueError) as exc:
         raise ResumeError(f"cannot resume {run_dir}: {exc}") from None
-    manifest = data.manifest  # the callback says so when it falls back to the previous generation
+    assert manifest is not None  # the callback says so when it falls back to the previous generation
     agent = checkpoint_file(checkpoint, "agent", manifest)
     if agent is None:
         raise ResumeError(f"the checkpoint in {checkpoint} holds no agent")
@@ -203,15 +216,17 @@ def plan_resume(run_dir: str | os.PathLike) -> ResumePlan:
     if final is not None and final >= n_timesteps:
         raise ResumeError(f"{run_dir} finished: its agent was saved after {final} of {n_timesteps} timesteps")
 
-    hyperparams = with_preference_settings(
-        copy.deepcopy(hyperparams), lambda settings: {**settings, "resume_from": preference_dir}
+    hyperparams = with_callback_settings(
+        copy.deepcopy(hyperparams),
+        PreferenceCallback if settings is not None else RunCheckpoint,
+        lambda kwargs: {**kwargs, "resume_from": state_dir},
     )
     # config.yml points the wrapper at the callback's reward model for rl_zoo3.enjoy; the run itself started without
     # one, and the callback restores the checkpoint's
     wrappers = _items(hyperparams.get("vec_env_wrapper"), "vec_env_wrapper", "")
     for i, (name, kwargs) in enumerate(wrappers):
         cls = _resolve_class(name)
-        ours = _is_callback_reward_model((kwargs or {}).get("reward_model"), preference_dir)
+        ours = preference_dir is not None and _is_callback_reward_model((kwargs or {}).get("reward_model"), preference_dir)
         if cls is not None and issubclass(cls, PreferenceRewardWrapper) and ours:
             kwargs = {k: v for k, v in (kwargs or {}).items() if k != "reward_model"}
             wrappers[i] = (name, kwargs or None)
@@ -278,11 +293,13 @@ def checked_hyperparams(manager: Any, hyperparams: dict[str, Any]) -> dict[str, 
 
 
 def point_callbacks_at_run_dir(manager: Any) -> None:
-    """PreferenceCallbacks with ``save_path="auto"`` write into ``<run>/preference``: from the Monitor files they
-    would find it only when the envs run in this process."""
+    """PreferenceCallbacks with ``save_path="auto"`` write into ``<run>/preference``, RunCheckpoints into
+    ``<run>/checkpoint``: from the Monitor files they would find it only when the envs run in this process."""
     for callback in manager.callbacks:
         if isinstance(callback, PreferenceCallback) and callback.save_path_arg == "auto":
             callback.save_path_arg = os.path.join(manager.save_path, "preference")
+        elif isinstance(callback, RunCheckpoint) and callback.save_path_arg == "auto":
+            callback.save_path_arg = manager.save_path
 
 
 def save_run_files(manager: Any, saved_hyperparams: dict[str, Any], save_config: Any) -> None:

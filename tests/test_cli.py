@@ -147,8 +147,10 @@ def test_train_runs_rl_zoo_with_the_method_set_by_one_value(runs):
         assert info["method"] == method and info["env"] == ("Reacher-v5" if seed == "reacher" else "Hopper-v5")
         config = zoo.load_run_file(os.path.join(run_dir, info["env"], "config.yml"))
         if method == "true":
-            assert "vec_env_wrapper" not in config and "callback" not in config
-            assert not os.path.exists(os.path.join(run_dir, "preference"))
+            assert "vec_env_wrapper" not in config and not os.path.exists(os.path.join(run_dir, "preference"))
+            # the YAML's PreferenceCallback replaced by a RunCheckpoint, every 20k timesteps (none in a 1,024-step run)
+            assert config["callback"] == [{"sb3_sequel.RunCheckpoint": {"checkpoint_freq": 20000, "save_path": "auto"}}]
+            assert not os.path.exists(os.path.join(run_dir, "checkpoint"))
         else:
             assert info["seed"] == seed and zoo.preference_settings(config)["seed"] == seed
             assert zoo.preference_settings(config)["augmentation"] == "sequel"

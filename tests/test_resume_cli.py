@@ -127,6 +127,67 @@ def test_sigkill_after_the_second_session_then_resume(tmp_path):
     assert len(returns_steps) == len(rows) and returns_steps[-1] > N_TIMESTEPS - 2 * 200
 
 
+def test_a_true_reward_run_killed_with_sigkill_continues_from_its_run_checkpoint(tmp_path):
+    import time
+
+    conf = tmp_path / "pendulum.yml"
+    conf.write_text(yaml.safe_dump(CONF))  # its PreferenceCallback is dropped by --method true
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    n, every = 8192, 1024
+    cmd = [sys.executable, "-m", "sb3_sequel.cli", "train", "--env", "Pendulum-v1", "--method", "true", "-f", "logs",
+           "-n", str(n), "--no-progress", "--verbose", "0", "--eval-freq", "-1", "--checkpoint-freq", str(every),
+           "--conf-file", str(conf)]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    run = tmp_path / "logs" / "ppo" / "Pendulum-v1_1"
+    manifest_path = run / "checkpoint" / "manifest.json"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:  # the manifest is renamed into place, never half
+        if manifest_path.exists() and json.loads(manifest_path.read_text())["generation"] >= 1:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.01)
+    output = proc.communicate(timeout=30)[0]
+    assert proc.returncode == -signal.SIGKILL, output[-3000:]
+    checkpoint = read_manifest(str(run / "checkpoint"))
+    done = checkpoint["num_timesteps"]
+    assert done % every == 0 and every <= done < n and not (run / "Pendulum-v1.zip").exists()
+    callbacks = dict(zoo.load_run_file(str(run / "Pendulum-v1" / "config.yml")))["callback"]
+    assert callbacks == [{"sb3_sequel.RunCheckpoint": {"checkpoint_freq": every, "save_path": "auto"}}]
+    rows_before = monitor_rows(run / "0.monitor.csv")
+    conf.unlink()
+
+    out = subprocess.run([sys.executable, "-m", "sb3_sequel.cli", "train", "--resume", str(run), "--no-progress",
+                          "--verbose", "0"], cwd=tmp_path, capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    assert f"resuming {run} at {done} of {n} timesteps" in out.stdout
+    assert os.listdir(tmp_path / "logs" / "ppo") == ["Pendulum-v1_1"]
+    assert agent_timesteps(run / "Pendulum-v1.zip") == n  # the clock went on from the checkpoint: n in all, not n + done
+    after = read_manifest(str(run / "checkpoint"))  # the generations went on every `every` timesteps
+    assert (after["generation"], after["num_timesteps"]) == (checkpoint["generation"] + (n - every - done) // every,
+                                                             n - every)  # fmt: skip
+    rows = monitor_rows(run / "0.monitor.csv")  # the episodes that ended by the checkpoint, then the resumed run's
+    kept = next(i for i, row in enumerate(rows) if row[2] > 0)
+    assert [row[:2] for row in rows[:kept]] == [row[:2] for row in rows_before[:kept]]
+    assert all(a[2] < b[2] for a, b in zip(rows, rows[1:])) and sum(length for _, length, _ in rows) <= n
+    assert plotting.summarize(str(run))["episodes"] == len(rows)
+
+
+def test_method_true_with_checkpoint_freq_0_writes_no_checkpoint_and_the_period_is_given_once(tmp_path, capfd):
+    conf = tmp_path / "pendulum.yml"
+    conf.write_text(yaml.safe_dump(CONF))
+    base = ["train", "--env", "Pendulum-v1", "-f", str(tmp_path / "logs"), "-n", "512", "--no-progress", "--verbose",
+            "0", "--eval-freq", "-1", "--conf-file", str(conf)]  # fmt: skip
+    assert cli.main([*base, "--method", "true", "--checkpoint-freq", "0"]) == 0
+    run = tmp_path / "logs" / "ppo" / "Pendulum-v1_1"
+    assert "callback" not in dict(zoo.load_run_file(str(run / "Pendulum-v1" / "config.yml")))
+    assert not (run / "checkpoint").exists()
+    capfd.readouterr()
+    assert cli.main([*base, "--method", "true", "--checkpoint-freq", "-1"]) == 2
+    assert "--checkpoint-freq must be a number of timesteps (0 or more), got -1" in capfd.readouterr().err
+    assert cli.main([*base, "--checkpoint-freq", "256", "--pref", "checkpoint_freq:512"]) == 2
+    assert "give the checkpoint period once: --checkpoint-freq or --pref checkpoint_freq:N" in capfd.readouterr().err
+
+
 # ------------------------------------------------------------------------------------------------ mistakes
 def _fake_run(tmp_path, callback=True):
     run_dir = tmp_path / "logs" / "ppo" / "Pendulum-v1_1"
@@ -146,7 +207,8 @@ def _fake_run(tmp_path, callback=True):
         (lambda tmp: str(tmp / "nothing"), [], "nothing is not a folder"),
         (lambda tmp: str(tmp), [], "is not an RL Zoo run directory (no <env>/args.yml and <env>/config.yml)"),
         (_fake_run, [], "holds no checkpoint (no "),
-        (lambda tmp: _fake_run(tmp, callback=False), [], "holds no checkpoint: it was trained without a PreferenceCallback"),
+        (lambda tmp: _fake_run(tmp, callback=False), [], "holds no checkpoint: it was trained without a PreferenceCallback "
+         "or a RunCheckpoint"),
         (_fake_run, ["--env", "Hopper-v5", "--seed", "1"], "with the settings it was started with: drop --env --seed"),
     ],
 )  # fmt: skip

@@ -11,13 +11,13 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 import suite  # noqa: E402
 
 
-def _fake_run_dir(folder, env="Hopper-v5", n=1, checkpoint=True, finished=False):
+def _fake_run_dir(folder, env="Hopper-v5", n=1, checkpoint=True, finished=False, where=("preference", "checkpoint")):
     run_dir = os.path.join(folder, "ppo", f"{env}_{n}")
     os.makedirs(os.path.join(run_dir, env))
     if checkpoint:
-        os.makedirs(os.path.join(run_dir, "preference", "checkpoint"))
-        with open(os.path.join(run_dir, "preference", "checkpoint", "manifest.json"), "w") as f:
-            json.dump({"num_timesteps": 40960}, f)
+        os.makedirs(os.path.join(run_dir, *where))
+        with open(os.path.join(run_dir, *where, "manifest.json"), "w") as f:
+            json.dump({"num_timesteps": 40960 if len(where) == 2 else 20480}, f)
     if finished:
         open(os.path.join(run_dir, f"{env}.zip"), "wb").close()
     return run_dir
@@ -32,6 +32,8 @@ def test_a_killed_run_is_found_by_its_checkpoint_and_a_finished_or_empty_one_is_
     _fake_run_dir(str(tmp_path / "c"), checkpoint=False)
     assert suite.killed_run_dir(str(tmp_path / "c")) is None
     assert suite.checkpoint_timesteps(killed) == 40960  # where it resumes: its status record says so
+    true_run = _fake_run_dir(str(tmp_path / "d"), where=("checkpoint",))  # a true-reward run's RunCheckpoint
+    assert suite.killed_run_dir(str(tmp_path / "d")) == true_run and suite.checkpoint_timesteps(true_run) == 20480
 
 
 def test_an_unfinished_run_without_a_checkpoint_is_set_aside_not_deleted(tmp_path):
