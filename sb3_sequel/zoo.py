@@ -118,7 +118,8 @@ class ResumePlan:
     :param algo: the RL Zoo algorithm
     :param args: ``rl_zoo3.train``'s arguments of the run, as saved in ``<env>/args.yml``
     :param config_file: ``<env>/config.yml``, the run's hyperparameters as RL Zoo saved them
-    :param hyperparams: those hyperparameters, with the PreferenceCallback told to ``resume_from`` its checkpoint
+    :param hyperparams: those hyperparameters, with the PreferenceCallback (or RunCheckpoint) told to ``resume_from``
+        its checkpoint
     :param n_timesteps: the timesteps the run was started for
     :param preference_dir: the PreferenceCallback's ``save_path`` (``<run>/preference``); None for a run checkpointed
         by a :class:`~sb3_sequel.RunCheckpoint` (``<run>/checkpoint``)
