@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--every", type=int, default=50_000, help="steps between two points of the curve")
     parser.add_argument("--random-steps", type=int, default=20_000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--paid", nargs="+", choices=("as-saved", "centred"), default=["as-saved", "centred"],
+                        help="which rewards to train on (an env that terminates: as-saved alone, since a constant "
+                             "there changes what dying is worth)")  # fmt: skip
     parser.add_argument("--out", default=None, help="folder for frozen_reward.csv and frozen_reward.md")
     args = parser.parse_args(argv)
     for name in ("timesteps", "every", "random_steps"):
@@ -114,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     model = RewardModel.load(args.reward_model)
     constant = random_policy_mean(model, args.env, args.random_steps, args.seed)
     rows = []
-    for name, shift in (("as saved", 0.0), ("centred", constant)):
+    paid = [name for name in ("as saved", "centred") if name.replace(" ", "-") in args.paid]
+    for name, shift in ((name, 0.0 if name == "as saved" else constant) for name in paid):
         for steps, ret in train(args.reward_model, args.env, entry, shift, args.timesteps, args.every, args.seed):
             rows.append({"reward": name, "constant": round(shift, 4), "timesteps": steps, "true_return": round(ret, 1)})
             print(f"{name}: {steps} steps, true return {ret:.1f}", file=sys.stderr, flush=True)
@@ -127,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         "| reward paid | " + " | ".join(f"{p:,}" for p in points) + " |",
         "|---|" + "---|" * len(points),
     ]
-    for name in ("as saved", "centred"):
+    for name in paid:
         by = {r["timesteps"]: r["true_return"] for r in rows if r["reward"] == name}
         text.append(f"| {name} | " + " | ".join(f"{by[p]:,.1f}" if p in by else "" for p in points) + " |")
     from tables import write_results

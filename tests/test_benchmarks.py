@@ -478,6 +478,10 @@ def test_frozen_reward_trains_on_a_saved_reward_as_paid_and_minus_its_random_pol
     assert all(-3300.0 < float(r.split(",")[3]) < 0.0 for r in rows[1:])
     md = (out / "frozen_reward.md").read_text()
     assert f"Centred: minus {constant:.4f}" in md and "| reward paid | 400 | 800 |" in md
+    first = [r.split(",") for r in rows[1:3]]
+    assert frozen_reward.main([*args, "--paid", "as-saved"]) == 0  # alone: the same run, seeded, and nothing else
+    assert [r.split(",") for r in (out / "frozen_reward.csv").read_text().splitlines()[1:]] == first
+    assert "| centred |" not in (out / "frozen_reward.md").read_text()
 
     conf.write_text("Pendulum-v1:\n  n_steps: 100\n  policy_kwargs: dict(net_arch=[8])\n")
     with pytest.raises(SystemExit):
