@@ -125,8 +125,12 @@ def main(argv: list[str] | None = None) -> int:
     points = sorted({r["timesteps"] for r in rows})
     text = [
         f"{args.env}, PPO ({os.path.basename(args.conf_file)}) on the frozen reward of `{args.reward_model}`, seed "
-        f"{args.seed}: mean true return of the last 20 episodes. Centred: minus {constant:.4f}, the model's mean "
-        f"reward over {args.random_steps:,} random-policy steps.",
+        f"{args.seed}: mean true return of the last 20 episodes."
+        + (
+            f" Centred: minus {constant:.4f}, the model's mean reward over {args.random_steps:,} random-policy steps."
+            if "centred" in paid
+            else ""
+        ),
         "",
         "| reward paid | " + " | ".join(f"{p:,}" for p in points) + " |",
         "|---|" + "---|" * len(points),

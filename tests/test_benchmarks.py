@@ -481,7 +481,8 @@ def test_frozen_reward_trains_on_a_saved_reward_as_paid_and_minus_its_random_pol
     first = [r.split(",") for r in rows[1:3]]
     assert frozen_reward.main([*args, "--paid", "as-saved"]) == 0  # alone: the same run, seeded, and nothing else
     assert [r.split(",") for r in (out / "frozen_reward.csv").read_text().splitlines()[1:]] == first
-    assert "| centred |" not in (out / "frozen_reward.md").read_text()
+    alone = (out / "frozen_reward.md").read_text()
+    assert "| centred |" not in alone and "Centred" not in alone
 
     conf.write_text("Pendulum-v1:\n  n_steps: 100\n  policy_kwargs: dict(net_arch=[8])\n")
     with pytest.raises(SystemExit):
