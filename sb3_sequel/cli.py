@@ -41,9 +41,6 @@ from sb3_sequel.version import __version__
 #: reference, checkpointed by a :class:`~sb3_sequel.RunCheckpoint`);
 #: derived from the augmentation registry (:mod:`sb3_sequel.augment.registry`), so a registered one is a method too.
 METHODS = registry.METHODS
-#: ``--method true`` adds a :class:`~sb3_sequel.RunCheckpoint` (``<run>/checkpoint``) every this many timesteps
-#: (``--checkpoint-freq``), unless its entry lists one itself.
-RUN_CHECKPOINT_FREQ = 20_000
 #: The B-Pref teachers (:data:`sb3_sequel.teachers.scripted.PRESETS`), listed here to keep ``--help`` light.
 TEACHERS = ("oracle", "mistake", "noisy", "skip", "myopic", "equal")
 #: Modules that register more subcommands when imported.
@@ -331,7 +328,7 @@ def train(args: argparse.Namespace) -> int:
     """Resolve method, teacher and budget into RL Zoo ``--hyperparams`` and run ``rl_zoo3.train``."""
     from sb3_sequel import zoo
     from sb3_sequel.config import PreferenceConfig
-    from sb3_sequel.run_checkpoint import RunCheckpoint
+    from sb3_sequel.run_checkpoint import DEFAULT_CHECKPOINT_FREQ, RunCheckpoint
 
     if args.resume is not None:
         return resume(args)
@@ -360,8 +357,9 @@ def train(args: argparse.Namespace) -> int:
                 if not issubclass(zoo._resolve_class(name) or object, RunCheckpoint)]  # fmt: skip
         listed = zoo.callback_settings(stripped, RunCheckpoint) or {}
         searching = any(a in ("-optimize", "--optimize", "--optimize-hyperparameters") for a in args.passthrough)
-        if args.checkpoint_freq != 0 and not searching:  # so that --resume continues it (the entry's settings kept)
-            every = args.checkpoint_freq or listed.get("checkpoint_freq", RUN_CHECKPOINT_FREQ)
+        # a RunCheckpoint (the entry's own settings kept), so that --resume continues the run; none in a search
+        if args.checkpoint_freq != 0 and not searching:
+            every = args.checkpoint_freq or listed.get("checkpoint_freq", DEFAULT_CHECKPOINT_FREQ)
             kept.append(("sb3_sequel.RunCheckpoint", {"save_path": "auto", **listed, "checkpoint_freq": every}))
         stripped["callback"] = zoo._spec(kept) or None
         for key in ("vec_env_wrapper", "callback"):
