@@ -489,3 +489,39 @@ def test_frozen_reward_trains_on_a_saved_reward_as_paid_and_minus_its_random_pol
         frozen_reward.main([str(path), "--env", "Pendulum-v1", "--conf-file", str(conf)])
     with pytest.raises(SystemExit):
         frozen_reward.main([str(path), "--env", "Nope-v0", "--conf-file", str(conf)])
+
+
+def test_after_budget_reads_each_run_before_its_budget_ran_out_and_at_its_end_beside_the_true_run(tmp_path, capsys):
+    import json
+
+    import after_budget
+
+    def run(method, seed, lengths, returns, history=None):
+        folder = tmp_path / "archive" / method / f"seed{seed}" / "ppo" / "X_1"
+        folder.mkdir(parents=True)
+        (folder / "run_info.json").write_text(json.dumps({"env": "X", "algo": "ppo", "seed": seed, "method": method}))
+        rows = "".join(f"{r},{n},{k}\n" for k, (n, r) in enumerate(zip(lengths, returns)))
+        (folder / "0.monitor.csv").write_text('#{"t_start": 0}\nr,l,t\n' + rows)
+        if history is not None:
+            (folder / "preference").mkdir()
+            (folder / "preference" / "progress.json").write_text(json.dumps({"history": history}))
+
+    spent = [{"timesteps": 200, "labels_left": 50}, {"timesteps": 400, "labels_left": 0}, {"timesteps": 600, "labels_left": 0}]
+    run("pref", 0, [100] * 10, range(1, 11), spent)  # episodes end at 100, 200, ..., 1000
+    run("surf", 0, [100] * 10, range(1, 11), spent[:1])  # budget not spent: left out
+    run("true", 0, [200] * 5, [10, 20, 30, 40, 50])  # episodes end at 200, 400, ..., 1000
+    out = tmp_path / "out"
+    assert after_budget.main([str(tmp_path / "archive"), "--env", "X", "--window", "250", "--out", str(out)]) == 0
+    (row,) = after_budget.table([str(tmp_path / "archive")], "X", 250)
+    # (150, 400]: pref's episodes ending at 200, 300, 400, true's at 200, 400; (750, 1000]: 800, 900, 1000 and 800, 1000
+    assert row == {"method": "pref", "seed": 0, "budget_spent_at": 400, "end": 1000,
+                   "length_at_budget": 100.0, "return_at_budget": 3.0, "length_at_end": 100.0, "return_at_end": 9.0,
+                   "true_length_at_budget": 200.0, "true_return_at_budget": 15.0,
+                   "true_length_at_end": 200.0, "true_return_at_end": 45.0}  # fmt: skip
+    assert "| pref | 0 | 400 | 100 / 3 | 100 / 9 | 200 / 15 | 200 / 45 |" in (out / "after_budget.md").read_text()
+    with pytest.raises(SystemExit):
+        after_budget.main([str(tmp_path / "archive"), "--env", "Y"])
+    assert "no preference run of Y" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        after_budget.main([str(tmp_path / "archive"), "--env", "X", "--window", "0"])
+    assert "--window must be a positive number of steps, got 0" in capsys.readouterr().err
