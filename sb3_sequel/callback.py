@@ -133,6 +133,8 @@ class PreferenceCallback(BaseCallback):
         self._training_ended = False
         #: the timestep of the last checkpoint (checkpoint_freq counts from it)
         self._checkpointed_at = 0
+        #: a checkpoint waits for the next rollout start (or the training's end): see _on_rollout_start
+        self._checkpoint_due = False
         self._resumed = False
         #: True until the run of resume_from is restored: nothing may be written over it before (see save())
         self._restore_pending = resume_from is not None
@@ -191,6 +193,13 @@ class PreferenceCallback(BaseCallback):
     def _on_step(self) -> bool:
         return True
 
+    def _on_rollout_start(self) -> None:
+        # A session ends (and a checkpoint falls due) at a rollout end, before the algorithm trains on that rollout;
+        # written now, the checkpoint's agent has trained on every step it counts, so a resumed run loses no update.
+        # Nothing else changes in between: the answers and the learner's state are what the session left.
+        if self._checkpoint_due and self.background.pending is None:
+            self.checkpoint()
+
     def _on_rollout_end(self) -> None:
         assert self.wrapper is not None and self.learner.buffer is not None
         if self.wrapper.true_episode_returns:
@@ -207,10 +216,12 @@ class PreferenceCallback(BaseCallback):
         if self.schedule.due(self.config.schedule, self.num_timesteps, n_segments, labels_left):
             if self.background.pending is not None:
                 self._join_background()
+            if self._checkpoint_due:  # the joined session's, before the new one changes the learner
+                self.checkpoint()
             self.run_session()
         every = self.config.schedule.checkpoint_every
         if every and self.background.pending is None and self.num_timesteps - self._checkpointed_at >= every:
-            self.checkpoint()  # between sessions, e.g. once the budget is spent (a session has written its own)
+            self._checkpoint_due = True  # between sessions, e.g. once the budget is spent (a session has its own)
 
     def _on_training_end(self) -> None:
         # RL Zoo calls this a second time from a `finally`: the second call must do nothing.
@@ -220,6 +231,8 @@ class PreferenceCallback(BaseCallback):
         if self.background.pending is not None:
             self._join_background()
         self.save()
+        if self._checkpoint_due:  # the agent has trained on its last rollout
+            self.checkpoint()
         self.learner.teacher.close()
 
     # -------------------------------------------------------------------------------------------------- session
@@ -315,7 +328,7 @@ class PreferenceCallback(BaseCallback):
             self.logger.record(f"preference/{key}", value)
         self.history.append(dict(stats))
         self.save()
-        self.checkpoint()
+        self._checkpoint_due = True  # written at the next rollout start (_on_rollout_start)
         if self.verbose:
             print(f"[sb3-sequel] {self.learner.summary(stats)}")
         return stats
@@ -361,7 +374,7 @@ class PreferenceCallback(BaseCallback):
         """Write a crash-safe checkpoint of the whole run into ``save_path/checkpoint`` (see :mod:`sb3_sequel.checkpoint`)."""
         if self.save_path is None or not self.learner.built or self._restore_pending:
             return None
-        self._checkpointed_at = self.num_timesteps
+        self._checkpointed_at, self._checkpoint_due = self.num_timesteps, False
         progress = self._progress()
         state = {"config": self.config.to_dict(), "progress": progress, **self.learner.state()}
         extra = {key: progress[key] for key in ("labels_used", "num_timesteps", "sessions")}

@@ -57,11 +57,11 @@ class ScheduleConfig:
         reward; the new reward takes over at the first rollout end ``background_lag`` timesteps after the session
         (waiting there if training is not done), so runs stay deterministic. The work deferred until after the
         training (SEQUEL's VAE fit and synthesis, which only the next session uses) may go on after the switch; the
-        session's statistics and checkpoint are written at the first rollout end after it is done (at the latest
-        when the next session starts or training ends). The first session trains in the foreground (no reward
-        exists before it) and the env pays its reward at once; its deferred work (SEQUEL's first VAE fit, 3× a
-        session's budget) goes to the background, except for an off-policy agent whose replay buffer is relabelled
-        (``relabel_buffer``): its first session stays in the foreground.
+        session's statistics are written at the first rollout end after it is done (at the latest when the next
+        session starts or training ends), its checkpoint at the rollout start after that. The first session trains
+        in the foreground (no reward exists before it) and the env pays its reward at once; its deferred work
+        (SEQUEL's first VAE fit, 3× a session's budget) goes to the background, except for an off-policy agent whose
+        replay buffer is relabelled (``relabel_buffer``): its first session stays in the foreground.
     :param background_lag: timesteps between a session and the switch to its reward model (None: half of
         ``feedback_freq``; must be at most ``feedback_freq``)
     :param background_worker: where the background training runs: ``"process"``, a worker forked from the agent's
@@ -73,7 +73,7 @@ class ScheduleConfig:
         pays a k-nearest-neighbour state-entropy reward (:mod:`sb3_sequel.exploration`) and no session runs; then an
         off-policy agent's critic is re-initialized and the first session starts (0: off)
     :param pretrain_k: the neighbour of the state-entropy estimate (PEBBLE: 5)
-    :param checkpoint_freq: a checkpoint (what ``train --resume`` continues from) is written at the first rollout end
+    :param checkpoint_freq: a checkpoint (what ``train --resume`` continues from) is written at the first rollout start
         at least this many timesteps after the last one, besides the one every session writes: a run killed after
         its label budget is spent (in the full tier, 400k of 1M steps) loses at most this many steps, not all since
         its last session. None: ``feedback_freq`` (while sessions come, they alone write them); 0: at sessions only.

@@ -140,9 +140,20 @@ def resumed_position(
     return position
 
 
+def resumed_history(progress: dict[str, Any], on_disk: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The sessions' statistics a resumed run continues: the checkpoint's, or ``progress.json``'s (``on_disk``) when
+    that holds the same sessions and more. A session's statistics are saved when it ends, its checkpoint only at the
+    next rollout start: a run killed in between keeps them (its answers are trained on again at the resume)."""
+    history = list(progress.get("history", []))
+    later = list((on_disk or {}).get("history", []))
+    same = [h.get("timesteps") for h in later[: len(history)]] == [h.get("timesteps") for h in history]
+    return later if len(later) > len(history) and same else history
+
+
 def restore(learner: Any, run_dir: str) -> tuple[dict[str, Any], dict[str, int]]:
     """Load the run saved in ``run_dir`` into a built :class:`~sb3_sequel.learner.PreferenceLearner`; returns the
-    checkpoint's progress and the position the run continues from (:func:`resumed_position`).
+    checkpoint's progress (its history: :func:`resumed_history`) and the position the run continues from
+    (:func:`resumed_position`).
 
     Every file is read and checked first (:func:`~sb3_sequel.checkpoint.read_run`): the learner changes only once
     all of them are fine. A fallback to the checkpoint's previous generation is said on stderr.
@@ -156,6 +167,7 @@ def restore(learner: Any, run_dir: str) -> tuple[dict[str, Any], dict[str, int]]
         print(f"sb3-sequel: {data.manifest['fallback']}", file=sys.stderr)
     progress = data.state["progress"]
     position = resumed_position(progress, data.progress, [data.dataset, data.holdout], learner.config.schedule)
+    progress = {**progress, "history": resumed_history(progress, data.progress)}
     learner.load_state(data.state, dataset=data.dataset, holdout=data.holdout, reward_model=data.reward_model,
                        vae=data.vae, progress=position, source=f"the checkpoint in {run_dir}")  # fmt: skip
     return progress, position

@@ -409,7 +409,7 @@ def test_load_agent_rebuilds_the_generation_it_read_even_when_the_manifest_moves
 
 @pytest.mark.parametrize("freq, last_at", [(None, 1280), (256, 1280), (0, 256)])
 def test_checkpoints_go_on_after_the_budget_is_spent_every_checkpoint_freq_steps(tmp_path, freq, last_at):
-    """One session at 256 spends the budget; then a checkpoint at the first rollout end ``checkpoint_freq`` (default
+    """One session at 256 spends the budget; then a checkpoint at the first rollout start ``checkpoint_freq`` (default
     ``feedback_freq``, 384) steps after the last one: a run killed late resumes near where it stopped."""
     from stable_baselines3 import PPO
 
@@ -430,3 +430,18 @@ def test_checkpoints_go_on_after_the_budget_is_spent_every_checkpoint_freq_steps
     assert manifest["num_timesteps"] == last_at and manifest["sessions"] == 1
     resumed = load_agent(run, PPO, _base_env())
     assert resumed.num_timesteps == last_at
+    # written at the next rollout start (the last at the training's end): the agent has trained on every rollout it
+    # counts, so a resumed run does all of the uninterrupted run's updates (one epoch per 256-step rollout)
+    assert resumed._n_updates == last_at // 256 == model._n_updates * last_at // 1280
+
+
+def test_a_resumed_history_keeps_the_sessions_that_ended_after_the_checkpoint():
+    from sb3_sequel.rundir import resumed_history
+
+    checkpoint = {"history": [{"timesteps": 256, "loss": 0.5}]}
+    later = {"history": [{"timesteps": 256, "loss": 0.5}, {"timesteps": 768, "loss": 0.4}]}
+    assert resumed_history(checkpoint, later) == later["history"]
+    assert resumed_history(checkpoint, None) == checkpoint["history"]  # no progress.json
+    assert resumed_history(later, checkpoint) == later["history"]  # progress.json older: the checkpoint's
+    foreign = {"history": [{"timesteps": 512}, {"timesteps": 768}]}  # not the same first session: not this run's
+    assert resumed_history(checkpoint, foreign) == checkpoint["history"]

@@ -475,14 +475,13 @@ def test_a_kill_at_any_rename_of_a_run_never_loses_or_silently_drops_a_completel
     assert (len(callback.dataset), len(callback.holdout), callback.labels_used) == (12, 4, 16)
 
     data_write = [f"{when} {name}" for name in DATA_FILES for when in ("before", "after")]
-    # a session writes its answers (D_l, then the held-out ones, then progress) before training the reward model,
-    # saves everything again after it, then checkpoints; the end of training saves once more
+    # a session writes its answers (D_l, then the held-out ones, then progress) before training the reward model and
+    # saves everything again after it; its checkpoint follows at the next rollout start (the last session's at the
+    # end of training, which saves once more first)
     session = [*data_write, "after reward_model.pt", *data_write]
-    expected = []
-    for number in (0, 1):
-        expected += session + [f"after checkpoint/{n}" for n in (f"state-{number:06d}.pt", f"agent-{number:06d}.zip")]
-        expected.append("after checkpoint/manifest.json")
-    expected += ["after reward_model.pt", *data_write]
+    checkpoint = [[f"after checkpoint/{n}" for n in (f"state-{k:06d}.pt", f"agent-{k:06d}.zip", "manifest.json")]
+                  for k in (0, 1)]  # fmt: skip
+    expected = [*session, *checkpoint[0], *session, "after reward_model.pt", *data_write, *checkpoint[1]]
     assert [label for label, _ in taken] == expected
 
     outcomes = []

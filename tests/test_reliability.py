@@ -40,7 +40,9 @@ def test_sigkill_after_the_second_session_then_resume(tmp_path):
     assert " 40/120 labels" in line
     proc.wait(timeout=30)
     manifest = read_manifest(os.path.join(run, "checkpoint"))
-    assert manifest["sessions"] >= 2
+    # session 2's checkpoint is written at the next rollout start, once PPO has trained on the rollout: the signal
+    # lands before it (the checkpoint is session 1's) or after it; the resume trains on the answers it had not seen
+    assert manifest["sessions"] in (1, 2)
     before = PreferenceDataset.load(os.path.join(run, "preferences"))
     asked_before = _sessions(run)["labels_used"]
     answered = before.arrays()
@@ -59,13 +61,16 @@ def test_sigkill_after_the_second_session_then_resume(tmp_path):
         np.testing.assert_array_equal(after.arrays()[key][: len(before)], answered[key])
         np.testing.assert_array_equal(held.arrays()[key][: len(held_before[key])], held_before[key])
     steps = [h["timesteps"] for h in progress["history"]]
-    assert steps == sorted(steps) and len(steps) == 6
+    # every session that ended has its statistics (a session 3 killed in its training has none; its answers count)
+    assert steps == sorted(steps) and len(steps) == 6 - (asked_before - 40) // 20
     # the schedule continued from where it stopped: sessions stay feedback_freq apart, timesteps never restart
     assert all(b - a >= 512 for a, b in zip(steps, steps[1:]))
     # killed mid-run: session 2 had asked 40 queries when it printed its line; at most session 3 (which stores its 20
     # answers before training, ≥ 256 steps and a PPO update later) began before the signal landed. The resumed
     # process asked the rest, so the budget was spent across the kill.
     assert asked_before in (40, 60)
+    recovered = sum(r["recovered_sessions"] for r in progress["recoveries"])
+    assert recovered == asked_before // 20 - manifest["sessions"]
 
 
 def _run(seed, tmp_path, name):

@@ -62,6 +62,21 @@ def agent_timesteps(path):
         return json.loads(archive.read("data"))["num_timesteps"]
 
 
+def wait_for_checkpoint(folder, sessions, timeout=60.0):
+    """Return as soon as the checkpoint in ``folder`` holds ``sessions`` sessions (polled: the run goes on meanwhile)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if read_manifest(str(folder))["sessions"] >= sessions:
+                return
+        except (FileNotFoundError, ValueError):  # none yet
+            pass
+        time.sleep(0.02)
+    raise AssertionError(f"no checkpoint of {sessions} sessions in {folder} after {timeout} s")
+
+
 def test_sigkill_after_the_second_session_then_resume(tmp_path):
     conf = tmp_path / "pendulum.yml"
     conf.write_text(yaml.safe_dump(CONF))
@@ -73,7 +88,8 @@ def test_sigkill_after_the_second_session_then_resume(tmp_path):
     output = []
     for line in proc.stdout:
         output.append(line)
-        if line.startswith("[sb3-sequel] session 2 "):  # printed once the session's checkpoint is on disk
+        if line.startswith("[sb3-sequel] session 2 "):  # its checkpoint follows at the next rollout start
+            wait_for_checkpoint(tmp_path / "logs" / "ppo" / "Pendulum-v1_1" / "preference" / "checkpoint", sessions=2)
             proc.send_signal(signal.SIGKILL)
             break
     proc.wait(timeout=30)
