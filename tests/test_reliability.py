@@ -451,7 +451,8 @@ def test_answers_saved_after_the_last_checkpoint_are_kept_and_counted_on_resume(
     ((recovery,),) = [resumed.recoveries]
     assert recovery["timesteps"] == recovery["published_at"] == 256 and recovery["labels_used"] == 40
     assert recovery["recovered_sessions"] == 1 and 0 < recovery["train_accuracy"] <= 1
-    assert [h["timesteps"] for h in resumed.history] == [256, 768] and resumed.history[-1]["sessions"] == 3
+    # session 2 ended (its statistics are in progress.json) before its checkpoint failed: they are kept
+    assert [h["timesteps"] for h in resumed.history] == [256, 512, 768] and resumed.history[-1]["sessions"] == 3
     with open(run / "progress.json") as f:
         assert json.load(f)["recoveries"] == [json.loads(json.dumps(recovery))]
     after = PreferenceDataset.load(run / "preferences")
