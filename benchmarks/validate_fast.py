@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> None:
     for key, label in SETTINGS.items():
         live = os.path.join(args.folder, key)
         for run in find_runs([live]):
-            archive_run(run.path, os.path.join(args.out, "archive", key, os.path.relpath(run.path, live)))
+            archive_run(run.path, archive_target(os.path.join(args.out, "archive", key), run, os.path.relpath(run.path, live)))
         for run in find_runs([os.path.join(args.out, "archive", key)]):
             if (key, run.env, run.seed) not in seen:
                 seen.add((key, run.env, run.seed))
@@ -173,6 +173,18 @@ def summarize_settings(rows: list[dict], column: str, seed: int = 0) -> list[str
         cells.append(f"{probability_of_improvement(x, y):.2f} [{low:.2f}, {high:.2f}]")
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
     return lines
+
+
+def archive_target(root: str, run, relpath: str) -> str:
+    """Where the live ``run`` is archived under ``root``: the folder that already holds its env and seed, else
+    ``relpath`` (RL Zoo's ``ppo/<env>_<n>``) when no other run is archived there, else ``relpath_seed<K>``. RL Zoo
+    numbers a log folder's runs afresh once its earlier runs are gone, so a new seed may get an archived seed's
+    folder name; it must not be copied over that seed's files."""
+    for old in find_runs([root]):
+        if (old.env, old.seed) == (run.env, run.seed):
+            return old.path
+    target = os.path.join(root, relpath)
+    return f"{target}_seed{run.seed}" if os.path.exists(target) else target
 
 
 def archive_run(run_dir: str, target: str) -> None:

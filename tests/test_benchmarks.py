@@ -171,6 +171,32 @@ def test_validate_fast_archives_its_runs_and_keeps_the_rows_of_runs_it_no_longer
         assert {(r["env"], r["seed"]) for r in csv.DictReader(f)} == {("Walker2d-v5", "0"), ("Hopper-v5", "1")}
 
 
+def test_validate_fast_archives_a_new_seed_beside_the_archived_run_whose_folder_name_it_got(tmp_path):
+    import validate_fast
+
+    archived = tmp_path / "out" / "archive" / "zoo" / "ppo" / "Hopper-v5_1"
+    _monitor_run(archived, "Hopper-v5", 0, [100.0] * 10)
+    seed0 = (archived / "0.monitor.csv").read_text()
+    live = tmp_path / "runs" / "zoo" / "ppo"
+    _monitor_run(live / "Hopper-v5_1", "Hopper-v5", 1, [300.0] * 10)  # RL Zoo numbered it 1: its folder was empty
+    _monitor_run(live / "Hopper-v5_2", "Hopper-v5", 2, [400.0] * 5)
+    validate_fast.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")])
+    assert (archived / "0.monitor.csv").read_text() == seed0  # seed 0's files are untouched
+    seed1 = tmp_path / "out" / "archive" / "zoo" / "ppo" / "Hopper-v5_1_seed1"
+    assert "300.0" in (seed1 / "0.monitor.csv").read_text()
+    assert "400.0" in (archived.parent / "Hopper-v5_2" / "0.monitor.csv").read_text()  # a free name is kept
+    # a run still going is archived again into the folder that holds it
+    _monitor_run(live.parent / "again" / "ppo" / "Hopper-v5_7", "Hopper-v5", 1, [350.0] * 11)
+    root = str(tmp_path / "out" / "archive" / "zoo")
+    (run,) = [r for r in validate_fast.find_runs([str(live.parent / "again")])]
+    assert validate_fast.archive_target(root, run, "ppo/Hopper-v5_7") == str(seed1)
+    import csv
+
+    with open(tmp_path / "out" / "validate.csv", newline="") as f:
+        assert sorted((r["seed"], r["return_0_100000"]) for r in csv.DictReader(f)) == [
+            ("0", "100.0"), ("1", "300.0"), ("2", "400.0")]  # fmt: skip
+
+
 def _monitor_run(run_dir, env, seed, returns, method="true"):
     """A run folder with its run info and one Monitor file: an episode of 100k steps per return."""
     import json
