@@ -1,7 +1,7 @@
 """What each preference run's agent did once the label budget was spent and its reward stopped changing.
 
     python benchmarks/after_budget.py benchmarks/results/full/archive --env Walker2d-v5 \\
-        --out benchmarks/results/full/learned_return/Walker2d-v5
+        --out benchmarks/results/full/after_budget/Walker2d-v5
 
 After the last feedback session (the one that spent the budget) the reward a run pays is frozen: from there on the
 agent trains on one fixed reward, as PPO on a frozen reward does (``benchmarks/frozen_reward.py``). This table says
