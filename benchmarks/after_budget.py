@@ -43,7 +43,7 @@ def window_means(steps: np.ndarray, values: dict[str, np.ndarray], at: float, wi
 
 def episodes(run) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(timesteps at each episode end, {"length", "return"} per episode) of a :class:`~sb3_sequel.plotting.Run`."""
-    rows = run._episodes()
+    rows = run.episodes()
     lengths = np.array([float(r["l"]) for r in rows])
     return np.cumsum(lengths), {"length": lengths, "return": np.array([float(r["r"]) for r in rows])}
 

@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
         for lo, hi in zip(edges[:-1], edges[1:]):
             sel = (t > lo) & (t <= hi)
             row[f"return_{int(lo):d}_{int(hi):d}"] = round(float(r[sel].mean()), 1) if sel.any() else ""
-        episodes = run._episodes()
+        episodes = run.episodes()
         row["wall_seconds_reached"] = round(max(float(e["t"]) for e in episodes), 1) if episodes else ""
         rows.append(row)
     found = {(r["settings"], r["env"], str(r["seed"])) for r in rows}

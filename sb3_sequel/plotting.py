@@ -43,7 +43,7 @@ class Run:
     seed: int | None
     info: dict[str, Any] = field(default_factory=dict)
 
-    def _episodes(self) -> list[dict[str, str]]:
+    def episodes(self) -> list[dict[str, str]]:
         """The Monitor rows of every ``*.monitor.csv`` of the run, in the order they ended (wall time)."""
         rows: list[dict[str, str]] = []
         for path in sorted(glob.glob(os.path.join(self.path, "*.monitor.csv"))):
@@ -57,7 +57,7 @@ class Run:
 
     def returns(self, smooth: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """(timesteps at each episode end, true episode return averaged over the last ``smooth`` episodes)."""
-        rows = self._episodes()
+        rows = self.episodes()
         if not rows:
             return np.zeros(0), np.zeros(0)
         steps = np.cumsum([float(r["l"]) for r in rows])
@@ -66,7 +66,7 @@ class Run:
     def successes(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(timesteps at each episode end, 1.0 where the episode's last step succeeded), or None when the Monitor
         did not record ``success`` (Meta-World) or ``is_success`` (Gymnasium-Robotics, SocialNav)."""
-        rows = self._episodes()
+        rows = self.episodes()
         key = next((k for k in ("success", "is_success") if rows and k in rows[0]), None)
         if key is None:
             return None
@@ -108,7 +108,7 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
     """
     info = run_info(run_dir) or {}
     run = Run(os.fspath(run_dir), str(info.get("env")), str(info.get("algo")), str(info.get("method")), info.get("seed"), info)
-    rows = run._episodes()
+    rows = run.episodes()
     returns = np.array([float(r["r"]) for r in rows])
     out: dict[str, Any] = {"episodes": len(rows), "final_return": None, "best_return": None, "final_success": None}
     if len(returns):

@@ -217,6 +217,8 @@ def test_summarize_reads_final_and_best_return_from_the_monitor_files(tmp_path):
     (tmp_path / "run_info.json").write_text(json.dumps({"env": "X", "algo": "ppo", "seed": 0, "method": "true"}))
     summary = plotting.summarize(tmp_path, last=2)
     assert summary["episodes"] == 8
+    episodes = plotting.Run(str(tmp_path), "X", "ppo", "true", 0).episodes()  # both files' rows, in the order they ended
+    assert [float(e["r"]) for e in episodes] == [0, 10, 20, 30, 40, 50, 5, 5]
     assert summary["final_return"] == 5.0  # the last two episodes
     assert summary["best_return"] == 45.0  # episodes 4 and 5
     assert summary["labels_used"] is None and summary["final_accuracy"] is None
