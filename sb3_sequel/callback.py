@@ -242,9 +242,11 @@ class PreferenceCallback(BaseCallback):
         learner = self.learner
         session = learner.open_session(self.num_timesteps)
         learner.query(session)
-        learner.augment(session)
         self.schedule.advance(self.config.schedule, self.num_timesteps)
-        self._save_dataset()  # the answers are on disk before any training starts
+        # the answers are on disk before anything else runs: the augmentation (SEQUEL's synthesis with the paper's
+        # judge) and the training can take long, and a kill there must not lose what the teacher said
+        self._save_dataset()
+        learner.augment(session)
         model = learner.reward_model
         assert model is not None
         # The first session trains here (no reward exists yet); only the work deferred until after its training
@@ -375,6 +377,8 @@ class PreferenceCallback(BaseCallback):
         if self.save_path is None or not self.learner.built or self._restore_pending:
             return None
         self._checkpointed_at, self._checkpoint_due = self.num_timesteps, False
+        if not os.path.exists(os.path.join(self.save_path, "preferences.json")):
+            self._save_dataset()  # before the first session (pre-training): the empty D_l a resume reads
         progress = self._progress()
         state = {"config": self.config.to_dict(), "progress": progress, **self.learner.state()}
         extra = {key: progress[key] for key in ("labels_used", "num_timesteps", "sessions")}

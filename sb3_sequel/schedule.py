@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import multiprocessing
 import os
+import signal
 import sys
 import threading
 import time
@@ -271,6 +272,9 @@ def _worker_main(stages: list[Stage], sender: Any) -> None:
     hooks (its open files, loggers and servers are the agent's)."""
     code = 0
     try:
+        # Ctrl-C in a terminal reaches the whole process group: the interrupt is the agent's to handle (RL Zoo then
+        # ends training, which joins this session and saves it), so the worker finishes its session
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         torch.set_num_threads(1)  # the agent has the other core; a forked OpenMP pool of several threads would hang
         for stage in stages:
             try:

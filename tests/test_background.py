@@ -1,6 +1,7 @@
 """The background training: a forked worker process gives the thread's numbers, fails loudly, loses no answer."""
 
 import os
+import signal
 import sys
 import time
 
@@ -145,6 +146,32 @@ def test_the_reward_is_joined_first_and_the_later_stage_goes_on(worker, tmp_path
     cause = info.value.__cause__  # the exception itself from the thread, its traceback from the process
     assert isinstance(cause, ZeroDivisionError) if worker == "thread" else "ZeroDivisionError" in str(cause)
     assert background.pending is None
+
+
+@linux_only
+def test_a_ctrl_c_that_reaches_the_worker_leaves_it_to_finish_its_session(tmp_path):
+    # a terminal's Ctrl-C goes to the whole process group; the agent handles it (RL Zoo's training end joins the
+    # session and saves it), so the worker must not die of it with the session's training half done
+    flag, started = tmp_path / "go", tmp_path / "started"
+
+    def reward():
+        started.touch()
+        while not flag.exists():
+            time.sleep(0.01)
+        return {"loss": 0.25}
+
+    background = BackgroundTraining("process")
+    session = Session(index=0, timestep=0, started=0.0, pool=None, n_queries=0)  # type: ignore[arg-type]
+    background.start(session, [Stage(reward)], 0)
+    process = background.pending.process[0]
+    deadline = time.time() + 30
+    while not started.exists() and time.time() < deadline:  # the worker is inside the stage
+        time.sleep(0.01)
+    os.kill(process.pid, signal.SIGINT)
+    time.sleep(0.2)
+    assert process.is_alive()
+    flag.touch()
+    assert background.join()[1]["loss"] == 0.25
 
 
 def test_where_the_background_runs_is_checked(monkeypatch):

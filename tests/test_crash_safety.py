@@ -14,12 +14,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import sb3_sequel
 import sb3_sequel.utils as utils_module
 from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper
-from sb3_sequel.checkpoint import read_manifest, read_run, write_checkpoint
+from sb3_sequel.checkpoint import load_agent, read_manifest, read_run, write_checkpoint
+from sb3_sequel.learner import PreferenceLearner
 from sb3_sequel.utils import atomic_write_bytes, safe_torch_load
 from sb3_sequel.vae import SegmentVAE
 
@@ -395,7 +397,7 @@ def _pendulum_agent():
     )
 
 
-def _small_callback(save_path):
+def _small_callback(save_path, **settings):
     # two sessions of 8 queries (at 128 and 256 steps), a quarter of the answers held out: 6 + 2, then 12 + 4
     return PreferenceCallback(
         "mistake",
@@ -413,6 +415,7 @@ def _small_callback(save_path):
         max_reward_steps=3,
         background_training=False,
         verbose=0,
+        **settings,
     )
 
 
@@ -531,6 +534,54 @@ def test_a_kill_at_any_rename_of_a_run_never_loses_or_silently_drops_a_completel
     # completed saves or is refused because one dataset's halves disagree (killed between its npz and its json)
     first, later = ["no checkpoint"] * 23 + ["loaded 6+2"] * 2, ["loaded 12+4"] * (len(taken) - 31)
     assert outcomes == first + ["refused preferences"] * 2 + ["loaded 12+2"] * 2 + ["refused holdout"] * 2 + later
+
+
+def test_a_session_that_fails_in_its_augmentation_has_already_written_its_answers(tmp_path, monkeypatch):
+    # SEQUEL's synthesis with the paper's judge runs between the answers and the training; a kill or an error there
+    # must find the answers on disk (before, they were written after the augmentation)
+    run, calls = tmp_path / "run", []
+    real_augment = PreferenceLearner.augment
+
+    def augment(self, session):
+        calls.append(len(self.dataset))
+        if len(calls) == 2:
+            raise RuntimeError("injected: the augmentation of session 2 failed")
+        return real_augment(self, session)
+
+    monkeypatch.setattr(PreferenceLearner, "augment", augment)
+    with pytest.raises(RuntimeError, match="injected: the augmentation of session 2"):
+        _pendulum_agent().learn(256, callback=_small_callback(str(run)))
+    assert calls == [6, 12]  # session 2's answers were in D_l when its augmentation started
+    on_disk = {stem: _arrays(run / f"{stem}.npz") for stem in DATA}
+    assert (len(on_disk["preferences"]["labels"]), len(on_disk["holdout"]["labels"])) == (12, 4)
+    assert (_json_count(run / "preferences.json"), _json_count(run / "holdout.json")) == (12, 4)
+    with open(run / "progress.json") as f:
+        progress = json.load(f)
+    assert (progress["labels_used"], progress["next_session_at"]) == (16, 384)  # counted and the schedule advanced
+
+
+def test_a_run_killed_before_its_first_session_resumes_from_its_pretraining_checkpoint(tmp_path):
+    # PEBBLE's pre-training (512 steps) outlasts checkpoint_freq (128): the checkpoints before any answer must resume
+    # (before, they lacked the answers' files and the resume failed on preferences.json)
+    run = tmp_path / "run"
+
+    class Kill(BaseCallback):
+        def _on_step(self):
+            if self.num_timesteps >= 300:
+                raise KeyboardInterrupt  # SB3 calls no training end: what a SIGKILL leaves
+            return True
+
+    settings = dict(pretrain_steps=512, checkpoint_freq=128)
+    with pytest.raises(KeyboardInterrupt):
+        _pendulum_agent().learn(1000, callback=CallbackList([_small_callback(str(run), **settings), Kill()]))
+    assert read_manifest(str(run / "checkpoint"))["num_timesteps"] == 256
+    assert _json_count(run / "preferences.json") == 0
+    venv = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model, callback = load_agent(run, PPO, venv, device="cpu"), PreferenceCallback.load(run)
+    model.learn(768 - model.num_timesteps, callback=callback, reset_num_timesteps=False)
+    # pre-training went on to 512 steps, then both sessions ran (at 512 and 640): the whole budget, one history each
+    assert (model.num_timesteps, callback.labels_used, len(callback.history)) == (768, 16, 2)
+    assert [h["timesteps"] for h in callback.history] == [512, 640]
 
 
 # what is on disk after the write of session 2's answers failed at the rename of each data file:
