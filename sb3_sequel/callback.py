@@ -185,7 +185,8 @@ class PreferenceCallback(BaseCallback):
         if self.resume_from is not None and not self._resumed:
             self._restore(self.resume_from)
         pretrain = self.config.schedule.pretrain_steps
-        if self.num_timesteps < pretrain and learner.labels_used == 0:  # PEBBLE's unsupervised phase first
+        # the agent's clock: the callback's own is set at the first step (a resumed run's is past the pre-training)
+        if self.model.num_timesteps < pretrain and learner.labels_used == 0:  # PEBBLE's unsupervised phase first
             wrapper.exploration = StateEntropyReward(fl.obs_dim, self.config.schedule.pretrain_k)
             self.schedule.next_session_at = max(self.schedule.next_session_at, pretrain)
         self._training_ended = False

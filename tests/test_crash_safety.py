@@ -399,24 +399,10 @@ def _pendulum_agent():
 
 def _small_callback(save_path, **settings):
     # two sessions of 8 queries (at 128 and 256 steps), a quarter of the answers held out: 6 + 2, then 12 + 4
-    return PreferenceCallback(
-        "mistake",
-        max_feedback=16,
-        queries_per_session=8,
-        feedback_freq=128,
-        segment_length=10,
-        hidden_sizes=[8],
-        eval_queries=0,
-        min_segments=4,
-        holdout_fraction=0.25,
-        buffer_capacity=64,
-        save_path=save_path,
-        seed=0,
-        max_reward_steps=3,
-        background_training=False,
-        verbose=0,
-        **settings,
-    )
+    defaults = dict(max_feedback=16, queries_per_session=8, feedback_freq=128, segment_length=10, hidden_sizes=[8],
+                    eval_queries=0, min_segments=4, holdout_fraction=0.25, buffer_capacity=64, save_path=save_path,
+                    seed=0, max_reward_steps=3, background_training=False, verbose=0)  # fmt: skip
+    return PreferenceCallback("mistake", **{**defaults, **settings})
 
 
 def _arrays(path):
@@ -560,20 +546,26 @@ def test_a_session_that_fails_in_its_augmentation_has_already_written_its_answer
     assert (progress["labels_used"], progress["next_session_at"]) == (16, 384)  # counted and the schedule advanced
 
 
+class _KillAt(BaseCallback):
+    """Stops training at ``timestep`` with an exception: SB3 then calls no training end, as after a SIGKILL."""
+
+    def __init__(self, timestep):
+        super().__init__()
+        self.timestep = timestep
+
+    def _on_step(self):
+        if self.num_timesteps >= self.timestep:
+            raise KeyboardInterrupt
+        return True
+
+
 def test_a_run_killed_before_its_first_session_resumes_from_its_pretraining_checkpoint(tmp_path):
     # PEBBLE's pre-training (512 steps) outlasts checkpoint_freq (128): the checkpoints before any answer must resume
     # (before, they lacked the answers' files and the resume failed on preferences.json)
     run = tmp_path / "run"
-
-    class Kill(BaseCallback):
-        def _on_step(self):
-            if self.num_timesteps >= 300:
-                raise KeyboardInterrupt  # SB3 calls no training end: what a SIGKILL leaves
-            return True
-
     settings = dict(pretrain_steps=512, checkpoint_freq=128)
     with pytest.raises(KeyboardInterrupt):
-        _pendulum_agent().learn(1000, callback=CallbackList([_small_callback(str(run), **settings), Kill()]))
+        _pendulum_agent().learn(1000, callback=CallbackList([_small_callback(str(run), **settings), _KillAt(300)]))
     assert read_manifest(str(run / "checkpoint"))["num_timesteps"] == 256
     assert _json_count(run / "preferences.json") == 0
     venv = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
@@ -582,6 +574,25 @@ def test_a_run_killed_before_its_first_session_resumes_from_its_pretraining_chec
     # pre-training went on to 512 steps, then both sessions ran (at 512 and 640): the whole budget, one history each
     assert (model.num_timesteps, callback.labels_used, len(callback.history)) == (768, 16, 2)
     assert [h["timesteps"] for h in callback.history] == [512, 640]
+
+
+def test_a_run_resumed_after_its_pretraining_does_not_explore_or_reset_its_critic_again(tmp_path):
+    # pre-training ends at 256 steps with too few segments for a session (min_segments 40): a checkpoint at 384
+    # holds no answer, yet the resumed run is past its pre-training (before, the callback's clock, still 0 when it
+    # was set up, paid the state-entropy reward for another rollout and ended the pre-training a second time: an
+    # off-policy critic was reset again)
+    run = tmp_path / "run"
+    settings = dict(pretrain_steps=256, checkpoint_freq=128, min_segments=40)
+    first = _small_callback(str(run), **settings)
+    with pytest.raises(KeyboardInterrupt):
+        _pendulum_agent().learn(1000, callback=CallbackList([first, _KillAt(400)]))
+    assert first.pretraining is not None and first.pretraining["pretrain_steps"] == 256 and first.labels_used == 0
+    assert read_manifest(str(run / "checkpoint"))["num_timesteps"] == 384
+    venv = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model, callback = load_agent(run, PPO, venv, device="cpu"), PreferenceCallback.load(run)
+    model.learn(640 - model.num_timesteps, callback=callback, reset_num_timesteps=False)
+    assert venv.exploration is None and callback.pretraining is None  # no second end of pre-training
+    assert callback.labels_used > 0  # the sessions came once there were segments enough
 
 
 # what is on disk after the write of session 2's answers failed at the rename of each data file:
