@@ -25,6 +25,7 @@ from sb3_sequel.segments import Segments
 from sb3_sequel.teachers import HumanTeacher
 from sb3_sequel.teachers.human import answered_dataset, label_main
 from sb3_sequel.web import ClipWorker, LabelServer, LabelStore, create_app
+from sb3_sequel.web.store import Session
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -471,8 +472,40 @@ def test_timeout_drops_unanswered_queries(tmp_path: Path, queries) -> None:
         np.testing.assert_array_equal(out["labels"], [np.nan, 1.0, np.nan])
         closed = json.loads((tmp_path / "human" / "session_0000" / "closed.json").read_text())
         assert closed["reason"] == "timeout"
-        assert client.answer(0, 0, "left") == 404  # the session is over: nothing is served any more
+        assert client.answer(0, 0, "left") == 409  # the session is over: the page is told it closed
         assert client.json("GET", "/api/query")[1]["done"] is True
+    finally:
+        teacher.close()
+
+
+def test_an_answer_arriving_as_the_session_times_out_is_in_the_labels_or_refused(tmp_path: Path, queries, monkeypatch) -> None:
+    # a POST in the moment between the timeout and the close: before, the labels were read outside the store's lock,
+    # so an answer acknowledged ("saved") right after the read was on disk but never reached D_l
+    seg0, seg1 = queries
+    real_labels, late = Session.labels, {}
+
+    def labels(session):
+        out = real_labels(session)
+        if "status" not in late:  # the late POST, on the server's side, while the labels are being read
+            client = Client(teacher.server.port)
+            poster = threading.Thread(target=lambda: late.update(status=client.answer(0, 0, "left")), daemon=True)
+            poster.start()
+            poster.join(timeout=1.0)  # answered at once when nothing holds the lock; else it waits for the close
+            late["thread"] = poster
+        return out
+
+    monkeypatch.setattr(Session, "labels", labels)
+    teacher, thread, out = start_teacher(tmp_path, seg0[:2], seg1[:2], timeout=0.5)
+    try:
+        thread.join(timeout=30)
+        late["thread"].join(timeout=30)
+        assert "error" not in out, out.get("error")
+        assert late["status"] == 409  # refused as closed: nothing was acknowledged that the labels lack
+        np.testing.assert_array_equal(out["labels"], [np.nan, np.nan])
+        answers = tmp_path / "human" / "session_0000" / "answers.jsonl"
+        assert not answers.exists() or answers.read_text() == ""
+        closed = json.loads((tmp_path / "human" / "session_0000" / "closed.json").read_text())
+        assert (closed["reason"], closed["answered"]) == ("timeout", 0)
     finally:
         teacher.close()
 

@@ -183,8 +183,9 @@ class HumanTeacher(Teacher):
         if self.verbose:
             _print(f"{session.name}: {len(session.pending())} queries waiting at {url}")
         complete = self.store.wait(session, self.timeout)
-        labels = session.labels()
-        self.store.close_session(session, "complete" if complete else "timeout")
+        # read with the close, under the store's lock: an answer that arrives after the timeout is in the labels
+        # (the page said "saved") or refused (409), never saved and left out
+        labels = self.store.close_session(session, "complete" if complete else "timeout")
         self.store.serving = set()
         if self.verbose:
             skipped = int(np.isnan(labels).sum())

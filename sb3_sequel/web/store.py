@@ -294,15 +294,19 @@ class LabelStore:
                     return session
         return None
 
-    def close_session(self, session: Session, reason: str) -> None:
-        """Mark a session as consumed: its unanswered queries stop being pending."""
+    def close_session(self, session: Session, reason: str) -> np.ndarray:
+        """Mark a session as consumed (its unanswered queries stop being pending) and return its labels
+        (:meth:`Session.labels`), read under the same lock: every answer the server acknowledged before the close is
+        in them, and every answer after it is refused (409)."""
         with self.cond:
+            labels = session.labels()
             session.closed = {"reason": reason, "time": time.time(), "answered": len(session.answers)}
             atomic_write_json(session.path / "closed.json", session.closed)
             writer = self._writers.pop(session.index, None)
             if writer is not None:
                 writer.close()
             self.cond.notify_all()
+            return labels
 
     # ------------------------------------------------------------------------------------------------ queries
     def pending(self) -> list[tuple[Session, int]]:
@@ -335,12 +339,12 @@ class LabelStore:
             raise AnswerRejected(422, f"choice must be one of {sorted(CHOICES)}, got {choice!r}")
         with self.cond:
             session = self.sessions.get(session_index)
+            if session is not None and session.closed is not None:  # it was served: the person is told it closed
+                raise AnswerRejected(409, f"session {session_index} is closed (reason: {session.closed.get('reason')})")
             if session is None or (self.serving is not None and session_index not in self.serving):
                 raise AnswerRejected(404, f"no session {session_index} is being labeled")
             if not 0 <= query < session.n_queries:
                 raise AnswerRejected(404, f"session {session_index} has no query {query} (it has {session.n_queries})")
-            if session.closed is not None:
-                raise AnswerRejected(409, f"session {session_index} is closed (reason: {session.closed.get('reason')})")
             if query in session.answers:
                 raise AnswerRejected(409, f"query {query} of session {session_index} is already answered")
             label = CHOICES[choice]
