@@ -521,6 +521,7 @@ class PreferenceLearner:
         pairs, syn, confidence = cast(tuple[PairTensors, dict[str, float], np.ndarray], synthesize(
             self.vae, model, seg0.features(), seg0.mask, seg1.features(), seg1.mask, labels, tau,
             self.config.augmentation.delta, generator=self.torch_generator, return_confidence=True,
+            judged=(self.margin, self.segment_length) if self.margin else None,
         ))  # fmt: skip
         self.synthesized.add(pairs)
         self.synthesized.last_stats = syn

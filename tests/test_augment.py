@@ -207,6 +207,40 @@ def test_a_confidence_of_exactly_tau_is_not_below_it(block):
     assert len(none) == 0 and stats["synthesized_below_tau"] == 0.0 and stats["synthesized_per_query"] == 0.0
 
 
+class _MarginLineVAE(_LineVAE):
+    """As :class:`_LineVAE`, stored with a crop margin of 1 on each side of 3 judged steps: step t holds z + 10·t."""
+
+    def decode(self, z):
+        z = torch.as_tensor(z, dtype=torch.float32)
+        return (z.view(-1, 1, 1) + 10.0 * torch.arange(5.0).view(1, 5, 1)).clone(), torch.ones(z.shape[0], 5)
+
+
+class _WindowModel(_KnownModel):
+    """:class:`_KnownModel` on the judged window of :class:`_MarginLineVAE`'s segments (its first step holds ζ + 10)."""
+
+    def __init__(self):
+        self.lengths = []
+
+    def preference_probs(self, f0, m0, f1, m1):
+        self.lengths.append((f0.shape[1], m0.shape[1], f1.shape[1], m1.shape[1]))
+        return super().preference_probs(f0 - 10.0, m0, f1 - 10.0, m1)
+
+
+def test_the_judge_sees_the_judged_window_of_segments_stored_with_a_crop_margin():
+    # stored l + 2w = 5 steps, judged the central l = 3 (w = 1): the judge sums over those, as training does
+    f0, f1, m = np.zeros((1, 5, 1), np.float32), np.ones((1, 5, 1), np.float32), np.ones((1, 5), np.float32)
+    judge = _WindowModel()
+    pairs, stats = synthesize(_MarginLineVAE(), judge, f0, m, f1, m, [1.0], tau=0.9, delta=0.025, judged=(1, 3))
+    assert set(judge.lengths) == {(3, 3, 3, 3)}
+    assert stats["synthesized_pairs"] == 5  # as _KnownModel on the whole of unmargined segments: ζ = 0.025 … 0.125
+    assert tuple(pairs.f0.shape) == (5, 5, 1) and tuple(pairs.m0.shape) == (5, 5)  # stored whole, to be cropped
+    np.testing.assert_allclose(pairs.f0[:, 0, 0].numpy(), [0.025, 0.05, 0.075, 0.1, 0.125], atol=1e-6)
+    # judged on all 5 steps (the margin's first step holds ζ, not ζ + 10), the walk would never stop
+    judge = _WindowModel()
+    whole, _ = synthesize(_MarginLineVAE(), judge, f0, m, f1, m, [1.0], tau=0.9, delta=0.025)
+    assert set(judge.lengths) == {(5, 5, 5, 5)} and len(whole) == 19
+
+
 def test_interpolation_stores_pairs_up_to_the_first_below_tau_in_the_labels_direction():
     f0 = np.zeros((3, 3, 1), np.float32)
     f1 = np.ones((3, 3, 1), np.float32)

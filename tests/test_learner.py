@@ -34,6 +34,27 @@ SETTINGS = dict(
 )  # fmt: skip
 
 
+def test_sequel_with_a_crop_margin_has_its_synthesis_judged_on_the_judged_steps(monkeypatch):
+    import sb3_sequel.learner as learner_module
+
+    seen, real = [], learner_module.synthesize
+
+    def spy(vae, model, f0, m0, f1, m1, *args, **kwargs):
+        seen.append((f0.shape[1], kwargs.get("judged")))
+        return real(vae, model, f0, m0, f1, m1, *args, **kwargs)
+
+    monkeypatch.setattr(learner_module, "synthesize", spy)
+    rng = np.random.default_rng(0)
+    settings = {**SETTINGS, "max_feedback": 100, "vae_max_error": 1e9, "vae_max_steps": 5, "vae_epochs": 1}
+    for crop, expected in ((True, (20, (5, 10))), (False, (10, None))):
+        seen.clear()
+        learner = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, augmentation="sequel", temporal_crop=crop, **settings)
+        for timestep in (1000, 2000):
+            learner.add_segments(_segments(rng, 120, learner.stored_length))
+            stats = learner.run_session(timestep=timestep)
+        assert stats["synthesized_pairs"] > 0 and seen == [expected] * len(seen) and seen, crop
+
+
 def test_a_learner_driven_by_hand_with_numpy_segments_learns_the_reward():
     rng = np.random.default_rng(0)
     learner = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, augmentation="surf", **SETTINGS)

@@ -63,6 +63,7 @@ def synthesize(
     block: int = 4,
     return_confidence: bool = False,
     keep_stopping_pair: bool = True,
+    judged: tuple[int, int] | None = None,
 ) -> tuple[PairTensors, dict[str, float]] | tuple[PairTensors, dict[str, float], np.ndarray]:
     """Synthesize the interpolated queries of a session's new labeled queries.
 
@@ -74,6 +75,9 @@ def synthesize(
         more often, at one pair fewer per query; see the README's SEQUEL section)
     :param return_confidence: also return each stored pair's confidence in its label's direction (the last pair of
         each query is the one below τ, unless the walk reached ζ < 0.5 confidently)
+    :param judged: (first step, number of steps) of the window the teacher judged, where segments are stored with a
+        crop margin on each side: the judge's P[σ̂0 ≻ σ̂1] sums the reward over those steps, as the training and
+        SURF's pseudo-labels do (None: every step); the stored pairs keep their whole length
     :return: the synthesized pairs (soft decoded masks) and statistics for logging (``synthesized_below_tau``: the
         share of stored pairs whose confidence is below τ)
     """
@@ -106,7 +110,8 @@ def synthesize(
         zi0 = ((1 - zeta) * a + zeta * b).reshape(len(active) * len(steps), -1)  # Eq. 6
         zi1 = ((1 - zeta) * b + zeta * a).reshape(len(active) * len(steps), -1)  # Eq. 7
         decoded = _decode(vae, zi0, zi1, chunk)
-        p1 = model.preference_probs(*decoded).mean(0).reshape(len(active), len(steps))
+        window = decoded if judged is None else _window(decoded, *judged)
+        p1 = model.preference_probs(*window).mean(0).reshape(len(active), len(steps))
         confidence[active[:, None], steps[None, :]] = np.where(y[active, None] == 1.0, p1, 1.0 - p1)
         parts.append((np.repeat(active, len(steps)), np.tile(steps, len(active)), decoded))
         active = active[~(confidence[active][:, steps] < tau).any(axis=1)]
@@ -126,6 +131,12 @@ def synthesize(
         "synthesized_below_tau": float((kept_confidence < tau).mean()) if len(kept_confidence) else 0.0,
     }
     return (pairs, stats, kept_confidence) if return_confidence else (pairs, stats)
+
+
+def _window(decoded: tuple[torch.Tensor, ...], first: int, length: int) -> tuple[torch.Tensor, ...]:
+    """Steps ``first`` … ``first + length − 1`` of decoded (features, mask, features, mask)."""
+    steps = slice(first, first + length)
+    return tuple(t[:, steps] for t in decoded)
 
 
 def _decode(
