@@ -384,20 +384,24 @@ class PreferenceDataset:
         """Write ``path.npz`` and ``path.json`` (``path`` with or without suffix) atomically.
 
         Files this object wrote or loaded are replaced silently (the callback saves after every session). Anything
-        else already at ``path`` is checked first: a readable dataset is replaced, but files that are not one
-        (truncated, corrupted, foreign, or only one of the two) raise ValueError unless ``overwrite=True``.
+        else already at ``path`` raises ValueError unless ``overwrite=True``: another dataset (it may be the only
+        copy of someone's answers), or files that are not one (truncated, corrupted, foreign, or one of the two).
         """
         base = _base(path)
         key = os.path.abspath(base)
         signature = self._signature(base)
         if not overwrite and signature != (None, None) and self._known_files.get(key) != signature:
             try:
-                PreferenceDataset.load(base)
+                there = PreferenceDataset.load(base)
             except (ValueError, OSError) as exc:
                 raise ValueError(
                     f"refusing to overwrite {base}.npz/.json: the files there are not a readable preference dataset "
                     f"({exc}); move them away or pass overwrite=True"
                 ) from exc
+            raise ValueError(
+                f"refusing to overwrite {base}.npz/.json: it holds another preference dataset ({len(there)} queries) "
+                "that this one did not write or load; choose another path, or pass overwrite=True to replace it"
+            )
         buf = io.BytesIO()
         np.savez(buf, **self.arrays())  # type: ignore[arg-type]  # numpy stubs read ** as allow_pickle
         atomic_write_bytes(base + ".npz", buf.getvalue())
@@ -446,8 +450,10 @@ class PreferenceDataset:
         return ds
 
     # ------------------------------------------------------------------------------------------------ export
-    def export(self, path: str | os.PathLike, format: str | None = None) -> str:
+    def export(self, path: str | os.PathLike, format: str | None = None, overwrite: bool = False) -> str:
         """Write the queries for other tools; returns the path written. ``format`` defaults to ``path``'s suffix.
+        An existing file at ``path`` is a ValueError unless ``overwrite=True``, and a dataset's own ``.npz`` or
+        ``.json`` (this one's or another's) is never written over.
 
         - ``csv``: one row per query, no segments: ``query`` (index into the arrays), ``label``, ``preferred``
           (``seg0``, ``seg1`` or ``equal``), ``teacher``, ``timestep``, ``session``, ``time`` (unix seconds),
@@ -463,6 +469,11 @@ class PreferenceDataset:
         if format is None:
             format = os.path.splitext(path)[1].lstrip(".").lower()
         check_choice("format", format, EXPORT_FORMATS)
+        stem, suffix = os.path.splitext(path)
+        if suffix in (".npz", ".json") and all(os.path.exists(stem + s) for s in (".npz", ".json")):
+            raise ValueError(f"refusing to export over {path}: it is half of the preference dataset {stem}")
+        if os.path.exists(path) and not overwrite:
+            raise ValueError(f"refusing to overwrite {path}: it exists; choose another path, or pass overwrite=True")
         a = self.arrays()
         teachers = self.query_teachers()
         if format == "csv":

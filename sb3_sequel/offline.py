@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 from sb3_sequel.augment.registry import AUGMENTATIONS
 from sb3_sequel.dataset import EXPORT_FORMATS, PreferenceDataset
+from sb3_sequel.dataset import _base as _dataset_base
 from sb3_sequel.utils import atomic_write_json, check_choice, check_range
 
 if TYPE_CHECKING:
@@ -307,7 +308,9 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("merge", help="merge datasets (same segment length and spaces) into one")
     p.add_argument("out", metavar="OUT", help="the merged dataset to write")
     p.add_argument("datasets", metavar="DATASET", nargs="+")
-    p.add_argument("--overwrite", action="store_true", help="replace OUT even if it is not a readable dataset")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace what is at OUT (another dataset, or files that are not one); one of the DATASETs "
+                        "may be OUT itself then")  # fmt: skip
     p = sub.add_parser("split", help="write a seeded train / held-out split")
     p.add_argument("dataset", metavar="DATASET")
     p.add_argument("--holdout", type=float, default=0.2, help="held-out fraction (default: %(default)s)")
@@ -318,6 +321,7 @@ def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", metavar="DATASET")
     p.add_argument("out", metavar="OUT", help="output file, .csv or .jsonl")
     p.add_argument("--format", choices=EXPORT_FORMATS, default=None, help="default: from OUT's suffix")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT (never a dataset's own files)")
 
 
 def run_dataset(args: argparse.Namespace) -> int:
@@ -335,12 +339,19 @@ def run_dataset(args: argparse.Namespace) -> int:
             merged.save(args.out, overwrite=args.overwrite)
             print(f"wrote {len(merged)} queries from {len(args.datasets)} datasets to {args.out}")
         elif args.action == "split":
+            named = {"DATASET": args.dataset, "--train": args.train, "--heldout": args.heldout}
+            bases = [os.path.abspath(_dataset_base(p)) for p in named.values()]
+            if len(set(bases)) < 3:  # writing one part over the input or the other part loses answers
+                raise ValueError(f"split needs three different paths, got {named}")
             train, held = PreferenceDataset.load(args.dataset).split(args.holdout, args.seed)
+            for out in (args.train, args.heldout):  # neither part is written while the other would be refused
+                if os.path.exists(_dataset_base(out) + ".npz") or os.path.exists(_dataset_base(out) + ".json"):
+                    raise ValueError(f"refusing to overwrite {out}: it exists; move it away or choose another path")
             train.save(args.train)
             held.save(args.heldout)
             print(f"wrote {len(train)} training queries to {args.train} and {len(held)} held-out queries to {args.heldout}")
         else:
-            path = PreferenceDataset.load(args.dataset).export(args.out, args.format)
+            path = PreferenceDataset.load(args.dataset).export(args.out, args.format, overwrite=args.overwrite)
             print(f"wrote {path}")
     except (ValueError, FileNotFoundError) as exc:
         return _error("dataset", exc)

@@ -135,7 +135,7 @@ def test_segment_longer_than_the_episode_limit_is_refused():
         ({"holdout_fraction": 1.0}, "holdout_fraction"),
         ({"seed": -1}, r"^seed must be in \[0, "),
         ({"save_path": 123}, r"^save_path must be a folder \(str or path\), 'auto' or None, got 123"),
-        ({"teacher": {"bogus": 1}}, r"^teacher has no setting 'bogus'; a dict may set: preset, beta"),
+        ({"teacher": {"bogus": 1}}, r"^teacher has no setting 'bogus'; a ScriptedTeacher may set: preset, beta"),
         ({"reward_lr": float("inf")}, r"^reward_lr must be a finite number, got inf"),
         ({"lambda_u": float("inf")}, r"^lambda_u must be a finite number, got inf"),
         ({"lambda_u": -0.5}, r"^lambda_u must be in \[0.0, inf\), got -0.5"),

@@ -424,14 +424,18 @@ def test_half_a_dataset_or_a_foreign_file_is_not_overwritten(tmp_path):
         make_dataset(2).save(tmp_path / "prefs")
 
 
-def test_saving_again_replaces_own_and_readable_files(tmp_path):
+def test_saving_again_replaces_own_files_and_another_dataset_only_when_told(tmp_path):
     ds = make_dataset(3)
     for _ in range(3):  # the callback saves after every session
         ds.add(ds.segments(0)[0], ds.segments(1)[0], [1.0])
         ds.save(tmp_path / "prefs")
     assert len(PreferenceDataset.load(tmp_path / "prefs")) == 6
     other = make_dataset(1, seed=9)
-    other.save(tmp_path / "prefs")  # a readable dataset may be replaced
+    before = {s: (tmp_path / f"prefs{s}").read_bytes() for s in (".npz", ".json")}
+    with pytest.raises(ValueError, match=r"prefs.npz/.json: it holds another preference dataset \(6 queries\)"):
+        other.save(tmp_path / "prefs")  # it may be the only copy of someone's answers
+    assert {s: (tmp_path / f"prefs{s}").read_bytes() for s in (".npz", ".json")} == before
+    other.save(tmp_path / "prefs", overwrite=True)
     assert len(PreferenceDataset.load(tmp_path / "prefs")) == 1
     loaded = PreferenceDataset.load(tmp_path / "prefs")
     (tmp_path / "prefs.npz").write_bytes(b"damaged after the load")

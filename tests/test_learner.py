@@ -144,6 +144,10 @@ def test_every_teacher_type_rebuilds_from_its_config(tmp_path):
     config = human.config()
     assert "token" not in config and make_teacher(config).config() == config
     assert HumanTeacher(tmp_path, render_fn=lambda segment: None).config() is None  # a function cannot be stored
+    # a config with a setting the type does not have names it and what the type takes (not Python's TypeError)
+    for kind, cls in (("recorded", "RecordedTeacher"), ("human", "HumanTeacher")):
+        with pytest.raises(ValueError, match=rf"^teacher has no setting 'colour'; a {cls} may set: "):
+            make_teacher({"type": kind, "colour": "red"})
 
 
 def test_a_run_with_a_recorded_teacher_continues_with_it(tmp_path):

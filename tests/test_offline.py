@@ -297,6 +297,41 @@ def test_dataset_command(tmp_path, capsys):
     assert "cannot merge datasets with different obs_dim" in capsys.readouterr().err
 
 
+def test_dataset_command_never_writes_over_answers_it_was_not_told_to(tmp_path, capsys):
+    pendulum_dataset(10, seed=1).save(tmp_path / "a")
+    pendulum_dataset(6, seed=2).save(tmp_path / "b")
+    (tmp_path / "notes.csv").write_text("someone's notes\n")
+    files = lambda: {p.name: p.read_bytes() for p in sorted(tmp_path.iterdir())}  # noqa: E731
+    before = files()
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    refused = {  # (argv, what the one-line error says); nothing on disk changes
+        "split over its input": (["split", a, "--train", a, "--heldout", str(tmp_path / "h")], "three different paths"),
+        "split's parts on one path": (
+            ["split", a, "--train", str(tmp_path / "t"), "--heldout", str(tmp_path / "t.npz")],
+            "three different paths",
+        ),  # fmt: skip
+        "split over a dataset": (["split", a, "--train", str(tmp_path / "t"), "--heldout", b], f"refusing to overwrite {b}"),
+        "merge over a dataset": (["merge", b, a], "holds another preference dataset (6 queries)"),
+        "export over a dataset's half": (
+            ["export", a, b + ".npz", "--format", "csv", "--overwrite"],
+            "half of the preference",
+        ),
+        "export over a file": (["export", a, str(tmp_path / "notes.csv")], "refusing to overwrite"),
+    }
+    for name, (argv, message) in refused.items():
+        assert dataset_main(argv) == 2, name
+        assert message in capsys.readouterr().err, name
+        assert files() == before, name
+    assert not (tmp_path / "t.npz").exists() and not (tmp_path / "h.npz").exists()
+    # told to: a merge may replace one of its own inputs (it holds all of it), an export an old export
+    assert dataset_main(["merge", a, a, b, "--overwrite"]) == 0
+    assert len(PreferenceDataset.load(a)) == 16
+    (tmp_path / "a.csv").write_text("old\n")
+    assert dataset_main(["export", a, str(tmp_path / "a.csv")]) == 2
+    assert dataset_main(["export", a, str(tmp_path / "a.csv"), "--overwrite"]) == 0
+    assert len((tmp_path / "a.csv").read_text().splitlines()) == 17
+
+
 def test_reward_fit_scales_the_inputs_when_asked(tmp_path):
     pendulum_dataset(60).save(tmp_path / "preferences")
     reports = {}

@@ -18,12 +18,20 @@ TEACHER_TYPES: dict[str, str] = {
 }
 
 
-def _scripted(spec: dict[str, Any], seed: int) -> ScriptedTeacher:
-    allowed = [p for p in inspect.signature(ScriptedTeacher).parameters if p != "self"]
+def _check_settings(cls: type, spec: dict[str, Any]) -> None:
+    """A ValueError naming the keys of ``spec`` that ``cls``'s constructor does not take, and those it takes."""
+    parameters = inspect.signature(cls).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return
+    allowed = [p for p in parameters if p != "self"]
     unknown = sorted(str(k) for k in spec if k not in allowed)
     if unknown:
         names = ", ".join(map(repr, unknown))
-        raise ValueError(f"teacher has no setting {names}; a dict may set: {', '.join(allowed)}")
+        raise ValueError(f"teacher has no setting {names}; a {cls.__name__} may set: {', '.join(allowed)}")
+
+
+def _scripted(spec: dict[str, Any], seed: int) -> ScriptedTeacher:
+    _check_settings(ScriptedTeacher, spec)
     return ScriptedTeacher(**{"seed": seed, **spec})
 
 
@@ -48,6 +56,7 @@ def make_teacher(spec: Teacher | str | dict[str, Any] | None, seed: int = 0) -> 
             return _scripted(arguments, seed)
         module, _, name = TEACHER_TYPES[kind].partition(":")
         cls = getattr(importlib.import_module(module), name)
+        _check_settings(cls, arguments)
         return cls.from_config(arguments) if hasattr(cls, "from_config") else cls(**arguments)
     if isinstance(spec, dict):  # ... or of a ScriptedTeacher
         return _scripted(spec, seed)
