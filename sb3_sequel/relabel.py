@@ -32,8 +32,10 @@ def relabel_replay_buffer(algorithm: Any, wrapper: Any, model: RewardModel) -> i
         flat_obs = fl.flatten_obs(obs[:n].reshape(rows, *obs.shape[2:]), rows)
     actions = rb.actions[:n].reshape(rows, -1)
     if isinstance(wrapper.action_space, spaces.Box):
-        # SB3 stores off-policy actions scaled to [-1, 1]; the reward model saw the env's actions.
-        actions = algorithm.policy.unscale_action(actions)
+        # SB3 stores off-policy actions scaled to [-1, 1]; the reward model saw the env's actions. Unscaled in the
+        # space's own shape: its bounds broadcast against that, not against the flat rows (e.g. a (2, 3) Box)
+        shaped = actions.reshape(rows, *wrapper.action_space.shape)
+        actions = algorithm.policy.unscale_action(shaped).reshape(rows, -1)
     flat_act = fl.flatten_actions(actions, rows)
     rb.rewards[:n] = model.predict_reward_chunked(flat_obs, flat_act).reshape(n, rb.n_envs)
     return rows

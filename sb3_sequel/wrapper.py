@@ -10,7 +10,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+from stable_baselines3.common.env_util import is_wrapped
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from sb3_sequel.exploration import StateEntropyReward
@@ -29,7 +31,8 @@ class PreferenceRewardWrapper(VecEnvWrapper):
 
     Place it directly above the (Monitor-wrapped) environments and *below* ``VecNormalize``: it must see raw
     observations, Monitor below it keeps reporting the true return, and VecNormalize above it normalizes the
-    learned reward. A plain ``gym.Env`` (or a string id) is accepted and put in a ``DummyVecEnv``.
+    learned reward (a VecNormalize below it is refused). A plain ``gym.Env`` (or a string id) is accepted and put in a
+    ``DummyVecEnv``, wrapped in ``Monitor`` first unless it is already (as SB3 does with a ``gym.Env``).
 
     What it returns:
 
@@ -80,6 +83,8 @@ class PreferenceRewardWrapper(VecEnvWrapper):
                 from sb3_sequel.render import with_render_state
 
                 env = with_render_state(env)
+            if not is_wrapped(env, Monitor):  # as SB3 does with a gym.Env: the episode statistics it logs come from Monitor
+                env = Monitor(env)
             venv = DummyVecEnv([lambda: env])
         elif record_render_states:
             raise ValueError(
@@ -88,6 +93,14 @@ class PreferenceRewardWrapper(VecEnvWrapper):
             )
         elif not isinstance(venv, VecEnv):
             raise ValueError(f"venv must be a gymnasium Env, an SB3 VecEnv or an env id, got {type(venv).__name__}")
+        below = venv
+        while isinstance(below, VecEnvWrapper):
+            if isinstance(below, VecNormalize):  # the reward model would see drifting normalized observations, and
+                raise ValueError(  # an off-policy agent would store the env's reward (SB3's get_original_reward)
+                    "venv holds a VecNormalize: put the PreferenceRewardWrapper below it "
+                    "(VecNormalize(PreferenceRewardWrapper(venv)), as RL Zoo does with normalize: true)"
+                )
+            below = below.venv
         super().__init__(venv)
         self.flattener = SpaceFlattener(self.observation_space, self.action_space)
         if isinstance(reward_model, (str, os.PathLike)):
@@ -138,7 +151,7 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         n = self.num_envs
         flat_obs = self.flattener.flatten_obs(obs, n)
         if self.exploration is not None:  # unsupervised pre-training: the state-entropy reward of s_{t+1}
-            rewards = self.exploration(flat_obs)
+            rewards = self.exploration(self._reached(flat_obs, dones, infos))
         elif self.reward_snapshot is not None:
             rewards = self.reward_snapshot.predict(self._last_obs, self._actions)
         elif self.reward_model is None:
@@ -162,6 +175,18 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         self._last_obs = flat_obs
         self.total_steps += n
         return obs, rewards, dones, infos
+
+    def _reached(self, flat_obs: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
+        """s_{t+1} of every env: where the VecEnv reset an env at this step, the state its episode ended in (SB3 puts
+        it in ``info["terminal_observation"]``; the observation returned is the next episode's first)."""
+        if not dones.any():
+            return flat_obs
+        reached = flat_obs.copy()
+        for i in np.flatnonzero(dones):
+            terminal = infos[i].get("terminal_observation")
+            if terminal is not None:
+                reached[i] = self.flattener.flatten_obs(terminal, 1)[0]
+        return reached
 
     def _check_finite(self, flat: np.ndarray, rewards: np.ndarray, when: str | None = None) -> None:
         at = when or f"step {self.total_steps // self.num_envs}"

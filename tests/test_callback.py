@@ -441,6 +441,32 @@ def test_a_full_buffer_of_two_envs_is_relabelled_row_by_row_with_unscaled_action
     assert relabel_replay_buffer(exact, wrapper, model) == 40
 
 
+class _MatrixActionEnv(gym.Env):
+    """Actions are a (2, 3) matrix with bounds that differ per entry."""
+
+    observation_space = spaces.Box(-1, 1, (3,), np.float32)
+    action_space = spaces.Box(np.arange(-6.0, 0.0).reshape(2, 3), np.arange(1.0, 7.0).reshape(2, 3), dtype=np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), {}
+
+    def step(self, action):
+        return self.np_random.uniform(-1, 1, 3).astype(np.float32), 0.0, False, False, {}
+
+
+def test_a_buffer_of_matrix_actions_is_relabelled_with_each_entry_unscaled_by_its_own_bounds():
+    wrapper = PreferenceRewardWrapper(_MatrixActionEnv())
+    agent = SAC("MlpPolicy", wrapper, buffer_size=40, learning_starts=100, seed=0, policy_kwargs=dict(net_arch=[8]))
+    agent.learn(20)
+    model = _relabel_model(wrapper)
+    assert relabel_replay_buffer(agent, wrapper, model) == 20  # before: the (2, 3) bounds met (20, 6) rows, an error
+    low, high = _MatrixActionEnv.action_space.low.reshape(-1), _MatrixActionEnv.action_space.high.reshape(-1)
+    actions = low + 0.5 * (agent.replay_buffer.actions[:20, 0] + 1.0) * (high - low)  # scaled back entry by entry
+    expected = model.predict_reward(agent.replay_buffer.observations[:20, 0], actions)
+    np.testing.assert_allclose(agent.replay_buffer.rewards[:20, 0], expected, rtol=1e-5, atol=1e-6)
+
+
 class _DictEnv(gym.Env):
     observation_space = spaces.Dict({"a": spaces.Box(-1, 1, (2,)), "b": spaces.Box(-1, 1, (3,))})
     action_space = spaces.Box(-1, 1, (2,))

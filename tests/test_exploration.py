@@ -71,6 +71,28 @@ def test_the_state_entropy_reward_pays_rare_states_more_and_is_normalized():
     assert plain.std == pytest.approx(np.std(history), rel=1e-6)
 
 
+def test_the_last_step_of_an_episode_is_paid_for_the_state_it_reached_not_the_reset_one():
+    class Spy(StateEntropyReward):
+        def __call__(self, states):
+            self.seen.append(np.array(states))
+            return super().__call__(states)
+
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("CartPole-v1") for _ in range(2)]))
+    env.seed(0)
+    env.exploration = spy = Spy(4, k=3, capacity=500)
+    spy.seen = []
+    obs, ends = env.reset(), 0
+    while ends < 3:
+        obs, _, dones, infos = env.step(np.array([1, 1]))  # always right: episodes end within a few dozen steps
+        for i in np.flatnonzero(dones):
+            ends += 1
+            terminal = infos[i]["terminal_observation"]
+            np.testing.assert_array_equal(spy.seen[-1][i], terminal)  # the pole fell there
+            assert not np.array_equal(spy.seen[-1][i], obs[i])  # not the next episode's first state
+        for i in np.flatnonzero(~dones):
+            np.testing.assert_array_equal(spy.seen[-1][i], obs[i])
+
+
 def test_reset_critic_reinitializes_the_critic_and_its_target_but_not_the_actor():
     env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
     model = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, seed=0, policy_kwargs=dict(net_arch=[16]))

@@ -63,6 +63,26 @@ def test_monitor_below_reports_the_true_return():
     assert list(wrapper.true_episode_returns) == pytest.approx([e[0] for e in episodes])
 
 
+def test_a_plain_env_gets_a_monitor_once_and_a_vecnormalize_below_is_refused():
+    from stable_baselines3 import PPO
+
+    # a gym.Env or id: Monitor-wrapped as SB3 would (it no longer wraps what it gets as a VecEnv), not twice
+    for given in ("CartPole-v1", gym.make("CartPole-v1"), Monitor(gym.make("CartPole-v1"))):
+        wrapper = PreferenceRewardWrapper(given)
+        env, monitors = wrapper.venv.envs[0], 0
+        while isinstance(env, gym.Wrapper):
+            monitors += isinstance(env, Monitor)
+            env = env.env
+        assert monitors == 1, given
+    model = PPO("MlpPolicy", PreferenceRewardWrapper("CartPole-v1"), n_steps=256, batch_size=64, n_epochs=1, seed=0)
+    model.learn(256)
+    assert len(model.ep_info_buffer) > 0  # rollout/ep_rew_mean is logged
+    assert [e["r"] for e in model.ep_info_buffer] == list(model.get_env().true_episode_returns)
+    # VecNormalize below: normalized observations for the reward, and SAC would store the env's own reward
+    with pytest.raises(ValueError, match=r"venv holds a VecNormalize: put the PreferenceRewardWrapper below it"):
+        PreferenceRewardWrapper(VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
+
+
 def test_discrete_actions_are_one_hot_and_recorded():
     wrapper = PreferenceRewardWrapper(gym.make("CartPole-v1"))
     assert wrapper.flattener.act_dim == 2
