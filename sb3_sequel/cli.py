@@ -353,6 +353,9 @@ def train(args: argparse.Namespace) -> int:
         if pref or args.teacher or args.max_feedback is not None:
             raise CLIError("--pref, --teacher and --max-feedback need a preference method, not --method true")
         stripped = zoo.strip_preference(entry)
+        if stripped.get(zoo.PREFERENCE_KEY) is not None:  # the entry's preference block has no callback to set now
+            stripped[zoo.PREFERENCE_KEY] = None
+            items.append(f"{zoo.PREFERENCE_KEY}:None")
         kept = [(name, kwargs) for name, kwargs in zoo._items(stripped.get("callback"), "callback", "")
                 if not issubclass(zoo._resolve_class(name) or object, RunCheckpoint)]  # fmt: skip
         listed = zoo.callback_settings(stripped, RunCheckpoint) or {}
@@ -373,7 +376,12 @@ def train(args: argparse.Namespace) -> int:
                 f"{where}no sb3_sequel.PreferenceCallback under callback: --method {args.method} needs one "
                 "(or use --method true)"
             )
-        overrides: dict[str, Any] = {"augmentation": METHODS[args.method], "seed": args.seed}
+        # RL Zoo replaces the entry's whole preference block with the one given on its command line: the entry's own
+        # settings go in first, then what the command line sets
+        block = entry.get(zoo.PREFERENCE_KEY) or {}
+        if not isinstance(block, dict):
+            raise CLIError(f"{where}{zoo.PREFERENCE_KEY} must be a dict of PreferenceCallback settings, got {block!r}")
+        overrides: dict[str, Any] = {**block, "augmentation": METHODS[args.method], "seed": args.seed}
         if args.teacher:
             overrides["teacher"] = args.teacher
         if args.max_feedback is not None:
@@ -420,6 +428,7 @@ def train(args: argparse.Namespace) -> int:
         argv.append("--progress")
     if items:
         argv += ["--hyperparams", *items]
+    _check_passthrough(args.passthrough)
     argv += args.passthrough
     started = time.perf_counter()
     run_dir = run_rl_zoo_train(argv)
@@ -428,6 +437,32 @@ def train(args: argparse.Namespace) -> int:
     _print_summary(run_dir, time.perf_counter() - started)
     _print_run(run_dir, args.algo, args.env, args.log_folder, gym_packages)
     return 0
+
+
+#: rl_zoo3.train's options that ``train`` sets itself (its own option in brackets): after ``--`` they would override it
+#: silently (argparse keeps the last value, RL Zoo's -params replaces the whole dict)
+ZOO_OPTIONS_SET = {
+    ("--algo",): "--algo", ("--env",): "--env", ("-conf", "--conf-file"): "--conf-file",
+    ("--gym-packages",): "--gym-packages", ("--seed",): "--seed", ("-f", "--log-folder"): "-f",
+    ("--num-threads",): "--num-threads", ("--verbose",): "--verbose", ("-n", "--n-timesteps"): "-n",
+    ("--eval-freq",): "--eval-freq", ("--n-eval-envs",): "--n-eval-envs", ("-tb", "--tensorboard-log"): "-tb",
+    ("--track",): "--track", ("--vec-env",): "--vec-env", ("-i", "--trained-agent"): "--trained-agent",
+    ("-P", "--progress"): "--progress / --no-progress", ("-params", "--hyperparams"): "--hyperparams / --pref",
+}  # fmt: skip
+
+
+def _check_passthrough(words: Sequence[str]) -> None:
+    """Refuse an option after ``--`` that ``train`` sets itself, naming the option to use instead."""
+    longs = [name for names in ZOO_OPTIONS_SET for name in names if name.startswith("--")]
+    for word in words:
+        flag = word.partition("=")[0]
+        if not flag.startswith("-") or flag == "-":
+            continue
+        # argparse takes a unique prefix of a long option for the option itself (--se is --seed)
+        matches = [n for n in longs if n.startswith(flag)] if flag.startswith("--") and flag not in longs else [flag]
+        for names, ours in ZOO_OPTIONS_SET.items():
+            if any(m in names for m in matches):
+                raise CLIError(f"{word} after -- would override what train sets: use train's {ours} instead")
 
 
 def resume(args: argparse.Namespace) -> int:
@@ -450,7 +485,8 @@ def resume(args: argparse.Namespace) -> int:
         plan = zoo.plan_resume(args.resume)
     except (OSError, ValueError) as exc:
         raise CLIError(str(exc)) from None
-    gym_packages = list(dict.fromkeys([*_gym_packages(plan.env), *(plan.args.get("gym_packages") or ())]))
+    stored_packages = [m for m in plan.args.get("gym_packages") or () if m != "sb3_sequel.zoo"]
+    gym_packages = _gym_packages(plan.env, stored_packages)  # the run's own modules first: they may register its env
     log_folder = os.path.dirname(os.path.dirname(plan.run_dir)) or "."  # <log>/<algo>/<env>_<n>
     stored = {
         **plan.args,

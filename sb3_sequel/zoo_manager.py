@@ -10,7 +10,9 @@ method RL Zoo calls for that step:
   records env, algorithm, seed and method (:func:`sb3_sequel.zoo.save_run_files`);
 - ``--resume`` (``resume=`` a :class:`~sb3_sequel.zoo.ResumePlan`): ``setup_experiment`` keeps the killed run's
   folder, ``read_hyperparameters`` its ``config.yml``, ``_load_pretrained_agent`` adds the checkpoint's replay
-  buffer, ``_maybe_normalize`` loads its VecNormalize statistics and ``create_envs`` appends to its Monitor files;
+  buffer, ``_maybe_normalize`` loads its VecNormalize statistics, ``create_envs`` appends to its Monitor files and
+  ``create_callbacks`` gives the EvalCallback the evaluations up to the checkpoint (``evaluations.npz`` goes on
+  from them, and a new ``best_model.zip`` must beat the best of them);
 - ``-optimize``: ``objective`` gives every trial its own draw of the preference settings
   (:func:`sb3_sequel.zoo.suggest_preference_params`) and ``load_trial`` routes them back to the callback. The
   algorithm keeps its YAML settings unless ``SB3_SEQUEL_TUNE_ALGO=1``: RL Zoo looks its sampler up in
@@ -42,6 +44,7 @@ from typing import Any
 from rl_zoo3 import exp_manager as rl_zoo_exp_manager
 from rl_zoo3 import hyperparams_opt
 from rl_zoo3.exp_manager import ExperimentManager
+from stable_baselines3.common.callbacks import EvalCallback
 
 from sb3_sequel import zoo
 from sb3_sequel.entries import PREFERENCE_KEY, preference_settings
@@ -140,6 +143,13 @@ class SequelExperimentManager(ExperimentManager):
             self.monitor_kwargs = {**self.monitor_kwargs, "override_existing": False}
         return super().create_envs(n_envs, eval_env=eval_env, no_log=no_log)
 
+    def create_callbacks(self) -> None:
+        super().create_callbacks()
+        if self.resume is not None:
+            for callback in self.callbacks:
+                if isinstance(callback, EvalCallback):
+                    continue_evaluations(callback, os.path.join(self.resume.run_dir, "evaluations.npz"), self.resume.done)
+
     def _has_monitor_files(self, run_dir: str, n_envs: int) -> bool:
         """Whether the training envs log into ``run_dir``, which holds a Monitor file for each of them."""
         files = [os.path.join(run_dir, f"{rank}.monitor.csv") for rank in range(n_envs)]
@@ -198,6 +208,27 @@ class SequelExperimentManager(ExperimentManager):
         if convert and algo_params:
             algo_params = hyperparams_opt.HYPERPARAMS_CONVERTER[self.algo](algo_params)
         return {**algo_params, PREFERENCE_KEY: preference} if preference else algo_params
+
+
+def continue_evaluations(callback: EvalCallback, path: str, done: int) -> int:
+    """Give a resumed run's EvalCallback the evaluations in ``path`` made up to the checkpoint (``done`` timesteps;
+    those after it belong to the part of the run that is done again): it writes them back with its own, and its
+    best mean reward is their best, so ``best_model.zip`` is replaced only by a better one. Returns how many."""
+    import numpy as np
+
+    if not os.path.isfile(path):
+        return 0
+    with np.load(path, allow_pickle=False) as data:
+        keep = np.asarray(data["timesteps"]) <= done
+        callback.evaluations_timesteps = [int(t) for t in np.asarray(data["timesteps"])[keep]]
+        callback.evaluations_results = [list(map(float, r)) for r in np.asarray(data["results"])[keep]]
+        callback.evaluations_length = [list(map(int, r)) for r in np.asarray(data["ep_lengths"])[keep]]
+        if "successes" in data.files:
+            callback.evaluations_successes = [list(map(bool, r)) for r in np.asarray(data["successes"])[keep]]
+    if callback.evaluations_results:
+        means = [float(np.mean(r)) for r in callback.evaluations_results]
+        callback.best_mean_reward, callback.last_mean_reward = max(means), means[-1]
+    return len(callback.evaluations_timesteps)
 
 
 def _keep_the_algorithm_settings(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:

@@ -8,6 +8,7 @@ import re
 import shutil
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -374,6 +375,63 @@ def test_variant_lines_are_named_after_their_method():
     assert plotting._line_label("surf_tau0.9") == "SURF (tau0.9)"
     assert plotting._line_label("sequel:sac") == "SEQUEL (SAC)"
     assert plotting._line_label("custom_thing") == "custom_thing"
+
+
+def test_a_conf_file_preference_block_reaches_the_callback_and_a_true_run_ignores_it(tmp_path):
+    # the entry's top-level preference block overrides the callback's settings; the command line's --pref and
+    # --method go over both (before, RL Zoo replaced the block with the command line's, dropping it silently)
+    conf = tmp_path / "mine.yml"
+    conf.write_text(
+        "CartPole-v1:\n  policy: MlpPolicy\n  n_timesteps: 512\n  n_steps: 256\n  batch_size: 64\n  n_epochs: 1\n"
+        "  policy_kwargs: 'dict(net_arch=[16])'\n  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper\n"
+        "  preference: {queries_per_session: 5, tau: 0.95, max_feedback: 30}\n"
+        "  callback:\n    - sb3_sequel.PreferenceCallback:\n        feedback_freq: 256\n        queries_per_session: 7\n"
+        "        hidden_sizes: [16]\n        eval_queries: 0\n        min_segments: 4\n"
+    )
+    run_dir = train("--env", "CartPole-v1", "--method", "pref", "--conf-file", str(conf), "-f", str(tmp_path / "logs"),
+                    "--pref", "max_feedback:40")  # fmt: skip
+    progress = json.loads((Path(run_dir) / "preference" / "progress.json").read_text())
+    assert (progress["labels_used"], progress["max_feedback"]) == (10, 40)  # two sessions of the block's 5 queries
+    settings = zoo.preference_settings(zoo.load_run_file(os.path.join(run_dir, "CartPole-v1", "config.yml")))
+    assert (settings["tau"], settings["queries_per_session"], settings["augmentation"]) == (0.95, 5, "none")
+    true_dir = train("--env", "CartPole-v1", "--method", "true", "--conf-file", str(conf), "-f", str(tmp_path / "t"))
+    assert not (Path(true_dir) / "preference").exists()
+
+
+def test_options_after_the_double_dash_that_train_sets_itself_are_refused(monkeypatch, tmp_path, capsys):
+    seen = []
+    monkeypatch.setattr(cli, "run_rl_zoo_train", lambda argv, stored_args=None: seen.append(argv))
+    base = ["train", "--env", "Pendulum-v1", "--method", "pref", "-f", str(tmp_path), "--"]
+    refused = [("--seed", ["--seed", "3"]), ("--seed", ["--se", "3"]),  # a prefix is the option itself to argparse
+               ("--hyperparams / --pref", ["-params", "n_envs:4"]), ("-n", ["--n-timesteps=100"]),
+               ("--conf-file", ["-conf", "x.yml"])]  # fmt: skip
+    for ours, words in refused:
+        assert cli.main([*base, *words]) == 2
+        err = capsys.readouterr().err
+        assert f"{words[0]} after -- would override what train sets: use train's {ours} instead" in err, err
+    assert seen == []
+    assert cli.main([*base, "--save-freq", "1000", "--eval-episodes", "2"]) == 0  # RL Zoo's other options pass
+    assert seen[0][-4:] == ["--save-freq", "1000", "--eval-episodes", "2"]
+
+
+def test_resume_imports_the_run_s_gym_packages_before_it_checks_the_env(monkeypatch, tmp_path):
+    (tmp_path / "my_envs_for_resume.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register(id='MyResumeEnv-v0', entry_point='gymnasium.envs.classic_control:PendulumEnv', max_episode_steps=200)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from sb3_sequel import zoo, zoo_manager
+
+    plan = types.SimpleNamespace(env="MyResumeEnv-v0", algo="ppo", args={"gym_packages": ["my_envs_for_resume"]},
+                                 run_dir=str(tmp_path / "logs" / "ppo" / "MyResumeEnv-v0_1"), config_file="c.yml",
+                                 agent="a.zip", n_timesteps=1000, done=500)  # fmt: skip
+    started = []
+    monkeypatch.setattr(zoo, "plan_resume", lambda run_dir: plan)
+    monkeypatch.setattr(zoo_manager, "run_experiment", lambda stored, resume: started.append(stored) or plan.run_dir)
+    monkeypatch.setattr(cli, "_print_summary", lambda *a: None)
+    monkeypatch.setattr(cli, "_print_run", lambda *a: None)
+    assert cli.main(["train", "--resume", plan.run_dir]) == 0  # before: "not a registered gymnasium environment"
+    assert started[0]["gym_packages"] == ["sb3_sequel.zoo", "my_envs_for_resume"]
 
 
 def test_a_conf_file_default_entry_is_used_for_an_env_it_does_not_list(tmp_path):

@@ -256,3 +256,27 @@ def test_monitor_files_keep_the_episodes_before_the_checkpoint_in_time_order(tmp
     steps, returns = plotting.Run(str(tmp_path), "Pendulum-v1", "ppo", "sequel", 0).returns()
     np.testing.assert_array_equal(steps, [200, 400, 500])
     np.testing.assert_array_equal(returns, [-1.0, -2.0, -5.0])
+
+
+def test_a_resumed_eval_callback_goes_on_from_the_evaluations_up_to_the_checkpoint(tmp_path):
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.monitor import Monitor
+
+    from sb3_sequel.zoo_manager import continue_evaluations
+
+    path = tmp_path / "evaluations.npz"
+    # three evaluations of the killed run; the checkpoint was at 250 steps, so the third is done again
+    np.savez(path, timesteps=[100, 200, 300], results=[[5.0, 7.0], [1e6, 1e6], [9e6, 9e6]], ep_lengths=[[9, 9]] * 3)
+    callback = EvalCallback(Monitor(gym.make("CartPole-v1")), eval_freq=64, n_eval_episodes=2, log_path=str(tmp_path),
+                            best_model_save_path=str(tmp_path), verbose=0)  # fmt: skip
+    assert continue_evaluations(callback, str(path), done=250) == 2
+    assert callback.evaluations_timesteps == [100, 200] and callback.best_mean_reward == 1e6
+    model = PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    model.num_timesteps = 250
+    model.learn(64, callback=callback, reset_num_timesteps=False)
+    with np.load(path) as data:  # the two kept, then this run's own: nothing of the run before is lost
+        assert data["timesteps"].tolist() == [100, 200, 314] and data["results"][:2].tolist() == [[5, 7], [1e6, 1e6]]
+    assert not (tmp_path / "best_model.zip").exists()  # a CartPole return does not beat the earlier best
+    assert continue_evaluations(callback, str(tmp_path / "none.npz"), done=250) == 0  # a run never evaluated
