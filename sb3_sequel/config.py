@@ -436,7 +436,8 @@ GROUP_OF: dict[str, str] = {f.name: group for group, cls in GROUPS.items() for f
 class PreferenceConfig:
     """Every setting of a preference run, one frozen group of each kind (see the module docstring).
 
-    Checks between groups: ``crop_window`` is below ``segment_length``.
+    Checks between groups: ``crop_window`` is below ``segment_length``; ``selection="disagreement"`` needs two or
+    more ensemble members (with one the spread is always 0 and the pick would silently be uniform).
     """
 
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
@@ -451,6 +452,11 @@ class PreferenceConfig:
             if not isinstance(getattr(self, group), cls):
                 raise ValueError(f"{group} must be a {cls.__name__}, got {type(getattr(self, group)).__name__}")
         check_range("crop_window", self.augmentation.crop_window, 0, self.queries.segment_length - 1, integer=True)
+        if self.queries.selection == "disagreement" and self.reward.n_members < 2:
+            raise ValueError(
+                "selection='disagreement' ranks queries by the spread of the ensemble's members and needs n_members of "
+                f"2 or more, got n_members={self.reward.n_members}; use selection 'entropy' or 'uniform' with one member"
+            )
 
     @classmethod
     def from_flat(cls, **flat: Any) -> PreferenceConfig:

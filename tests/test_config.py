@@ -127,3 +127,10 @@ def test_the_reward_ensemble_is_sized_by_its_profile_and_auto_follows_the_device
     assert (cb.learner.reward_model.hidden_sizes, cb.learner.reward_model.batch_size) == ((64, 64, 64), 64)
     with pytest.raises(ValueError, match=r"reward_profile must be one of \['auto', 'surf', 'cpu'\], got 'big'"):
         PreferenceCallback(reward_profile="big", save_path=None)
+
+
+def test_disagreement_selection_with_one_member_is_refused_naming_both_settings():
+    with pytest.raises(ValueError, match=r"selection='disagreement' .* needs n_members of 2 or more, got n_members=1"):
+        PreferenceConfig.from_flat(n_members=1)
+    for selection in ("entropy", "uniform"):  # a single member can still rank by its own uncertainty, or not at all
+        assert PreferenceConfig.from_flat(n_members=1, selection=selection).reward.n_members == 1
