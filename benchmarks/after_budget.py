@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from tables import write_results  # noqa: E402
 
-from sb3_sequel.plotting import find_runs  # noqa: E402
+from sb3_sequel.plotting import episode_ends, find_runs  # noqa: E402
 
 
 def budget_spent_at(history: list[dict]) -> int | None:
@@ -45,7 +45,7 @@ def episodes(run) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(timesteps at each episode end, {"length", "return"} per episode) of a :class:`~sb3_sequel.plotting.Run`."""
     rows = run.episodes()
     lengths = np.array([float(r["l"]) for r in rows])
-    return np.cumsum(lengths), {"length": lengths, "return": np.array([float(r["r"]) for r in rows])}
+    return episode_ends(rows), {"length": lengths, "return": np.array([float(r["r"]) for r in rows])}
 
 
 def table(folders: list[str], env: str, window: float) -> list[dict]:

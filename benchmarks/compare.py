@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             runs.setdefault((env, tag), {}).setdefault(int(run.seed), run.path)
     rows, lines = [], []
+    shown: dict[tuple[str, str], str] = {}
     for env in sorted({env for env, _ in runs}):
         reference = runs.get((env, "true"), {})
         if not reference:  # said, not dropped silently: the tier runs the reference last within a seed
@@ -125,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
                     vals += [h[key] for h in hist if key in h and np.isfinite(h[key])]
                 agreement[key] = round(float(np.mean(vals)), 3) if vals else None
             accuracy = [s["final_accuracy"] for s in summaries if s["final_accuracy"] is not None]
+            # the table is formatted from the unrounded values (rounding to 3 decimals first moved 0.5754 to 0.57)
+            shown[env, tag] = f"{iqm(scores):.2f} [{low:.2f}, {high:.2f}]"
             rows.append({
                 "env": env, "arm": tag, "seeds": len(scores), "iqm_normalized": round(iqm(scores), 3),
                 "ci95_low": round(low, 3), "ci95_high": round(high, 3),
@@ -152,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        cells = [r["env"], r["arm"], str(r["seeds"]), f"{r['iqm_normalized']:.2f} [{r['ci95_low']:.2f}, {r['ci95_high']:.2f}]",
+        cells = [r["env"], r["arm"], str(r["seeds"]), shown[r["env"], r["arm"]],
                  f"{r['final_return_mean']}", "" if r["arm"] == "true" else str(r["labels_to_80"] or "not reached"),
                  "" if r["reward_accuracy"] is None else f"{100 * r['reward_accuracy']:.1f}%",
                  "" if r["synthesized_label_agreement"] is None else f"{100 * r['synthesized_label_agreement']:.1f}%",

@@ -44,24 +44,25 @@ class Run:
     info: dict[str, Any] = field(default_factory=dict)
 
     def episodes(self) -> list[dict[str, str]]:
-        """The Monitor rows of every ``*.monitor.csv`` of the run, in the order they ended (wall time)."""
+        """The Monitor rows of every ``*.monitor.csv`` of the run, in the order they ended (wall time); each row's
+        ``"monitor_file"`` is the index of its file (one per env of the VecEnv) in name order."""
         rows: list[dict[str, str]] = []
-        for path in sorted(glob.glob(os.path.join(self.path, "*.monitor.csv"))):
+        for k, path in enumerate(sorted(glob.glob(os.path.join(self.path, "*.monitor.csv")))):
             with open(path) as f:
                 first = f.readline()
                 if not first.startswith("#"):  # Monitor's JSON header line; without it, the CSV header is first
                     f.seek(0)
-                rows += list(csv.DictReader(f))
+                rows += [{**row, "monitor_file": str(k)} for row in csv.DictReader(f)]
         rows.sort(key=lambda r: float(r["t"]))  # several envs' files interleave as they ran
         return rows
 
     def returns(self, smooth: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """(timesteps at each episode end, true episode return averaged over the last ``smooth`` episodes)."""
+        """(timesteps at each episode end (:func:`episode_ends`), true episode return averaged over the last
+        ``smooth`` episodes)."""
         rows = self.episodes()
         if not rows:
             return np.zeros(0), np.zeros(0)
-        steps = np.cumsum([float(r["l"]) for r in rows])
-        return steps, moving_average(np.array([float(r["r"]) for r in rows]), smooth)
+        return episode_ends(rows), moving_average(np.array([float(r["r"]) for r in rows]), smooth)
 
     def successes(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(timesteps at each episode end, 1.0 where the episode's last step succeeded), or None when the Monitor
@@ -70,7 +71,7 @@ class Run:
         key = next((k for k in ("success", "is_success") if rows and k in rows[0]), None)
         if key is None:
             return None
-        steps = np.cumsum([float(r["l"]) for r in rows])
+        steps = episode_ends(rows)
         flags = np.array([r[key].strip().lower() in ("1", "1.0", "true") for r in rows], dtype=np.float64)
         return steps, flags
 
@@ -94,6 +95,28 @@ class Run:
     def labels_used(self) -> int | None:
         progress = self.progress()
         return None if progress is None else int(progress.get("labels_used", 0))
+
+
+def episode_ends(rows: Sequence[dict[str, str]]) -> np.ndarray:
+    """The run's timestep at the end of each episode of :meth:`Run.episodes` (in their order).
+
+    With one Monitor file, the sum of the episode lengths so far. With a VecEnv's n envs (one file each, stepped
+    together), n × the steps the episode's own env had taken by then: every env has taken as many, so this is the
+    agent's step count at that moment, where the sum of the finished episodes' lengths would lag it by the steps of
+    the episodes still running in the other envs (2.6-4.3k steps on Hopper with 8 envs). Rows without
+    ``"monitor_file"`` count as one env's.
+    """
+    lengths = np.array([float(r["l"]) for r in rows])
+    files = np.array([int(r.get("monitor_file", 0)) for r in rows])
+    n = len(set(files.tolist()))
+    if n <= 1:
+        return np.cumsum(lengths)
+    out = np.empty(len(rows))
+    for k in set(files.tolist()):
+        own = files == k
+        out[own] = n * np.cumsum(lengths[own])
+    # a resumed run's Monitor files lack the episodes the kill cut short, each env's its own: the clock never goes back
+    return np.maximum.accumulate(out)
 
 
 def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:

@@ -220,6 +220,13 @@ def test_summarize_reads_final_and_best_return_from_the_monitor_files(tmp_path):
     assert summary["episodes"] == 8
     episodes = plotting.Run(str(tmp_path), "X", "ppo", "true", 0).episodes()  # both files' rows, in the order they ended
     assert [float(e["r"]) for e in episodes] == [0, 10, 20, 30, 40, 50, 5, 5]
+    # two envs stepped together: each episode ends at 2 x its own env's steps, the agent's clock at that moment (the
+    # sum of finished lengths, 10, 20, ..., would lag by the other env's running episode)
+    assert plotting.Run(str(tmp_path), "X", "ppo", "true", 0).returns()[0].tolist() == [20, 20, 40, 40, 60, 60, 80, 80]
+    one = [{"l": "5"}, {"l": "7"}]  # one env (or rows without their file): the lengths summed
+    assert plotting.episode_ends(one).tolist() == [5, 12]
+    cut = [{"l": "10", "monitor_file": "0"}, {"l": "30", "monitor_file": "1"}, {"l": "5", "monitor_file": "0"}]
+    assert plotting.episode_ends(cut).tolist() == [20, 60, 60]  # a resume cut env 0's episode short: never back
     assert summary["final_return"] == 5.0  # the last two episodes
     assert summary["best_return"] == 45.0  # episodes 4 and 5
     assert summary["labels_used"] is None and summary["final_accuracy"] is None
