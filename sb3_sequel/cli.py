@@ -439,8 +439,8 @@ def train(args: argparse.Namespace) -> int:
     return 0
 
 
-#: rl_zoo3.train's options that ``train`` sets itself (its own option in brackets): after ``--`` they would override it
-#: silently (argparse keeps the last value, RL Zoo's -params replaces the whole dict)
+#: rl_zoo3.train's options that ``train`` sets itself, each mapped to train's own option: after ``--`` they would
+#: override it silently (argparse keeps the last value, RL Zoo's -params replaces the whole dict)
 ZOO_OPTIONS_SET = {
     ("--algo",): "--algo", ("--env",): "--env", ("-conf", "--conf-file"): "--conf-file",
     ("--gym-packages",): "--gym-packages", ("--seed",): "--seed", ("-f", "--log-folder"): "-f",
