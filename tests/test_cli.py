@@ -371,7 +371,7 @@ def test_success_is_read_from_the_monitor_files(tmp_path):
     monitor("0.monitor.csv", "is_success", ["False", "True", "True"], [250, 100, 120], 0.0)
     monitor("1.monitor.csv", "is_success", ["False"], [250], 0.5)  # a second env, interleaved by wall time
     steps, flags = run.successes()
-    np.testing.assert_array_equal(steps, [250, 500, 600, 720])
+    np.testing.assert_array_equal(steps, [500, 500, 700, 940])  # two envs stepped together: 2 x each env's own steps
     np.testing.assert_array_equal(flags, [0.0, 0.0, 1.0, 1.0])
     (tmp_path / "1.monitor.csv").unlink()
     monitor("0.monitor.csv", "success", ["0.0", "1.0"], [500, 500], 0.0)  # Meta-World writes floats
