@@ -531,6 +531,31 @@ def test_restarted_run_resumes_the_open_session(tmp_path: Path, queries) -> None
     assert sorted(p.name for p in (tmp_path / "human").glob("session_*")) == ["session_0000"]
 
 
+def test_a_restarted_run_that_asks_other_queries_closes_the_old_session_and_names_its_answers(tmp_path: Path, queries) -> None:
+    seg0, seg1 = queries
+    store = LabelStore(tmp_path / "human")
+    old = store.create_session(seg0[:3], seg1[:3], env_id="SocialNav-v0")
+    store.answer(old.index, 0, "right")
+    store.answer(old.index, 2, "left")
+    store.close()  # the training process "died" here; resumed, it collects other segments
+    with pytest.warns(UserWarning, match=r"session_0000 was left open with 2 answers to queries this run does not ask"):
+        teacher, thread, out = start_teacher(tmp_path, seg0[3:5], seg1[3:5])
+    try:
+        client = Client(teacher.server.port)
+        assert client.json("GET", "/api/query")[1]["session"] == 1  # the old queries are no longer offered
+        for q in (0, 1):
+            assert client.answer(1, q, "left") == 200
+        thread.join(timeout=30)
+    finally:
+        teacher.close()
+    assert "error" not in out, out.get("error")
+    np.testing.assert_array_equal(out["labels"], [0.0, 0.0])
+    closed = json.loads((tmp_path / "human" / "session_0000" / "closed.json").read_text())
+    assert (closed["reason"], closed["answered"]) == ("superseded", 2)
+    kept = answered_dataset(tmp_path)  # the old answers are on disk and read with the new ones
+    assert sorted(kept.arrays()["labels"].tolist()) == [0.0, 0.0, 0.0, 1.0]
+
+
 def test_preference_callback_trains_on_human_answers(tmp_path: Path) -> None:
     """The teacher inside the real loop: PPO on SocialNav, two sessions answered over HTTP by a script."""
     import torch

@@ -22,6 +22,7 @@ import math
 import os
 import sys
 import time
+import warnings
 import webbrowser
 from typing import Any
 
@@ -168,6 +169,7 @@ class HumanTeacher(Teacher):
         assert self.store is not None
         session = self.store.find_resumable(seg0, seg1)
         if session is None:
+            self._close_superseded()
             session = self.store.create_session(
                 seg0,
                 seg1,
@@ -193,6 +195,22 @@ class HumanTeacher(Teacher):
                 f"{session.name}: {n - skipped} labels, {skipped} skipped or unanswered" + ("" if complete else " (timeout)")
             )
         return labels
+
+    def _close_superseded(self) -> None:
+        """Close the sessions a killed run left open whose queries this run does not ask again (a resumed run collects
+        other segments): their pending queries stop being served, and a warning names the answers they hold, which
+        stay on disk (:func:`answered_dataset` reads them)."""
+        assert self.store is not None
+        for old in [s for s in self.store.sessions.values() if s.closed is None]:
+            answered = len(old.answers)
+            self.store.close_session(old, "superseded")
+            if answered:
+                warnings.warn(
+                    f"{old.name} was left open with {answered} answers to queries this run does not ask again (it was "
+                    f"restarted); they are kept in {old.path / 'answers.jsonl'}, and "
+                    "sb3_sequel.teachers.human.answered_dataset(RUN_DIR) reads them with every other answer",
+                    stacklevel=3,
+                )
 
     def close(self) -> None:
         if self.server is not None:
