@@ -94,6 +94,12 @@ def _base(path: str | os.PathLike) -> str:
     return os.fspath(path).removesuffix(".npz").removesuffix(".json")
 
 
+def dataset_files(path: str | os.PathLike) -> list[str]:
+    """The files of a dataset at ``path`` (with or without suffix) that exist: ``.npz``, ``.json``, both or none."""
+    base = _base(path)
+    return [base + suffix for suffix in (".npz", ".json") if os.path.exists(base + suffix)]
+
+
 def _stat(path: str) -> tuple[int, int, int] | None:
     try:
         st = os.stat(path)
@@ -469,9 +475,8 @@ class PreferenceDataset:
         if format is None:
             format = os.path.splitext(path)[1].lstrip(".").lower()
         check_choice("format", format, EXPORT_FORMATS)
-        stem, suffix = os.path.splitext(path)
-        if suffix in (".npz", ".json") and all(os.path.exists(stem + s) for s in (".npz", ".json")):
-            raise ValueError(f"refusing to export over {path}: it is half of the preference dataset {stem}")
+        if path.endswith((".npz", ".json")) and len(dataset_files(path)) == 2:
+            raise ValueError(f"refusing to export over {path}: it is half of the preference dataset {_base(path)}")
         if os.path.exists(path) and not overwrite:
             raise ValueError(f"refusing to overwrite {path}: it exists; choose another path, or pass overwrite=True")
         a = self.arrays()

@@ -33,8 +33,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from sb3_sequel.augment.registry import AUGMENTATIONS
-from sb3_sequel.dataset import EXPORT_FORMATS, PreferenceDataset
-from sb3_sequel.dataset import _base as _dataset_base
+from sb3_sequel.dataset import EXPORT_FORMATS, PreferenceDataset, dataset_files
 from sb3_sequel.utils import atomic_write_json, check_choice, check_range
 
 if TYPE_CHECKING:
@@ -340,12 +339,12 @@ def run_dataset(args: argparse.Namespace) -> int:
             print(f"wrote {len(merged)} queries from {len(args.datasets)} datasets to {args.out}")
         elif args.action == "split":
             named = {"DATASET": args.dataset, "--train": args.train, "--heldout": args.heldout}
-            bases = [os.path.abspath(_dataset_base(p)) for p in named.values()]
+            bases = [os.path.abspath(p).removesuffix(".npz").removesuffix(".json") for p in named.values()]
             if len(set(bases)) < 3:  # writing one part over the input or the other part loses answers
                 raise ValueError(f"split needs three different paths, got {named}")
             train, held = PreferenceDataset.load(args.dataset).split(args.holdout, args.seed)
             for out in (args.train, args.heldout):  # neither part is written while the other would be refused
-                if os.path.exists(_dataset_base(out) + ".npz") or os.path.exists(_dataset_base(out) + ".json"):
+                if dataset_files(out):
                     raise ValueError(f"refusing to overwrite {out}: it exists; move it away or choose another path")
             train.save(args.train)
             held.save(args.heldout)
