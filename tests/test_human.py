@@ -182,6 +182,55 @@ def test_browser_answers_by_click_and_keyboard(tmp_path: Path, queries) -> None:
     assert dataset.teachers == ["human"]
 
 
+@pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install chromium)")
+def test_browser_retries_a_failing_server_and_stops_on_a_refused_token(tmp_path: Path, queries) -> None:
+    from playwright.sync_api import sync_playwright
+
+    seg0, seg1 = queries
+    teacher, thread, out = start_teacher(tmp_path, seg0, seg1, max_feedback=40)
+    polls: list[int] = []
+
+    def failing_twice(route) -> None:
+        polls.append(1)
+        if len(polls) <= 2:
+            route.fulfill(status=500, content_type="application/json", body='{"detail": "store unavailable"}')
+        else:
+            route.continue_()
+
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            # A server error (a 500 from a store it could not read) is retried, and the page labels once it clears.
+            page = browser.new_page()
+            page.route("**/api/query", failing_twice)
+            page.goto(teacher.url)
+            page.wait_for_function("document.getElementById('message').textContent.includes('retrying')", timeout=10_000)
+            assert page.inner_text("#message") == "The labeling server answered: store unavailable; retrying…"
+            assert page.evaluate("document.getElementById('message').className") == "error"
+            page.wait_for_selector('#stage[data-query="0"]', timeout=30_000)
+            assert len(polls) == 3
+            assert page.inner_text("#message") == ""
+            page.click("#btn-left")
+            page.wait_for_selector('#stage[data-query="1"]', timeout=30_000)
+            page.close()
+            # A refused token (the server restarted with a new one) stops the page: no more requests, and it says why.
+            refused: list[int] = []
+            page = browser.new_page()
+            page.route("**/api/query", lambda route: (refused.append(1), route.fulfill(status=401, body="{}")))
+            page.goto(teacher.url)
+            page.wait_for_function("document.getElementById('message').textContent.includes('token')", timeout=10_000)
+            page.wait_for_timeout(5_000)  # more than two retry periods
+            assert refused == [1]
+            assert "open the address it printed" in page.inner_text("#message")
+            assert page.evaluate("Array.from(document.querySelectorAll('#buttons button')).every(b => b.disabled)")
+            browser.close()
+    finally:
+        teacher.close()
+    thread.join(timeout=30)
+    # The one answer given through the recovered page is on disk.
+    assert [line["choice"] for line in answer_lines(tmp_path / "human" / "session_0000")] == ["left"]
+
+
 # ------------------------------------------------------------------------------------------------ SIGKILL
 def start_label_process(run_dir: Path) -> tuple[subprocess.Popen, int]:
     code = "import sys; from sb3_sequel.teachers.human import label_main; sys.exit(label_main(sys.argv[1:]))"
