@@ -425,7 +425,8 @@ class RewardModel:
 
     def _measure_offset(self, labeled: PairBatch) -> None:
         """After a gradient step: note whether a labeled segment ended in a termination, and each member's mean reward
-        (new weights) over the real steps of its first :attr:`OFFSET_PAIRS` labeled pairs (no draw, no gradient)."""
+        (new weights) over the real steps of its first :attr:`OFFSET_PAIRS` labeled pairs (no draw, no gradient): with
+        a temporal crop, the real steps inside the crop, those the loss saw."""
         ens = self.ensemble
         if not bool(ens.terminations_seen) and bool((labeled.m0 < 0.5).any() or (labeled.m1 < 0.5).any()):
             ens.terminations_seen.fill_(True)
@@ -434,6 +435,8 @@ class RewardModel:
         k = self.OFFSET_PAIRS
         feats = torch.cat([labeled.f0[..., :k, :, :], labeled.f1[..., :k, :, :]], dim=-3)  # ([M,] 2k, L, D)
         real = torch.cat([labeled.m0[..., :k, :], labeled.m1[..., :k, :]], dim=-2).to(feats.dtype)
+        if labeled.v0 is not None and labeled.v1 is not None:  # a temporal crop: only the steps inside it count
+            real = real * torch.cat([labeled.v0[..., :k, :], labeled.v1[..., :k, :]], dim=-2).to(feats.dtype)
         if feats.dim() == 3:  # one batch for all members
             r, real = ens(feats.reshape(-1, feats.shape[-1])), real.reshape(1, -1)
         else:

@@ -79,6 +79,23 @@ def test_without_terminations_the_reward_is_paid_from_each_members_mean_over_its
     np.testing.assert_array_equal(loaded.predict_reward(obs, act), model.predict_reward(obs, act))
 
 
+def test_with_a_temporal_crop_the_mean_is_taken_over_the_steps_inside_it():
+    rng = np.random.default_rng(1)
+    model = RewardModel(3, 2, n_members=3, hidden_sizes=(16, 16), lr=1e-2)
+    batch = _batch(rng, length=8)
+    v0, v1 = torch.zeros(3, 40, 8), torch.zeros(3, 40, 8)
+    v0[..., 1:6] = 1.0  # σ0's crop: steps 1-5; σ1's: steps 3-7
+    v1[..., 3:8] = 1.0
+    batch.v0, batch.v1 = v0, v1
+    model.train_step(batch)
+    with torch.no_grad():  # the first 16 pairs' steps inside the crops: 3 × 16 × (5 + 5) rows
+        rows = torch.cat([batch.f0[:, :16, 1:6], batch.f1[:, :16, 3:8]], dim=1).reshape(3, -1, 5)
+        mean = model.ensemble(rows).mean(-1)
+        every_step = model.ensemble(torch.cat([batch.f0[:, :16], batch.f1[:, :16]], dim=1).reshape(3, -1, 5)).mean(-1)
+    torch.testing.assert_close(model.ensemble.step_mean, mean)
+    assert float((mean - every_step).abs().min()) > 1e-4  # the steps outside the crops would have moved it
+
+
 def test_a_reward_model_written_before_the_offset_was_measured_pays_as_it_did():
     from pathlib import Path
 
