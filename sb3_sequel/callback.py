@@ -173,6 +173,8 @@ class PreferenceCallback(BaseCallback):
         learner.use_true_reward(env_id, fl.obs_dim)
         learner.build(fl.obs_dim, fl.act_dim, fl.describe(), reward_model=wrapper.reward_model)
         assert learner.buffer is not None and learner.dataset is not None
+        if wrapper.reward_model is not None and wrapper.reward_model is not learner.reward_model:
+            wrapper.set_reward_model(learner.reward_model)  # the same weights, moved to the run's device
         wrapper.recorder = SegmentRecorder(wrapper.num_envs, learner.buffer)
         self.save_path = rundir.resolve_save_path(
             self.save_path_arg,

@@ -123,13 +123,15 @@ def reset_critic(algorithm: Any) -> bool:
     critic, target = getattr(policy, "critic", None), getattr(policy, "critic_target", None)
     if not isinstance(critic, torch.nn.Module) or not isinstance(target, torch.nn.Module):
         return False
-    generator_state = torch.random.get_rng_state()
-    torch.manual_seed(int(getattr(algorithm, "seed", None) or 0) + 7919)  # a seeded re-initialization
-    for module in critic.modules():
-        reset = getattr(module, "reset_parameters", None)
-        if module is not critic and callable(reset):
-            reset()
-    torch.random.set_rng_state(generator_state)
+    # a seeded re-initialization that leaves the agent's own random streams (CPU, and the critic's GPU) where they were
+    device = next(critic.parameters()).device
+    gpus = [torch.cuda.current_device() if device.index is None else device.index] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=gpus):
+        torch.manual_seed(int(getattr(algorithm, "seed", None) or 0) + 7919)
+        for module in critic.modules():
+            reset = getattr(module, "reset_parameters", None)
+            if module is not critic and callable(reset):
+                reset()
     target.load_state_dict(critic.state_dict())
     optimizer = getattr(critic, "optimizer", None)
     if optimizer is not None:

@@ -43,6 +43,7 @@ from sb3_sequel.teachers.scripted import ScriptedTeacher
 from sb3_sequel.trainer import Crop, PairTensors, RewardTrainer, UnlabeledSource
 from sb3_sequel.true_reward import TRUE_REWARDS, FeatureReward, label_agreement, segment_returns
 from sb3_sequel.true_reward import for_env as true_reward_for
+from sb3_sequel.utils import resolve_device
 
 #: One segment in this many (by serial) is never trained on by the VAE: its error there is logged as
 #: ``preference/vae_heldout_error`` (the error on D_σ's trained part is ``vae_reconstruction_error``).
@@ -202,6 +203,9 @@ class PreferenceLearner:
             self.dataset = dataset
             self.holdout = dataset._like()
         if self.reward_model is None:
+            if reward_model is not None and reward_model.device != resolve_device(config.run.device):
+                # a model given with the env (a saved one loads on the CPU) is trained where the run's models live
+                reward_model = RewardModel.from_state(reward_model.state(), device=config.run.device)
             if reward_model is None:
                 reward, sizes = config.reward, config.reward_sizes
                 reward_model = RewardModel(
@@ -593,7 +597,7 @@ class PreferenceLearner:
         """True returns (diagnostic) over the central ``segment_length`` steps that the teacher judges."""
         assert self.true_reward is not None and self.obs_dim is not None
         w, l = self.margin, self.segment_length
-        f, m = features[:, w : w + l].numpy(), mask[:, w : w + l].numpy()
+        f, m = features[:, w : w + l].cpu().numpy(), mask[:, w : w + l].cpu().numpy()
         return segment_returns(self.true_reward, f, m, self.obs_dim)
 
     def true_labels(self, f0: Any, m0: Any, f1: Any, m1: Any) -> np.ndarray | None:

@@ -48,9 +48,15 @@ class PairTensors:
     def stored_length(self) -> int:
         return int(self.f0.shape[1])
 
-    def gather(self, idx: torch.Tensor) -> PairBatch:
-        """idx (M, B) → a batch with features (M, B, S, D)."""
-        return PairBatch(self.f0[idx], self.m0[idx], self.f1[idx], self.m1[idx], self.labels[idx])
+    def gather(self, idx: torch.Tensor, device: torch.device | str | None = None) -> PairBatch:
+        """idx (M, B) → a batch with features (M, B, S, D), on ``device`` (None: where the pairs are).
+
+        The pairs stay where they were built (the CPU); only each drawn batch goes to the reward model's device."""
+        idx = idx.to(self.labels.device)
+        if device is None:
+            return PairBatch(self.f0[idx], self.m0[idx], self.f1[idx], self.m1[idx], self.labels[idx])
+        f0, m0, f1, m1, labels = (t[idx].to(device) for t in (self.f0, self.m0, self.f1, self.m1, self.labels))
+        return PairBatch(f0, m0, f1, m1, labels)
 
 
 def central_window(batch: PairBatch, crop_window: int, segment_length: int) -> PairBatch:
@@ -145,7 +151,7 @@ class RewardTrainer:
         good = copy.deepcopy((self.model.ensemble.state_dict(), self.model.optimizer.state_dict(), self.model.n_updates))
         for step in range(steps):
             idx = self.model.member_indices(n, batch_size)
-            lab = labeled.gather(idx)
+            lab = labeled.gather(idx, self.model.device)
             lab = crop(lab) if crop is not None else central_window(lab, self.crop_window, self.segment_length)
             unl = self._unlabeled(sources, self.mu * batch_size, crop)
             result = self.model.train_step(lab, unl, self.lambda_u)

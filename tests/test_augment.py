@@ -482,6 +482,28 @@ def test_a_crop_keeps_the_pair_weights_and_labels():
         TemporalCrop(l, w, torch.Generator())(PairBatch(f[..., :10, :], m[..., :10], f[..., :10, :], m[..., :10], labels))
 
 
+def test_a_crop_is_made_where_the_batch_is_with_the_draws_of_the_cpu_generator():
+    # "meta" stands for an accelerator here: a tensor there cannot meet a CPU tensor in an elementwise op, as on a GPU
+    l, w = 10, 3
+    f, m = torch.randn(2, 4, l + 2 * w, 3), torch.ones(2, 4, l + 2 * w)
+    labels = torch.ones(2, 4)
+    on_cpu = TemporalCrop(l, w, torch.Generator().manual_seed(5))(PairBatch(f, m, f.clone(), m.clone(), labels))
+    meta = PairBatch(*(t.to("meta") for t in (f, m, f, m, labels)))
+    out = TemporalCrop(l, w, torch.Generator().manual_seed(5))(meta)
+    assert {t.device.type for t in (out.f0, out.m0, out.f1, out.m1, out.v0, out.v1)} == {"meta"}
+    assert out.f0.shape == on_cpu.f0.shape and out.v0.shape == on_cpu.v0.shape == (2, 4, l + w)
+
+
+def test_stored_pairs_stay_on_the_cpu_and_each_drawn_batch_goes_to_the_models_device():
+    pairs = PairTensors(torch.randn(6, 5, 3), torch.ones(6, 5), torch.randn(6, 5, 3), torch.ones(6, 5), torch.ones(6))
+    idx = torch.tensor([[0, 2], [5, 1]])
+    batch = pairs.gather(idx, "meta")
+    assert {t.device.type for t in (batch.f0, batch.m0, batch.f1, batch.m1, batch.labels)} == {"meta"}
+    assert batch.f0.shape == (2, 2, 5, 3) and pairs.f0.device.type == "cpu"
+    same = pairs.gather(idx)  # no device: where the pairs are, the same values as before
+    assert torch.equal(same.f0, pairs.f0[idx]) and torch.equal(same.labels, pairs.labels[idx])
+
+
 def test_a_pseudo_label_is_kept_at_confidence_exactly_tau():
     from sb3_sequel.augment.pseudo_label import pseudo_labels
 

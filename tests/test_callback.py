@@ -191,6 +191,17 @@ def test_learn_called_again_with_the_same_callback_continues_its_run(tmp_path):
     assert cb.labels_used == 20 and len(PreferenceDataset.load(tmp_path / "preferences")) == 20
 
 
+def test_a_reward_model_given_with_the_env_is_paid_from_the_runs_device_from_the_start(tmp_path):
+    given = RewardModel(3, 1, hidden_sizes=(32, 32), seed=0)
+    given.device = torch.device("meta")  # stands for a device other than the run's CPU: paying it would fail
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), reward_model=given)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(max_feedback=10, queries_per_session=10, feedback_freq=10_000, save_path=None, **SMALL)
+    model.learn(128, callback=cb)  # no session: every step so far paid by the given model's weights
+    assert env.reward_model is cb.reward_model and cb.reward_model is not given
+    assert cb.reward_model.device == torch.device("cpu") and len(cb.history) == 0
+
+
 def test_augmentation_switches():
     assert (
         PreferenceCallback(augmentation="surf").use_pseudo_labels,

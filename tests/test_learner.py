@@ -55,6 +55,22 @@ def test_sequel_with_a_crop_margin_has_its_synthesis_judged_on_the_judged_steps(
         assert stats["synthesized_pairs"] > 0 and seen == [expected] * len(seen) and seen, crop
 
 
+def test_a_reward_model_given_on_another_device_is_trained_on_the_runs_and_one_on_it_is_kept():
+    from sb3_sequel import RewardModel
+    from sb3_sequel.config import PreferenceConfig
+
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(7, 3)).astype(np.float32), rng.normal(size=(7, 1)).astype(np.float32)
+    given, twin = (RewardModel(3, 1, n_members=2, hidden_sizes=(8,), seed=3) for _ in range(2))
+    given.device = torch.device("meta")  # stands for a device other than the run's CPU (this machine has one)
+    config = PreferenceConfig.from_flat(**SETTINGS)
+    moved = PreferenceLearner(config, obs_dim=3, act_dim=1, reward_model=given).reward_model
+    assert moved is not given and moved.device == torch.device("cpu")
+    assert next(moved.ensemble.parameters()).device.type == "cpu"
+    np.testing.assert_array_equal(moved.predict_reward(obs, act), twin.predict_reward(obs, act))  # the same weights
+    assert PreferenceLearner(config, obs_dim=3, act_dim=1, reward_model=twin).reward_model is twin
+
+
 def test_a_learner_driven_by_hand_with_numpy_segments_learns_the_reward():
     rng = np.random.default_rng(0)
     learner = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, augmentation="surf", **SETTINGS)

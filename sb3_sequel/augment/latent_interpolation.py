@@ -105,7 +105,7 @@ def synthesize(
         if len(active) == 0:
             break
         steps = np.arange(first, min(first + block, k))
-        zeta = torch.as_tensor(zetas[steps], dtype=z.dtype).view(1, len(steps), 1)
+        zeta = torch.as_tensor(zetas[steps], dtype=z.dtype, device=z.device).view(1, len(steps), 1)
         a, b = z0[active][:, None], z1[active][:, None]
         zi0 = ((1 - zeta) * a + zeta * b).reshape(len(active) * len(steps), -1)  # Eq. 6
         zi1 = ((1 - zeta) * b + zeta * a).reshape(len(active) * len(steps), -1)  # Eq. 7
@@ -121,7 +121,8 @@ def synthesize(
     query_ids = np.concatenate([p[0] for p in parts])
     step_ids = np.concatenate([p[1] for p in parts])
     sel = torch.as_tensor(np.flatnonzero(step_ids < keep_n[query_ids]))
-    g0, h0, g1, h1 = (torch.cat([p[2][i] for p in parts])[sel] for i in range(4))
+    # D_u is kept on the CPU, as D_l (and as a checkpoint restores it); each drawn batch goes to the model's device
+    g0, h0, g1, h1 = (torch.cat([p[2][i] for p in parts]).cpu()[sel] for i in range(4))
     pairs = PairTensors(g0, h0, g1, h1, torch.as_tensor(y[query_ids[sel.numpy()]]))
     kept_confidence = confidence[query_ids[sel.numpy()], step_ids[sel.numpy()]]
     stats = {
@@ -207,7 +208,7 @@ class SynthesizedPool:
     def batch(self, model: RewardModel, batch_size: int) -> PairBatch | None:
         if self.pairs is None or len(self.pairs) == 0:
             return None
-        return self.pairs.gather(model.member_indices(len(self.pairs), batch_size))
+        return self.pairs.gather(model.member_indices(len(self.pairs), batch_size), model.device)
 
     def stats(self) -> dict[str, float]:
         return {"D_u_size": float(len(self)), **self.last_stats}

@@ -48,14 +48,14 @@ class PseudoLabeler:
         if len(self.pool) == 0:
             return None
         idx = model.member_indices(len(self.pool), batch_size)
-        raw = self.pool.gather(idx)
+        raw = self.pool.gather(idx, model.device)
         with torch.no_grad():
             p = torch.sigmoid(central_window(raw, self.crop_window, self.segment_length).logits(model.ensemble))
         labels, weights = pseudo_labels(p, self.tau)
         self._accepted += float(weights.sum())
         self._seen += float(weights.numel())
         if self.true_labels is not None:
-            truth = self.true_labels[idx]
+            truth = self.true_labels[idx].to(labels.device)
             judged = (weights > 0) & ~torch.isnan(truth)
             self._judged += float(judged.sum())
             self._agreed += float((judged & (labels == truth)).sum())

@@ -45,9 +45,10 @@ class TemporalCrop:
         if s != self.stored_length:
             raise ValueError(f"cropping needs segments stored with length {self.stored_length}, got {s}")
         shape = tuple(batch.labels.shape)
-        lengths, start0, start1 = self.draw(shape)
+        # drawn on the CPU generator (the same crops on every device), used where the batch is
+        lengths, start0, start1 = (t.to(batch.f0.device) for t in self.draw(shape))
         out_len = self.segment_length + self.crop_window
-        pos = torch.arange(out_len)
+        pos = torch.arange(out_len, device=batch.f0.device)
         valid = (pos < lengths.unsqueeze(-1)).float()
 
         def take(f: torch.Tensor, m: torch.Tensor, start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
