@@ -58,5 +58,21 @@ def select_queries(
     c0, c1 = random_pairs(len(segments), n_active * oversample, rng)
     feats, mask = segments.features(), segments.mask
     probs = reward_model.preference_probs(feats[c0], mask[c0], feats[c1], mask[c1])
-    top = np.argsort(-pair_scores(method, probs), kind="stable")[:n_active]
+    order = np.argsort(-pair_scores(method, probs), kind="stable")
+    top = order[_distinct_first(c0[order], c1[order], u0, u1)][:n_active]
     return np.concatenate([u0, c0[top]]), np.concatenate([u1, c1[top]])
+
+
+def _distinct_first(i: np.ndarray, j: np.ndarray, taken_i: np.ndarray, taken_j: np.ndarray) -> np.ndarray:
+    """Positions into the ranked candidates (i, j): the first of each unordered pair not among (taken_i, taken_j),
+    in rank order, then the rest in rank order. (i, j) and (j, i) score alike (the spread and entropy of P and
+    1 − P are equal), so a pair drawn twice would otherwise be asked twice in one session; only a pool with fewer
+    distinct pairs than queries repeats one."""
+    n = int(max(i.max(initial=0), j.max(initial=0), taken_i.max(initial=0), taken_j.max(initial=0))) + 1
+    key = np.minimum(i, j).astype(np.int64) * n + np.maximum(i, j)
+    taken = np.minimum(taken_i, taken_j).astype(np.int64) * n + np.maximum(taken_i, taken_j)
+    _, first = np.unique(key, return_index=True)
+    fresh = np.zeros(len(key), bool)
+    fresh[first] = True
+    fresh &= ~np.isin(key, taken)
+    return np.concatenate([np.flatnonzero(fresh), np.flatnonzero(~fresh)])

@@ -33,6 +33,32 @@ def test_disagreement_returns_the_pairs_with_the_largest_ensemble_std():
     assert chosen.min() >= np.sort(std)[-10] - 1e-7
 
 
+@pytest.mark.parametrize("method", ["disagreement", "entropy"])
+def test_a_session_never_asks_one_pair_twice_while_the_pool_has_enough_distinct_ones(method):
+    pool = _pool(n=40)  # 780 distinct pairs; 500 candidates drawn with replacement hold repeats (and swapped ones)
+    model = RewardModel(3, 1, n_members=3, hidden_sizes=(16,), seed=1)
+    model.n_updates = 1
+    for seed in range(5):
+        i0, i1 = select_queries(pool, 50, method, model, np.random.default_rng(seed), uniform_fraction=0.2)
+        pairs = {tuple(sorted(p)) for p in zip(i0.tolist(), i1.tolist())}
+        assert len(i0) == 50 and len(pairs) == 50, seed
+    # the candidates the scores ranked, best first: the chosen ones are the best distinct ones
+    i0, i1 = select_queries(pool, 40, method, model, np.random.default_rng(9))
+    c0, c1 = random_pairs(40, 400, np.random.default_rng(9))
+    f, m = pool.features(), pool.mask
+    score = pair_scores(method, model.preference_probs(f[c0], m[c0], f[c1], m[c1]))
+    seen, best = set(), []
+    for k in np.argsort(-score, kind="stable"):
+        key = (min(c0[k], c1[k]), max(c0[k], c1[k]))
+        if key not in seen:
+            seen.add(key)
+            best.append((int(c0[k]), int(c1[k])))
+    assert list(zip(i0.tolist(), i1.tolist())) == best[:40]
+    # a pool of 3 segments has 3 distinct pairs: 5 queries repeat some, the distinct ones first
+    i0, i1 = select_queries(_pool(n=3), 5, method, model, np.random.default_rng(0))
+    assert len({tuple(sorted(p)) for p in zip(i0[:3].tolist(), i1[:3].tolist())}) == 3 and len(i0) == 5
+
+
 def test_entropy_scores_peak_at_one_half():
     probs = np.array([[0.5, 0.9, 0.99], [0.5, 0.9, 0.99]])
     s = pair_scores("entropy", probs)
