@@ -183,7 +183,7 @@ class PreferenceCallback(BaseCallback):
             lambda: self.logger.get_dir() if self.logger is not None else None,
         )
         if self.resume_from is None and self.save_path is not None and not self._resumed:
-            rundir.refuse_foreign_answers(self.save_path, len(learner.dataset))  # a learn() called again has its own
+            rundir.take_over_answer_files(self.save_path, learner.dataset, learner.holdout)  # a learn() again: its own
         if self.resume_from is not None and not self._resumed:
             self._restore(self.resume_from)
         pretrain = self.config.schedule.pretrain_steps

@@ -49,8 +49,9 @@ optional JSON key, a new array) keep version 1; any change that a version-1 read
 and :meth:`PreferenceDataset.load` refuses versions it does not know with an error that names both.
 
 Writing: the ``.npz`` is written first and the ``.json`` last, each atomically (temporary file, fsync, rename), so a
-crash leaves whole files; a crash between the two leaves counts that disagree, which :meth:`~PreferenceDataset.load`
-reports. :meth:`~PreferenceDataset.save` refuses to replace files that are not a readable dataset (a truncated or
+crash leaves whole files; a crash between the two leaves a ``.npz`` with more queries than the ``.json`` says:
+:meth:`~PreferenceDataset.load` then loads the newer ``.npz`` with a warning when its teachers are among the
+``.json``'s (nothing else can differ between two saves of one dataset), and reports any other disagreement. :meth:`~PreferenceDataset.save` refuses to replace files that are not a readable dataset (a truncated or
 foreign file may be the only copy of someone's labels) unless ``overwrite=True``.
 
 :meth:`~PreferenceDataset.export` writes the same data for other tools: a CSV with one row per query (labels and
@@ -386,6 +387,26 @@ class PreferenceDataset:
     def _signature(self, base: str) -> tuple[Any, Any]:
         return _stat(base + ".npz"), _stat(base + ".json")
 
+    def take_over(self, path: str | os.PathLike) -> None:
+        """Make sure :meth:`save` may write to ``path``, before any answer depends on it: nothing there, the files
+        this object wrote or loaded, or a readable dataset without answers (a run that ended before its first
+        session leaves one) are fine, and the last are then replaced by the next save. Anything else raises
+        ValueError: answers this object did not write (``overwrite`` would destroy them), or files that are not a
+        readable dataset."""
+        base = _base(path)
+        key, signature = os.path.abspath(base), self._signature(base)
+        if signature == (None, None) or self._known_files.get(key) == signature:
+            return
+        try:
+            there = PreferenceDataset.load(base)
+        except (ValueError, OSError) as exc:
+            raise ValueError(
+                f"{base}.npz/.json are not a readable preference dataset ({exc}): move them away first"
+            ) from exc
+        if len(there):
+            raise ValueError(f"{base}.npz/.json hold another preference dataset ({len(there)} queries)")
+        self._known_files[key] = signature
+
     def save(self, path: str | os.PathLike, overwrite: bool = False) -> None:
         """Write ``path.npz`` and ``path.json`` (``path`` with or without suffix) atomically.
 
@@ -433,6 +454,7 @@ class PreferenceDataset:
                 arrays = {k: data[k] for k in data.files}
         except Exception as exc:  # zipfile, zlib and numpy raise many types for damaged archives
             raise ValueError(f"{base}.npz is not a readable preference array file (truncated or corrupted): {exc}") from exc
+        meta = _newer_arrays(base, arrays, meta)
         ds = cls(meta["segment_length"], meta["obs_dim"], meta["act_dim"], meta["spaces"], meta["crop_window"])
         ds.teachers = list(meta["teachers"])
         arrays = _checked_arrays(base, arrays, meta)
@@ -600,6 +622,25 @@ def _invalid_rows(arrays: dict[str, np.ndarray]) -> np.ndarray:
     for value in arrays.values():
         bad |= _row_invalid(value)
     return bad
+
+
+def _newer_arrays(base: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:
+    """``meta`` for arrays saved after it: :meth:`PreferenceDataset.save` writes the ``.npz`` first, so a save
+    interrupted between its two files leaves a ``.npz`` with more queries than the ``.json`` says. Those arrays are
+    the newer, complete ones and are loaded (with a warning) when nothing else can have changed: their teachers are
+    among the ``.json``'s. Anything else stays an error (:func:`_checked_arrays`)."""
+    labels, ids = arrays.get("labels"), arrays.get("teacher_ids")
+    n = meta.get("n_queries")
+    if labels is None or ids is None or not isinstance(n, int) or labels.ndim != 1 or len(labels) <= n:
+        return meta
+    if len(ids) != len(labels) or (len(ids) and not 0 <= int(np.min(ids)) <= int(np.max(ids)) < len(meta["teachers"])):
+        return meta
+    warnings.warn(
+        f"{base}.json says {n} queries but {base}.npz holds {len(labels)}: a save was interrupted between the two "
+        f"files; the {len(labels)} queries of the .npz (written first) are loaded, and the next save rewrites both",
+        stacklevel=3,
+    )
+    return {**meta, "n_queries": int(len(labels))}
 
 
 def _checked_arrays(base: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, np.ndarray]:

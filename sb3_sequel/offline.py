@@ -3,7 +3,10 @@
 ``sb3-sequel reward-fit DATASET`` (:func:`reward_fit_main`) holds out a seeded fraction of the queries (the paper holds
 out 20%), trains a reward ensemble on the rest with the package's Bradley-Terry trainer, and writes a normal
 :class:`~sb3_sequel.reward_model.RewardModel` file, which ``PreferenceRewardWrapper(env, reward_model=path)`` loads
-(and refuses for an env whose spaces differ), plus a JSON report of train and held-out accuracy.
+(and refuses for an env whose spaces differ), plus a JSON report of train and held-out accuracy (``--report``,
+default ``--out`` with suffix ``.json``). Neither is ever written over a preference dataset's ``.npz``/``.json``
+(checked before fitting: ``--out data/prefs.pt`` would put its report on ``data/prefs.json``); an existing reward
+model or report is replaced.
 
 Augmentations, on the training queries only (held-out queries never enter any loss):
 
@@ -247,9 +250,25 @@ def _error(command: str, exc: BaseException) -> int:
     return 2
 
 
+def _check_outputs(dataset: str | os.PathLike, outputs: dict[str, str]) -> None:
+    """Refuse outputs that would write over a preference dataset (the one read, or any other: e.g. ``--out
+    data/prefs.pt`` puts its report on ``data/prefs.json``) or over each other; a reward model or report already
+    there is replaced (both are made again from the dataset)."""
+    inputs = {os.path.abspath(f) for f in dataset_files(dataset)}
+    for option, path in outputs.items():
+        if os.path.abspath(path) in inputs or (path.endswith((".npz", ".json")) and len(dataset_files(path)) == 2):
+            what = "the dataset read" if os.path.abspath(path) in inputs else "a preference dataset"
+            raise ValueError(f"{option} {path} is a file of {what}: choose another path (answers are never written over)")
+    if os.path.abspath(outputs["--out"]) == os.path.abspath(outputs["--report"]):
+        raise ValueError(f"--out and --report are the same file {outputs['--out']}: choose two paths")
+
+
 def run_reward_fit(args: argparse.Namespace) -> int:
     """Run ``sb3-sequel reward-fit`` with parsed arguments; user errors print one line and return 2."""
+    out = os.fspath(args.out)
+    report_path = args.report or os.path.splitext(out)[0] + ".json"
     try:
+        _check_outputs(args.dataset, {"--out": out, "--report": report_path})
         dataset = PreferenceDataset.load(args.dataset, drop_invalid=args.drop_invalid)
         model, report = fit_reward_model(
             dataset,
@@ -270,8 +289,6 @@ def run_reward_fit(args: argparse.Namespace) -> int:
         )
     except (ValueError, FileNotFoundError) as exc:
         return _error("reward-fit", exc)
-    out = os.fspath(args.out)
-    report_path = args.report or os.path.splitext(out)[0] + ".json"
     report = {"dataset": os.fspath(args.dataset), "reward_model": out, **report}
     model.save(out)
     atomic_write_json(report_path, report)

@@ -89,14 +89,21 @@ def write_run(
         )
 
 
-def refuse_foreign_answers(folder: str, held: int) -> None:
-    """Refuse to start a run in ``folder`` when its D_l holds more than the ``held`` answers of this run."""
-    stored = stored_queries(os.path.join(folder, "preferences"))
-    if stored > held:
-        raise ValueError(
-            f"save_path {folder!r} already holds a preference run with {stored} answers: continue it "
-            "with PreferenceCallback.load(save_path) (or resume_from=save_path), or choose another save_path"
-        )
+def take_over_answer_files(folder: str, dataset: PreferenceDataset, holdout: PreferenceDataset | None) -> None:
+    """Before a fresh run asks anything: its D_l and held-out answers can be saved in ``folder`` (see
+    :meth:`PreferenceDataset.take_over`). Another run's answers there, or files that are not a readable dataset, are
+    refused now, not at the first save, after the teacher has answered."""
+    for name, data in (("preferences", dataset), ("holdout", holdout)):
+        if data is None:
+            continue
+        try:
+            data.take_over(os.path.join(folder, name))
+        except ValueError as exc:
+            raise ValueError(
+                f"save_path {folder!r} already holds {name} of a preference run that this one cannot continue "
+                f"({exc}): continue that run with PreferenceCallback.load(save_path) (or resume_from=save_path), "
+                "or choose another save_path"
+            ) from None
 
 
 def resumed_position(
@@ -163,6 +170,7 @@ def restore(learner: Any, run_dir: str) -> tuple[dict[str, Any], dict[str, int]]
     from sb3_sequel.checkpoint import read_run
 
     data = read_run(run_dir, device=learner.config.run.device)
+    _set_aside_lone_holdout(run_dir, data.holdout)
     if data.manifest.get("fallback"):
         print(f"sb3-sequel: {data.manifest['fallback']}", file=sys.stderr)
     progress = data.state["progress"]
@@ -171,6 +179,21 @@ def restore(learner: Any, run_dir: str) -> tuple[dict[str, Any], dict[str, int]]
     learner.load_state(data.state, dataset=data.dataset, holdout=data.holdout, reward_model=data.reward_model,
                        vae=data.vae, progress=position, source=f"the checkpoint in {run_dir}")  # fmt: skip
     return progress, position
+
+
+def _set_aside_lone_holdout(run_dir: str, holdout: PreferenceDataset | None) -> None:
+    """A ``holdout.npz`` without its ``.json`` (a kill during the first save of held-out answers, the ``.npz`` is
+    written first) is moved aside, never deleted: the resumed run saves its held-out answers anew."""
+    lone = os.path.join(run_dir, "holdout.npz")
+    if holdout is not None or not os.path.exists(lone):
+        return
+    aside = os.path.join(run_dir, time.strftime("holdout.interrupted-%Y%m%d-%H%M%S.npz"))
+    os.replace(lone, aside)
+    warnings.warn(
+        f"{lone} had no holdout.json (a save interrupted before its second file): moved to {aside}, where its "
+        "answers are kept; the resumed run goes on without them",
+        stacklevel=3,
+    )
 
 
 # ------------------------------------------------------------------------------------------------ save_path="auto"

@@ -177,9 +177,26 @@ def test_a_fresh_run_refuses_a_save_path_that_holds_answers(tmp_path):
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
     model.learn(256, callback=PreferenceCallback(max_feedback=10, queries_per_session=10, save_path=tmp_path, **SMALL))
     before = (tmp_path / "preferences.npz").read_bytes()
-    with pytest.raises(ValueError, match=r"already holds a preference run with 10 answers: continue it"):
+    with pytest.raises(ValueError, match=r"already holds preferences of a preference run .*\(10 queries\)\): continue"):
         model.learn(256, callback=PreferenceCallback(max_feedback=10, queries_per_session=10, save_path=tmp_path, **SMALL))
     assert (tmp_path / "preferences.npz").read_bytes() == before
+
+
+def test_a_fresh_run_takes_over_the_empty_dataset_of_a_run_that_ended_before_its_first_session(tmp_path):
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=128, batch_size=64, n_epochs=1, seed=0, policy_kwargs=dict(net_arch=[16]))
+    model.learn(128, callback=PreferenceCallback(feedback_freq=100_000, save_path=tmp_path, **SMALL))
+    assert len(PreferenceDataset.load(tmp_path / "preferences")) == 0  # written at the end of training
+    # a new run there asks its questions and saves its answers (before: refused at its first save, answers lost)
+    cb = PreferenceCallback(max_feedback=10, queries_per_session=10, feedback_freq=128, save_path=tmp_path, **SMALL)
+    model.learn(256, callback=cb)
+    assert cb.labels_used == 10 and len(PreferenceDataset.load(tmp_path / "preferences")) == 10
+    # files that are not a readable dataset are refused before anything is asked, and left as they were
+    (tmp_path / "preferences.json").write_text("{not json")
+    cb = PreferenceCallback(max_feedback=10, queries_per_session=10, feedback_freq=128, save_path=tmp_path, **SMALL)
+    with pytest.raises(ValueError, match=r"already holds preferences .* not a readable preference dataset"):
+        model.learn(256, callback=cb)
+    assert cb.labels_used == 0 and (tmp_path / "preferences.json").read_text() == "{not json"
 
 
 def test_learn_called_again_with_the_same_callback_continues_its_run(tmp_path):

@@ -9,6 +9,7 @@ import re
 import shutil
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -494,17 +495,13 @@ def test_a_kill_at_any_rename_of_a_run_never_loses_or_silently_drops_a_completel
             if (folder / f"{stem}.json").exists()
             and len(_arrays(folder / f"{stem}.npz")["labels"]) != _json_count(folder / f"{stem}.json")
         ]
-        if torn:  # the two halves disagree: refused, naming the file, and nothing written over
-            message = re.escape(f"{folder / torn[0]}.npz holds")
-            with pytest.raises(ValueError, match=message):
-                read_run(folder)
-            with pytest.raises(ValueError, match=message):
-                _restore(folder)
-            assert _digests(folder) == before, where
-            outcomes.append(f"refused {torn[0]}")
-            continue
-        data = read_run(folder)
-        restored = _restore(folder)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            data = read_run(folder)
+            restored = _restore(folder)
+        said = [str(w.message).split(" says ")[0] for w in caught if "save was interrupted between" in str(w.message)]
+        # the two halves disagree (killed between the npz and the json): the newer npz is loaded, and that is said
+        assert sorted(set(said)) == [f"{folder / stem}.json" for stem in torn], where
         assert _digests(folder) == before, where
         pairs = (("preferences", data.dataset, restored.dataset), ("holdout", data.holdout, restored.holdout))
         for stem, loaded, kept in pairs:
@@ -515,11 +512,12 @@ def test_a_kill_at_any_rename_of_a_run_never_loses_or_silently_drops_a_completel
             _assert_holds(loaded, on_disk)
             _assert_holds(kept, on_disk)
             assert len(kept) >= len(done[stem]["labels"]), where
-        outcomes.append(f"loaded {len(restored.dataset)}+{len(restored.holdout)}")
-    # until the first checkpoint nothing can be resumed; from then on a copy either holds every answer of the last
-    # completed saves or is refused because one dataset's halves disagree (killed between its npz and its json)
+        outcomes.append(f"loaded {len(restored.dataset)}+{len(restored.holdout)}" + "".join(f" ({t} torn)" for t in torn))
+    # until the first checkpoint nothing can be resumed; from then on a copy holds every answer of the last completed
+    # saves, and those of a save killed between a dataset's npz and its json (the npz is written first)
     first, later = ["no checkpoint"] * 23 + ["loaded 6+2"] * 2, ["loaded 12+4"] * (len(taken) - 31)
-    assert outcomes == first + ["refused preferences"] * 2 + ["loaded 12+2"] * 2 + ["refused holdout"] * 2 + later
+    torn = ["loaded 12+2 (preferences torn)"] * 2 + ["loaded 12+2"] * 2 + ["loaded 12+4 (holdout torn)"] * 2
+    assert outcomes == first + torn + later
 
 
 def test_a_session_that_fails_in_its_augmentation_has_already_written_its_answers(tmp_path, monkeypatch):
@@ -595,19 +593,46 @@ def test_a_run_resumed_after_its_pretraining_does_not_explore_or_reset_its_criti
     assert callback.labels_used > 0  # the sessions came once there were segments enough
 
 
+def test_a_kill_in_the_first_save_of_held_out_answers_leaves_a_run_that_resumes_and_keeps_them(tmp_path, monkeypatch):
+    # the pre-training's checkpoint (at 128) comes before the first session, whose save is killed between the
+    # holdout's .npz and its .json: the resumed run used to refuse its next save of held-out answers for good
+    run, real_replace = tmp_path / "run", os.replace
+
+    def killed_at_holdout_json(src, dst):
+        if os.path.basename(dst) == "holdout.json":
+            raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed_at_holdout_json)
+    with pytest.raises(KeyboardInterrupt):
+        _pendulum_agent().learn(512, callback=_small_callback(str(run), pretrain_steps=256, checkpoint_freq=128))
+    monkeypatch.undo()
+    assert read_manifest(str(run / "checkpoint"))["num_timesteps"] == 128 and not (run / "holdout.json").exists()
+    lone = (run / "holdout.npz").read_bytes()
+    venv = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model, callback = load_agent(run, PPO, venv, device="cpu"), PreferenceCallback.load(run)
+    with pytest.warns(UserWarning, match=r"holdout.npz had no holdout.json .* moved to .*holdout.interrupted-"):
+        model.learn(512 - model.num_timesteps, callback=callback, reset_num_timesteps=False)
+    aside = list(run.glob("holdout.interrupted-*.npz"))
+    assert len(aside) == 1 and aside[0].read_bytes() == lone  # its answers kept, not deleted
+    assert callback.labels_used == 16 and len(callback.holdout) > 0
+    assert _json_count(run / "holdout.json") == len(_arrays(run / "holdout.npz")["labels"]) == len(callback.holdout)
+
+
 # what is on disk after the write of session 2's answers failed at the rename of each data file:
-# (queries in preferences.npz, in preferences.json, in holdout.npz, in holdout.json), and what loading the run does
+# (queries in preferences.npz, in preferences.json, in holdout.npz, in holdout.json), and the dataset whose .npz is
+# newer than its .json (loaded with a warning that names it)
 FAILED_WRITES = {
-    "preferences.npz": ((6, 6, 2, 2), "loaded"),
+    "preferences.npz": ((6, 6, 2, 2), None),
     "preferences.json": ((12, 6, 2, 2), "preferences"),
-    "holdout.npz": ((12, 12, 2, 2), "loaded"),
+    "holdout.npz": ((12, 12, 2, 2), None),
     "holdout.json": ((12, 12, 4, 2), "holdout"),
-    "progress.json": ((12, 12, 4, 4), "loaded"),
+    "progress.json": ((12, 12, 4, 4), None),
 }
 
 
 @pytest.mark.parametrize("failing", list(FAILED_WRITES))
-def test_a_data_write_that_fails_in_a_session_keeps_every_answer_on_disk_and_loads_or_refuses_naming_the_file(
+def test_a_data_write_that_fails_in_a_session_keeps_every_answer_on_disk_and_the_run_loads_all_of_them(
     failing, tmp_path, monkeypatch
 ):
     run = tmp_path / "run"
@@ -632,7 +657,7 @@ def test_a_data_write_that_fails_in_a_session_keeps_every_answer_on_disk_and_loa
     assert _temps(run) == []
     for name in DATA_FILES[DATA_FILES.index(failing) :]:  # the failed file and those after it: the previous bytes
         assert (run / name).read_bytes() == before[name], name
-    counts, outcome = FAILED_WRITES[failing]
+    counts, newer = FAILED_WRITES[failing]
     on_disk = {stem: _arrays(run / f"{stem}.npz") for stem in DATA}
     assert (
         len(on_disk["preferences"]["labels"]),
@@ -648,15 +673,16 @@ def test_a_data_write_that_fails_in_a_session_keeps_every_answer_on_disk_and_loa
             np.testing.assert_array_equal(on_disk[stem][key][: len(value)], value, err_msg=key)
 
     files = _digests(run)
-    if outcome == "loaded":
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         restored = _restore(run)
-        _assert_holds(restored.dataset, on_disk["preferences"])
-        _assert_holds(restored.holdout, on_disk["holdout"])
-        _assert_holds(read_run(run).holdout, on_disk["holdout"])
-    else:
-        message = re.escape(f"{run / outcome}.npz holds {counts[2 if outcome == 'holdout' else 0]} queries but")
-        with pytest.raises(ValueError, match=message):
-            _restore(run)
-        with pytest.raises(ValueError, match=message):
-            read_run(run)
+    said = [str(w.message) for w in caught if "a save was interrupted between the two files" in str(w.message)]
+    if newer is None:
+        assert said == []
+    else:  # the .npz written before the failure holds the session's answers: they are loaded, and it is said
+        n_json, n_npz = (counts[1], counts[0]) if newer == "preferences" else (counts[3], counts[2])
+        assert said and said[0].startswith(f"{run / newer}.json says {n_json} queries but {run / newer}.npz holds {n_npz}")
+    _assert_holds(restored.dataset, on_disk["preferences"])
+    _assert_holds(restored.holdout, on_disk["holdout"])
+    _assert_holds(read_run(run).holdout, on_disk["holdout"])
     assert _digests(run) == files  # loading wrote nothing

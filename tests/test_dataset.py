@@ -321,6 +321,25 @@ def _saved(tmp_path, n=6):
     return ds, tmp_path / "prefs.npz", tmp_path / "prefs.json"
 
 
+def test_a_save_interrupted_between_its_files_loads_the_newer_npz_and_saves_both_again(tmp_path):
+    old = make_dataset(4, seed=1)
+    old.save(tmp_path / "prefs")
+    stale_json = (tmp_path / "prefs.json").read_text()
+    new = PreferenceDataset.merge(old, make_dataset(3, seed=2))  # the same teacher: only the count differs
+    new.save(tmp_path / "prefs", overwrite=True)
+    (tmp_path / "prefs.json").write_text(stale_json)  # as a kill right after the .npz's rename leaves it
+    with pytest.warns(UserWarning, match=r"prefs.json says 4 queries but .*prefs.npz holds 7: a save was interrupted"):
+        loaded = PreferenceDataset.load(tmp_path / "prefs")
+    assert_same(loaded, new)
+    loaded.save(tmp_path / "prefs")  # its own files: replaced, and both halves agree again
+    assert json.loads((tmp_path / "prefs.json").read_text())["n_queries"] == 7
+    # a .npz with a teacher the .json does not name cannot be told from foreign arrays: still refused
+    PreferenceDataset.merge(new, make_dataset(2, seed=3, teacher="human")).save(tmp_path / "other")
+    (tmp_path / "other.json").write_text(stale_json)
+    with pytest.raises(ValueError, match=r"other.npz holds 9 queries but .*says 4"):
+        PreferenceDataset.load(tmp_path / "other")
+
+
 def test_truncated_npz_is_a_clear_error(tmp_path):
     _, npz, _ = _saved(tmp_path)
     npz.write_bytes(npz.read_bytes()[: npz.stat().st_size // 2])
@@ -350,7 +369,7 @@ def test_corrupted_bytes_inside_the_npz_are_detected(tmp_path):
         (lambda text: re.sub(r'"version": 1', '"version": 2', text), "format version 2, written by a newer sb3-sequel"),
         (lambda text: re.sub(r'"version": 1', '"version": "1"', text), "invalid format version '1'"),
         (lambda text: re.sub(r'"version": 1', '"version": true', text), "invalid format version True"),
-        (lambda text: re.sub(r'"n_queries": 6', '"n_queries": 5', text), "prefs.npz holds 6 queries but .*says 5"),
+        (lambda text: re.sub(r'"n_queries": 6', '"n_queries": 7', text), "prefs.npz holds 6 queries but .*says 7"),
         (
             lambda text: re.sub(r'"obs_dim": 3', '"obs_dim": 4', text),
             r"'seg0_obs' has shape \(6, 5, 3\), expected \(6, 5, 4\)",

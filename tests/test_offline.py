@@ -260,6 +260,27 @@ def test_reward_fit_command_reports_bad_datasets(tmp_path, capsys):
     assert not (tmp_path / "rm.pt").exists()
 
 
+def test_reward_fit_never_writes_its_model_or_report_over_a_dataset(tmp_path, capsys):
+    data = tmp_path / "data"
+    data.mkdir()
+    pendulum_dataset(10).save(data / "prefs")
+    pendulum_dataset(4, seed=3).save(data / "other")
+    files = {p.name: p.read_bytes() for p in data.iterdir()}
+    for options, message in (
+        (["--out", str(data / "prefs.pt")], f"--report {data / 'prefs.json'} is a file of the dataset read"),
+        (["--out", str(data / "prefs.npz")], f"--out {data / 'prefs.npz'} is a file of the dataset read"),
+        (["--report", str(data / "other.json")], f"--report {data / 'other.json'} is a file of a preference dataset"),
+        (["--out", str(tmp_path / "r.pt"), "--report", str(tmp_path / "r.pt")], "--out and --report are the same"),
+    ):
+        assert reward_fit_main([str(data / "prefs"), *options, "--epochs", "1", "--quiet"]) == 2, options
+        assert message in capsys.readouterr().err, options
+        assert {p.name: p.read_bytes() for p in data.iterdir()} == files  # nothing written, nothing fitted
+    assert not (tmp_path / "r.pt").exists()
+    # beside the dataset under another name: written, and the dataset still loads
+    assert reward_fit_main([str(data / "prefs"), "--out", str(data / "rm.pt"), "--epochs", "1", "--quiet"]) == 0
+    assert (data / "rm.pt").exists() and (data / "rm.json").exists() and len(PreferenceDataset.load(data / "prefs")) == 10
+
+
 # ------------------------------------------------------------------------------------------------ dataset command
 def test_dataset_command(tmp_path, capsys):
     a, b = pendulum_dataset(10, seed=1), pendulum_dataset(6, seed=2)
