@@ -200,6 +200,12 @@ class PreferenceDataset:
         if teacher not in self.teachers:
             self.teachers.append(teacher)
         part = {**seg0.as_dict("seg0_"), **seg1.as_dict("seg1_")}
+        states = [part.get("seg0_states"), part.get("seg1_states")]
+        if any(s is not None for s in states) and (
+            any(s is None for s in states) or np.shape(states[0])[2:] != np.shape(states[1])[2:]
+        ):  # render states are a query's only when both segments have them (alike): else neither keeps them
+            part.pop("seg0_states", None)
+            part.pop("seg1_states", None)
         for key, value in part.items():
             part[key] = np.asarray(
                 value,
@@ -218,7 +224,7 @@ class PreferenceDataset:
     def arrays(self) -> dict[str, np.ndarray]:
         """All arrays, concatenated (cached until the next :meth:`add`).
 
-        Render states are kept only when every batch of queries has them.
+        Render states are kept only when every batch of queries has them, for both segments.
         """
         if self._cache is None:
             if not self._parts:

@@ -143,6 +143,8 @@ def resolve_hyperparams(
         )
     if run_checkpoints > 1:
         raise PreferenceConfigError(f"{where}callback lists sb3_sequel.RunCheckpoint {run_checkpoints} times")
+    if len(save_paths) > 1:  # one wrapper pays one reward model: a second callback would train another, unpaid
+        raise PreferenceConfigError(f"{where}callback lists a PreferenceCallback {len(save_paths)} times")
     if callbacks:
         out["callback"] = _spec(callbacks)
 

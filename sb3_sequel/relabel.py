@@ -2,7 +2,7 @@
 
 An off-policy agent keeps training on the rewards stored with its transitions; once the reward model has changed,
 those rewards are recomputed, for the whole buffer, from the same flattened observation and action the model was
-trained on (:class:`~sb3_sequel.spaces.Flattener`).
+trained on (:class:`~sb3_sequel.spaces.SpaceFlattener`).
 """
 
 from __future__ import annotations

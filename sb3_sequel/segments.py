@@ -131,6 +131,12 @@ class SegmentBuffer:
             return
         if segments.length != self.length:
             raise ValueError(f"segments have length {segments.length}, the buffer stores length {self.length}")
+        sizes = (segments.obs.shape[1:], segments.actions.shape[1:])
+        if sizes != ((self.length, self.obs_dim), (self.length, self.act_dim)):  # numpy would broadcast some
+            raise ValueError(
+                f"segments have obs of shape {sizes[0]} and actions of shape {sizes[1]} per segment, the buffer "
+                f"stores {(self.length, self.obs_dim)} and {(self.length, self.act_dim)}"
+            )
         if n > self.capacity:
             segments = segments[np.arange(n - self.capacity, n)]
             self.total_added += n - self.capacity
@@ -144,6 +150,8 @@ class SegmentBuffer:
             if self.states is None:
                 self.states = np.zeros((self.capacity, self.length, segments.states.shape[-1]), dtype=np.float64)
             self.states[slots] = segments.states
+        elif self.states is not None:  # no render states: zeros (as before the first), never a former segment's
+            self.states[slots] = 0.0
         self.serial[slots] = self.total_added + np.arange(n)
         self.total_added += n
 
@@ -152,7 +160,7 @@ class SegmentBuffer:
         valid = np.flatnonzero(self.serial > newer_than)
         if most_recent is not None and len(valid) > most_recent:
             order = np.argsort(self.serial[valid])
-            valid = valid[order[-most_recent:]]
+            valid = valid[order[len(order) - max(most_recent, 0) :]]
         return valid
 
     def get(self, slots: np.ndarray) -> Segments:
@@ -185,10 +193,13 @@ class SegmentBuffer:
                 f"{(self.length, self.obs_dim)} with {(self.length, self.act_dim)}"
             )
         capacity = obs.shape[0]
+        expected = {"rewards": (capacity, self.length), "mask": (capacity, self.length), "serial": (capacity,)}
         for key in self.STATE_ARRAYS:
             value = state[key]
             if value is not None and len(value) != capacity:
                 raise ValueError(f"the state's {key} has {len(value)} rows, its obs {capacity}")
+            if key in expected and np.shape(value) != expected[key]:
+                raise ValueError(f"the state's {key} has shape {np.shape(value)}, expected {expected[key]}")
         if capacity < 2:
             raise ValueError(f"capacity must be at least 2 segments, got {capacity}")
         self.capacity = capacity

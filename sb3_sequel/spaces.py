@@ -53,7 +53,11 @@ def _flatten_batch(space: spaces.Space, x: Any, n: int) -> list[np.ndarray]:
     if isinstance(space, spaces.Box):
         return [np.asarray(x, dtype=np.float32).reshape(n, -1)]
     if isinstance(space, spaces.Discrete):
-        idx = np.asarray(x, dtype=np.int64).reshape(n) - int(space.start)
+        raw = np.asarray(x)
+        if raw.dtype.kind == "f" and n and not (raw == np.round(raw)).all():  # 1.9 would be read as class 1
+            bad = raw.reshape(-1)[raw.reshape(-1) != np.round(raw.reshape(-1))][0]
+            raise ValueError(f"value {bad} is not an element of {space} (integers only)")
+        idx = raw.astype(np.int64).reshape(n) - int(space.start)
         if n and (idx.min() < 0 or idx.max() >= space.n):
             bad = int(idx[(idx < 0) | (idx >= space.n)][0] + space.start)
             raise ValueError(
@@ -96,6 +100,8 @@ class SpaceFlattener:
     def __init__(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
         _check_supported(observation_space, "observation")
         _check_supported(action_space, "action")
+        if isinstance(observation_space, (spaces.Dict, spaces.Tuple)) and _flat_dim(observation_space) == 0:
+            raise ValueError(f"observation space {observation_space} holds no space: there is nothing to learn from")
         self.observation_space = observation_space
         self.action_space = action_space
         self.obs_dim = _flat_dim(observation_space)

@@ -330,8 +330,9 @@ class SegmentVAE(nn.Module):
             )
         if not bool(torch.isfinite(features_t).all()):
             raise ValueError("features must be finite, got NaN or inf values")
-        if mask_t.numel() > 0 and (float(mask_t.min()) < 0.0 or float(mask_t.max()) > 1.0):
-            raise ValueError(f"mask values must lie in [0, 1], got range [{float(mask_t.min())}, {float(mask_t.max())}]")
+        if not bool(((mask_t >= 0.0) & (mask_t <= 1.0)).all()):  # NaN fails both comparisons: refused too
+            bad = mask_t[~((mask_t >= 0.0) & (mask_t <= 1.0))]
+            raise ValueError(f"mask values must lie in [0, 1], got {bad[:3].tolist()}")
         return features_t, mask_t
 
     def _normalize(self, features: torch.Tensor) -> torch.Tensor:

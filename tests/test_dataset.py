@@ -526,6 +526,23 @@ def test_merge_counts_every_non_empty_part_and_drops_render_states_of_different_
     np.testing.assert_array_equal(merged.segments(1).obs[2:], big.segments(1).obs)
 
 
+def test_render_states_of_only_one_segment_are_dropped_and_the_dataset_saves_and_loads(tmp_path):
+    rng = np.random.default_rng(2)
+    with_states, without = make_segments(rng, 3, states=True), make_segments(rng, 3)
+    odd = make_segments(rng, 3)
+    odd.states = np.zeros((3, 5, 6))  # 6 values per step beside 4
+    for seg0, seg1 in ((with_states, without), (without, with_states), (with_states, odd)):
+        ds = PreferenceDataset(5, 3, 2, SPACES)
+        ds.add(seg0, seg1, np.ones(3, np.float32))
+        assert "seg0_states" not in ds.arrays() and "seg1_states" not in ds.arrays()
+        ds.save(tmp_path / "one", overwrite=True)  # before: a file that load refused
+        loaded = PreferenceDataset.load(tmp_path / "one")
+        np.testing.assert_array_equal(loaded.segments(0).obs, seg0.obs)
+    both = PreferenceDataset(5, 3, 2, SPACES)
+    both.add(with_states, make_segments(rng, 3, states=True), np.ones(3, np.float32))
+    np.testing.assert_array_equal(both.arrays()["seg0_states"], with_states.states)
+
+
 def test_from_state_keeps_spaces_and_crop_window_and_trusts_its_arrays_for_the_count():
     ds = make_dataset(3, crop_window=1, length=7)
     back = PreferenceDataset.from_state(ds.state())

@@ -69,6 +69,23 @@ def test_buffer_is_a_bounded_fifo():
     assert sorted(buf.get(buf.indices(newer_than=3)).obs[:, 0, 0].tolist()) == [4]
 
 
+def test_a_buffer_refuses_segments_of_other_sizes_and_never_mixes_render_states():
+    def segs(k, obs_dim=2, states=None):
+        return Segments(np.full((1, 3, obs_dim), k, np.float32), np.zeros((1, 3, 1), np.float32),
+                        np.zeros((1, 3), np.float32), np.ones((1, 3), bool), states)  # fmt: skip
+
+    buf = SegmentBuffer(capacity=2, length=3, obs_dim=2, act_dim=1)
+    with pytest.raises(ValueError, match=r"segments have obs of shape \(3, 1\) .* the buffer stores \(3, 2\)"):
+        buf.add(segs(0, obs_dim=1))  # before: broadcast into both columns
+    assert buf.total_added == 0
+    buf.add(segs(1, states=np.full((1, 3, 4), 7.0)))
+    buf.add(segs(2))
+    buf.add(segs(3))  # over the slot of the segment with states
+    newest = buf.get(buf.indices(most_recent=1))
+    assert newest.obs[0, 0, 0] == 3 and (newest.states == 0).all()  # before: segment 1's states
+    assert len(buf.indices(most_recent=0)) == 0  # before: every slot
+
+
 def test_bad_buffer_arguments():
     with pytest.raises(ValueError, match="capacity"):
         SegmentBuffer(1, 5, 2, 1)
@@ -109,6 +126,8 @@ def test_a_buffer_state_round_trips_with_render_states_and_wrong_states_are_name
         SegmentBuffer(capacity=4, length=3, obs_dim=5, act_dim=1).load_state(state)
     with pytest.raises(ValueError, match=r"^the state's rewards has 2 rows, its obs 4$"):
         other.load_state({**state, "rewards": state["rewards"][:2]})
+    with pytest.raises(ValueError, match=r"^the state's mask has shape \(4, 7\), expected \(4, 3\)$"):
+        other.load_state({**state, "mask": np.ones((4, 7), bool)})
     small = {k: (v[:2] if isinstance(v, np.ndarray) else v) for k, v in state.items()}
     other.load_state(small)  # two segments are enough
     assert other.capacity == 2

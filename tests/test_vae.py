@@ -301,8 +301,12 @@ def test_bad_fit_arguments(data: dict[str, np.ndarray]) -> None:
         vae.fit(features[:, :-1], mask[:, :-1])
     with pytest.raises(ValueError, match="mask"):
         vae.fit(features, mask[:, :-1])
-    with pytest.raises(ValueError, match="mask"):
+    with pytest.raises(ValueError, match=r"mask values must lie in \[0, 1\], got \[2.0"):
         vae.fit(features, mask * 2.0)
+    nan_mask = mask.astype(np.float32)
+    nan_mask[0, 0] = np.nan  # before: passed (NaN compares False) and wrote NaN into the weights for good
+    with pytest.raises(ValueError, match=r"mask values must lie in \[0, 1\], got \[nan\]"):
+        vae.fit(features, nan_mask)
     with pytest.raises(ValueError, match="epochs"):
         vae.fit(features, mask, epochs=0)
     with pytest.raises(ValueError, match="max_steps"):

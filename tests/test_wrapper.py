@@ -185,6 +185,8 @@ def test_unsupported_spaces_are_refused_clearly():
         PreferenceRewardWrapper(42)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"has no dimensions \(shape \(0,\)\)"):
         SpaceFlattener(gym.spaces.Box(0, 1, (0,)), gym.spaces.Discrete(2))
+    with pytest.raises(ValueError, match=r"^observation space Dict\(\) holds no space: there is nothing to learn from$"):
+        SpaceFlattener(gym.spaces.Dict({}), gym.spaces.Discrete(2))  # before: numpy's "need at least one array"
 
 
 class _SpaceEnv(gym.Env):
@@ -215,6 +217,9 @@ def test_out_of_range_discrete_actions_are_named():
         flattener.flatten_actions(np.array([1, 4]), 2)
     with pytest.raises(ValueError, match=r"value 0 is outside"):
         flattener.flatten_actions(np.array([0, 2]), 2)
+    np.testing.assert_array_equal(flattener.flatten_actions(np.array([3.0, 1.0]), 2), [[0, 0, 1], [1, 0, 0]])
+    with pytest.raises(ValueError, match=r"^value 1.9 is not an element of Discrete\(3, start=1\) \(integers only\)$"):
+        flattener.flatten_actions(np.array([1.0, 1.9]), 2)  # before: read as class 1
 
 
 class _NaNResetEnv(_NaNEnv):

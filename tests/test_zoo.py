@@ -141,6 +141,8 @@ def entry(**callback_kwargs):
         (entry(teacher="grumpy"), {}, "preset must be one of"),
         ({**entry(), "vec_env_wrapper": None}, {}, "needs vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper"),
         ({**BASE, "preference": {"tau": 0.9}}, {}, "the entry has no PreferenceCallback"),
+        ({**BASE, "callback": ["sb3_sequel.PreferenceCallback", {"sb3_sequel.PreferenceCallback": {"tau": 0.9}}]}, {},
+         "callback lists a PreferenceCallback 2 times"),
         (entry(augmentation="surf"), {"env_id": "Reacher-v5"}, "longer than an episode of Reacher-v5 (50 steps)"),
         ({**BASE, "vec_env_wrapper": [{"sb3_sequel.PreferenceRewardWrapper": {"rewardmodel": "x"}}]}, {},
          "has no setting 'rewardmodel' (did you mean 'reward_model'?)"),
