@@ -653,6 +653,9 @@ def _checked_arrays(base: str, arrays: dict[str, np.ndarray], meta: dict[str, An
     """The arrays of a dataset in their canonical dtypes, after checking names, shapes and values against ``meta``."""
     n, length = meta["n_queries"], meta["segment_length"]
     name = base + ".npz"
+    scalar = next((key for key in sorted(arrays) if np.ndim(arrays[key]) == 0), None)
+    if scalar is not None:
+        raise ValueError(f"{name}: array {scalar!r} is a single value, expected one row per query")
     if "labels" in arrays and len(arrays["labels"]) != n:
         raise ValueError(
             f"{name} holds {len(arrays['labels'])} queries but {base}.json says {n} "

@@ -105,6 +105,11 @@ def find(env_id: str, algo: str, ours: str | None) -> Source | None:
     if ours is not None:
         entries = read_yaml(ours)
         if env_id in entries:
+            if not isinstance(entries[env_id], dict):
+                raise ValueError(
+                    f"{ours}: the entry {env_id!r} must be a mapping of hyperparameters (policy, n_timesteps, ...), "
+                    f"got {entries[env_id]!r}"
+                )
             return Source(dict(entries[env_id]), "sb3-sequel", ours, env_id)
     zoo = rl_zoo_file(algo)
     if zoo is None:

@@ -393,6 +393,7 @@ def test_bad_metadata_is_a_clear_error(tmp_path, edit, message):
     "change,message",
     [
         (lambda a: a.pop("labels"), "has no array 'labels'"),
+        (lambda a: a.__setitem__("labels", np.float32(1.0)), "array 'labels' is a single value, expected one row"),
         (lambda a: a.pop("seg1_states"), "render states for only one of the two segments"),
         (lambda a: a.__setitem__("labels", np.full(6, 0.3, np.float32)), "labels must be 0, 0.5 or 1"),
         (lambda a: a.__setitem__("teacher_ids", np.full(6, 5)), "teacher_ids must index the 1 teachers"),

@@ -33,6 +33,13 @@ def test_another_version_of_the_same_task_is_used_and_said():
     assert "another version than InvertedDoublePendulum-v5" in source.describe("InvertedDoublePendulum-v5")
 
 
+def test_an_empty_entry_in_our_file_is_named(tmp_path):
+    ours = tmp_path / "ppo.yml"
+    ours.write_text("Hopper-v5:\n")  # before: a bare TypeError from dict(None)
+    with pytest.raises(ValueError, match=r"the entry 'Hopper-v5' must be a mapping of hyperparameters .* got None"):
+        hyperparams.find("Hopper-v5", "ppo", str(ours))
+
+
 def test_sb3_defaults_when_rl_zoo_has_no_entry():
     source = hyperparams.find("MountainCarContinuous-v0-nonexistent", "ppo", OURS)
     assert source.kind == "sb3-defaults" and source.key == "default"
