@@ -351,6 +351,10 @@ def run_dataset(args: argparse.Namespace) -> int:
                 for key, value in info.items():
                     print(f"{key}: {value}")
         elif args.action == "merge":
+            bases = [os.path.abspath(p).removesuffix(".npz").removesuffix(".json") for p in args.datasets]
+            twice = sorted({p for p, b in zip(args.datasets, bases) if bases.count(b) > 1})
+            if twice:  # its answers would be counted twice, and a later split could put copies on both sides
+                raise ValueError(f"merge names a dataset more than once: {', '.join(twice)}")
             merged = PreferenceDataset.merge(*(PreferenceDataset.load(p) for p in args.datasets))
             merged.save(args.out, overwrite=args.overwrite)
             print(f"wrote {len(merged)} queries from {len(args.datasets)} datasets to {args.out}")

@@ -333,6 +333,7 @@ def test_dataset_command_never_writes_over_answers_it_was_not_told_to(tmp_path, 
         ),  # fmt: skip
         "split over a dataset": (["split", a, "--train", str(tmp_path / "t"), "--heldout", b], f"refusing to overwrite {b}"),
         "merge over a dataset": (["merge", b, a], "holds another preference dataset (6 queries)"),
+        "merge of one dataset twice": (["merge", str(tmp_path / "m2"), a, a + ".npz"], "names a dataset more than once"),
         "export over a dataset's half": (
             ["export", a, b + ".npz", "--format", "csv", "--overwrite"],
             "half of the preference",
