@@ -45,6 +45,9 @@ from sb3_sequel.true_reward import TRUE_REWARDS, FeatureReward, label_agreement,
 from sb3_sequel.true_reward import for_env as true_reward_for
 from sb3_sequel.utils import resolve_device
 
+#: added to the run's seed for the scripted teacher's noise (a teacher passed as an object keeps its own seed)
+TEACHER_SEED_OFFSET = 104_729
+
 #: One segment in this many (by serial) is never trained on by the VAE: its error there is logged as
 #: ``preference/vae_heldout_error`` (the error on D_σ's trained part is ``vae_reconstruction_error``).
 VAE_HELDOUT = 20
@@ -105,7 +108,10 @@ class PreferenceLearner:
             raise ValueError(f"config must be a PreferenceConfig, got {type(config).__name__}")
         self.config = config
         seed = config.run.seed
-        self.teacher = make_teacher(teacher, seed=seed)
+        # a scripted teacher gets a stream of its own: seeded with the run's seed, its noise draws were the very
+        # numbers that picked the queries (in a first, uniform session the mistake of query m was decided by which
+        # segment query 2m + 1 got)
+        self.teacher = make_teacher(teacher, seed=TEACHER_SEED_OFFSET + seed)
         #: the noiseless teacher that judges the accuracy of the reward model on fresh pairs
         self.oracle = ScriptedTeacher.oracle(seed=seed)
         self.rng = np.random.default_rng(seed)

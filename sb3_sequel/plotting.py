@@ -32,6 +32,20 @@ METHOD_STYLE: dict[str, tuple[str, str]] = {
 }
 
 
+def line_colors(keys: Sequence[str], several_algos: bool, palette: Sequence[str]) -> dict[str, str]:
+    """One colour per line key, the same in every panel: a method's own (:data:`METHOD_STYLE`), and for any other key
+    (a variant such as ``surf_tau0.9``) the next palette colour that no method of :data:`METHOD_STYLE` has; with
+    several algorithms one palette colour per (method, algorithm)."""
+    from matplotlib.colors import to_hex
+
+    if several_algos:
+        return {k: palette[i % len(palette)] for i, k in enumerate(keys)}
+    reserved = {to_hex(color) for _, color in METHOD_STYLE.values()}
+    free = [c for c in palette if to_hex(c) not in reserved] or list(palette)
+    others = iter(range(len(keys)))
+    return {k: METHOD_STYLE[k][1] if k in METHOD_STYLE else free[next(others) % len(free)] for k in keys}
+
+
 @dataclass
 class Run:
     """One training run: where it is, what it was, and its curves."""
@@ -45,14 +59,16 @@ class Run:
 
     def episodes(self) -> list[dict[str, str]]:
         """The Monitor rows of every ``*.monitor.csv`` of the run, in the order they ended (wall time); each row's
-        ``"monitor_file"`` is the index of its file (one per env of the VecEnv) in name order."""
+        ``"monitor_file"`` is the index of its file (one per env of the VecEnv) in name order, and
+        ``"monitor_files"`` the number of files (envs), those without a finished episode yet included."""
         rows: list[dict[str, str]] = []
-        for k, path in enumerate(sorted(glob.glob(os.path.join(self.path, "*.monitor.csv")))):
+        paths = sorted(glob.glob(os.path.join(self.path, "*.monitor.csv")))
+        for k, path in enumerate(paths):
             with open(path) as f:
                 first = f.readline()
                 if not first.startswith("#"):  # Monitor's JSON header line; without it, the CSV header is first
                     f.seek(0)
-                rows += [{**row, "monitor_file": str(k)} for row in csv.DictReader(f)]
+                rows += [{**row, "monitor_file": str(k), "monitor_files": str(len(paths))} for row in csv.DictReader(f)]
         rows.sort(key=lambda r: float(r["t"]))  # several envs' files interleave as they ran
         return rows
 
@@ -103,12 +119,13 @@ def episode_ends(rows: Sequence[dict[str, str]]) -> np.ndarray:
     With one Monitor file, the sum of the episode lengths so far. With a VecEnv's n envs (one file each, stepped
     together), n × the steps the episode's own env had taken by then: every env has taken as many, so this is the
     agent's step count at that moment, where the sum of the finished episodes' lengths would lag it by the steps of
-    the episodes still running in the other envs (2.6-4.3k steps on Hopper with 8 envs). Rows without
-    ``"monitor_file"`` count as one env's.
+    the episodes still running in the other envs (2.6-4.3k steps on Hopper with 8 envs). n is the rows'
+    ``"monitor_files"`` (envs that have not finished an episode yet count too), else the files seen in the rows;
+    rows without ``"monitor_file"`` count as one env's.
     """
     lengths = np.array([float(r["l"]) for r in rows])
     files = np.array([int(r.get("monitor_file", 0)) for r in rows])
-    n = len(set(files.tolist()))
+    n = max([len(set(files.tolist()))] + [int(r["monitor_files"]) for r in rows[:1] if "monitor_files" in r])
     if n <= 1:
         return np.cumsum(lengths)
     out = np.empty(len(rows))
@@ -278,11 +295,7 @@ def _plot_panels(
     fig, axes = _figure(len(envs), panel_size, max_cols, dpi)
     palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     all_keys = _order(k for lines in data.values() for k in lines)
-    # one colour per method; with several algorithms one per (method, algorithm), the same in every panel
-    colors = {
-        k: palette[i % len(palette)] if several_algos else METHOD_STYLE.get(k, ("", palette[i % len(palette)]))[1]
-        for i, k in enumerate(all_keys)
-    }
+    colors = line_colors(all_keys, several_algos, palette)
     handles: dict[str, Any] = {}
     for ax, env in zip(axes, envs, strict=True):
         end = max(float(x[-1]) for lines in data[env].values() for x, _ in lines)

@@ -227,6 +227,10 @@ def test_summarize_reads_final_and_best_return_from_the_monitor_files(tmp_path):
     assert plotting.episode_ends(one).tolist() == [5, 12]
     cut = [{"l": "10", "monitor_file": "0"}, {"l": "30", "monitor_file": "1"}, {"l": "5", "monitor_file": "0"}]
     assert plotting.episode_ends(cut).tolist() == [20, 60, 60]  # a resume cut env 0's episode short: never back
+    # three envs, one without a finished episode yet: still 3 x each env's own steps (before: 2 x)
+    (tmp_path / "2.monitor.csv").write_text('#{"t_start": 0.0, "env_id": "X"}\nr,l,t\n')
+    assert plotting.Run(str(tmp_path), "X", "ppo", "true", 0).returns()[0].tolist() == [30, 30, 60, 60, 90, 90, 120, 120]
+    (tmp_path / "2.monitor.csv").unlink()
     assert summary["final_return"] == 5.0  # the last two episodes
     assert summary["best_return"] == 45.0  # episodes 4 and 5
     assert summary["labels_used"] is None and summary["final_accuracy"] is None
@@ -357,6 +361,17 @@ def test_aggregate_is_mean_and_standard_error_over_seeds():
     np.testing.assert_allclose(mean, [1.0, 2.0, 3.0, 5.0])
     np.testing.assert_allclose(se, [1.0, 1.0, 1.0, 0.0])  # std (ddof 1) of two values a, b is |a - b| / sqrt(2)
     np.testing.assert_allclose(plotting.moving_average(np.array([1.0, 3.0, 5.0]), 2), [1.0, 2.0, 4.0])
+
+
+def test_a_variant_never_shares_a_colour_with_a_method_beside_it():
+    from matplotlib.colors import to_hex
+
+    palette = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b"]  # matplotlib's first six
+    colors = plotting.line_colors(["sequel", "pref", "surf_tau0.9", "sequel_nosynth"], False, palette)
+    # the methods keep their own; the variants take red and brown, the palette colours no method has
+    assert colors == {"sequel": "tab:blue", "pref": "tab:green", "surf_tau0.9": "#d62728", "sequel_nosynth": "#8c564b"}
+    assert len({to_hex(c) for c in colors.values()}) == 4  # before: surf_tau0.9 got palette[2], pref's green
+    assert plotting.line_colors(["a", "b"], True, palette) == {"a": "#1f77b4", "b": "#ff7f0e"}
 
 
 def test_success_is_read_from_the_monitor_files(tmp_path):

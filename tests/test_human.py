@@ -333,6 +333,36 @@ def server(tmp_path: Path, queries):
     store.close()
 
 
+def test_a_clip_that_cannot_be_drawn_is_refused_at_once_and_the_worker_goes_on(tmp_path: Path, queries, monkeypatch) -> None:
+    from sb3_sequel.web.clips import ClipUnavailable
+
+    seg0, seg1 = queries
+    store = LabelStore(tmp_path / "human")
+    session = store.create_session(seg0[:2], seg1[:2], env_id="SocialNav-v0")
+    real, failing = Session.segments, [True]
+
+    def segments(self):
+        if failing[0]:
+            raise OSError("queries.npz: no space left on device")
+        return real(self)
+
+    monkeypatch.setattr(Session, "segments", segments)
+    renderer = SegmentRenderer("SocialNav-v0")
+    clips = ClipWorker(store, lambda s: renderer)
+    clips.start()
+    try:
+        started = time.monotonic()
+        with pytest.raises(ClipUnavailable, match=r"q0000_0\.\w+ of session_0000 could not be drawn: OSError: queries"):
+            clips.get(session, 0, 0, timeout=60)
+        assert time.monotonic() - started < 20  # before: the worker died and every request waited its whole timeout
+        assert clips._thread is not None and clips._thread.is_alive()
+        failing[0] = False  # the cause cleared: the next request draws the clip
+        assert clips.get(session, 0, 0, timeout=60).exists() and clips.get(session, 1, 1, timeout=60).exists()
+    finally:
+        clips.stop()
+        store.close()
+
+
 def test_wrong_or_missing_token_is_rejected(server) -> None:
     port, store, session = server
     for client, path in (

@@ -71,6 +71,20 @@ def test_a_reward_model_given_on_another_device_is_trained_on_the_runs_and_one_o
     assert PreferenceLearner(config, obs_dim=3, act_dim=1, reward_model=twin).reward_model is twin
 
 
+def test_a_scripted_teacher_draws_its_noise_from_a_stream_of_its_own():
+    # before, teacher and query picking were both default_rng(seed): the same numbers
+    for seed in (0, 3):
+        learner = PreferenceLearner.from_flat("mistake", obs_dim=3, act_dim=1, **{**SETTINGS, "seed": seed})
+        picks = learner.rng.integers(0, 1000, 200)
+        noise = learner.teacher.rng.random(200)
+        assert not np.array_equal(np.random.default_rng(seed).integers(0, 1000, 200), noise.astype(int))
+        assert abs(np.corrcoef(picks, noise)[0, 1]) < 0.2
+        assert learner.teacher.rng.bit_generator.state != np.random.default_rng(seed).bit_generator.state
+    learner = PreferenceLearner.from_flat("mistake", obs_dim=3, act_dim=1, **SETTINGS)
+    first = np.random.default_rng(0).random(5)
+    assert not np.allclose(learner.teacher.rng.random(5), first)
+
+
 def test_a_learner_driven_by_hand_with_numpy_segments_learns_the_reward():
     rng = np.random.default_rng(0)
     learner = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, augmentation="surf", **SETTINGS)
@@ -191,7 +205,8 @@ def test_a_checkpoint_of_the_previous_layout_continues_as_that_code_continued_it
     """``run_v1_surf`` was written by the code before the learner existed (SURF, a mistaken teacher, a held-out
     share, 2 sessions); the numbers below are what that code did when it continued the run for 2 more sessions (the
     losses, training accuracies and weights as since SURF's unlabeled batch is compacted, which changed its crop
-    draws; the counts and the accuracies on fresh and held-out pairs are the old code's)."""
+    draws, and since a session asks each pair once, which changed some of its queries; the counts and the
+    accuracy on fresh pairs are the old code's, the held-out accuracy of session 4 5 of 8 where it was 4 of 8)."""
     run = tmp_path / "run"
     shutil.copytree(os.path.join(DATA, "run_v1_surf"), run)
     assert "type" not in read_state(str(run / "checkpoint"))["teacher"]  # the scripted teacher's arguments only
@@ -203,13 +218,13 @@ def test_a_checkpoint_of_the_previous_layout_continues_as_that_code_continued_it
     keys = ("timesteps", "labels_used", "D_l_size", "holdout_size", "loss", "train_accuracy", "eval_accuracy",
             "holdout_accuracy", "pseudo_label_acceptance")  # fmt: skip
     assert [{k: round(h[k], 4) for k in keys} for h in cb.history[2:]] == [
-        {"timesteps": 768.0, "labels_used": 30.0, "D_l_size": 24.0, "holdout_size": 6.0, "loss": 2.2825,
-         "train_accuracy": 0.5417, "eval_accuracy": 0.55, "holdout_accuracy": 0.6667, "pseudo_label_acceptance": 0.303},
-        {"timesteps": 1024.0, "labels_used": 40.0, "D_l_size": 32.0, "holdout_size": 8.0, "loss": 2.4505,
-         "train_accuracy": 0.5286, "eval_accuracy": 0.2, "holdout_accuracy": 0.5, "pseudo_label_acceptance": 0.2361},
+        {"timesteps": 768.0, "labels_used": 30.0, "D_l_size": 24.0, "holdout_size": 6.0, "loss": 2.1686,
+         "train_accuracy": 0.5573, "eval_accuracy": 0.55, "holdout_accuracy": 0.6667, "pseudo_label_acceptance": 0.303},
+        {"timesteps": 1024.0, "labels_used": 40.0, "D_l_size": 32.0, "holdout_size": 8.0, "loss": 2.2827,
+         "train_accuracy": 0.5521, "eval_accuracy": 0.2, "holdout_accuracy": 0.625, "pseudo_label_acceptance": 0.2361},
     ]  # fmt: skip
     weights = float(sum(p.detach().double().abs().sum() for p in cb.reward_model.ensemble.parameters()))
-    assert round(weights, 4) == 35.1036 and (len(cb.dataset), len(cb.holdout)) == (32, 8)
+    assert round(weights, 4) == 35.1043 and (len(cb.dataset), len(cb.holdout)) == (32, 8)
     assert json.loads((run / "progress.json").read_text())["labels_used"] == 40
 
 

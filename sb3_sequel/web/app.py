@@ -18,7 +18,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from pydantic import BaseModel, ConfigDict
 
-from sb3_sequel.web.clips import ClipWorker
+from sb3_sequel.web.clips import ClipUnavailable, ClipWorker
 from sb3_sequel.web.store import CLIP_RE, SESSION_RE, AnswerRejected, LabelStore
 
 MEDIA_TYPES = {"webp": "image/webp", "gif": "image/gif"}
@@ -163,7 +163,7 @@ def create_app(store: LabelStore, clips: ClipWorker, token: str, task: str | Non
             return not_found
         try:
             found = clips.get(session, query, side)
-        except TimeoutError as exc:
+        except (TimeoutError, ClipUnavailable) as exc:
             return JSONResponse({"detail": str(exc)}, status_code=503, headers=_NO_STORE)
         return FileResponse(
             found, media_type=MEDIA_TYPES[clip_match.group(3)], headers={"Cache-Control": "private, max-age=3600"}

@@ -15,6 +15,10 @@ from sb3_sequel.web.store import LabelStore, Session
 
 logger = logging.getLogger(__name__)
 
+
+class ClipUnavailable(RuntimeError):
+    """A clip that could not be drawn (its segments unreadable, the disk full, ...) or whose worker has stopped."""
+
 #: Frame rate of clips whose renderer does not say (``render.fps``).
 DEFAULT_FPS = 10.0
 
@@ -44,6 +48,8 @@ class ClipWorker:
         self._cond = threading.Condition()
         self._urgent: list[tuple[int, int, int]] = []
         self._done: set[tuple[int, int, int]] = set()
+        #: why a clip could not be drawn; a new request for it tries again, the prefetching does not
+        self._failed: dict[tuple[int, int, int], str] = {}
         self._stop = False
         self._thread: threading.Thread | None = None
 
@@ -72,12 +78,17 @@ class ClipWorker:
             return target
         deadline = time.monotonic() + timeout
         with self._cond:
+            self._failed.pop(key, None)
             if key not in self._urgent:
                 self._urgent.append(key)
             self._cond.notify_all()
             while not target.exists():
+                if key in self._failed:
+                    raise ClipUnavailable(f"clip {target.name} of {session.name} could not be drawn: {self._failed[key]}")
+                if self._thread is None or not self._thread.is_alive():
+                    raise ClipUnavailable(f"clip {target.name} of {session.name}: the clip worker has stopped")
                 left = deadline - time.monotonic()
-                if left <= 0 or self._thread is None:
+                if left <= 0:
                     raise TimeoutError(f"clip {target.name} of {session.name} was not drawn within {timeout:.0f} s")
                 self._cond.wait(timeout=min(left, 0.5))
         return target
@@ -91,7 +102,7 @@ class ClipWorker:
         for session, query in self.store.pending():
             for side in (0, 1):
                 key = (session.index, query, side)
-                if key not in self._done:
+                if key not in self._done and key not in self._failed:
                     if self.path(session, query, side).exists():
                         self._done.add(key)
                     else:
@@ -116,7 +127,14 @@ class ClipWorker:
                     if not self._stop and not self._urgent:
                         self._cond.wait(timeout=0.5)
                 continue
-            self._draw(*key)
+            try:
+                self._draw(*key)
+            except Exception as exc:  # its segments unreadable, the disk full: said to whoever waits, and the worker goes on
+                logger.warning("cannot draw clip %s: %s: %s", key, type(exc).__name__, exc)
+                with self._cond:
+                    self._failed[key] = f"{type(exc).__name__}: {exc}"
+                    self._cond.notify_all()
+                continue
             with self._cond:
                 self._done.add(key)
                 self._cond.notify_all()
