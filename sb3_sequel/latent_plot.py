@@ -148,8 +148,8 @@ def latent_figure_data(
     if len(dataset) == 0:
         raise ValueError("the preference dataset holds no labeled query")
     seg0, seg1 = dataset.segments(0), dataset.segments(1)
-    if max(dims) >= seg0.obs.shape[-1]:
-        raise ValueError(f"dims {dims} must index the observation, which has {seg0.obs.shape[-1]} dimensions")
+    if min(dims) < 0 or max(dims) >= seg0.obs.shape[-1]:  # a negative one would be an action in the decoded features
+        raise ValueError(f"dims {dims} must index the observation, 0 to {seg0.obs.shape[-1] - 1}")
     if seg0.length != vae.segment_length:
         raise ValueError(f"the VAE models segments of {vae.segment_length} steps, the dataset holds {seg0.length}")
     rng = np.random.default_rng(seed)

@@ -334,6 +334,8 @@ class SegmentRenderer:
                 model, data = parts
                 self._restore = lambda state: set_mujoco_state(model, data, state)
             else:
+                self._env.close()
+                self._env = None  # the next call says the same, not a bare AssertionError
                 raise ValueError(
                     f"{self.env_id or unwrapped!r} cannot restore a recorded state (not MuJoCo, no set_render_state()); "
                     "record such envs with RecordFrames and render with FrameStoreRenderer"

@@ -114,3 +114,5 @@ def test_missing_files_and_bad_arguments(run_dir: Path, tmp_path: Path) -> None:
         latent_figure_data(vae, dataset, steps=20, delta=0.025)
     with pytest.raises(ValueError, match="dims"):
         latent_figure_data(vae, dataset, dims=(0, 99))
+    with pytest.raises(ValueError, match=r"dims \(0, -1\) must index the observation, 0 to "):
+        latent_figure_data(vae, dataset, dims=(0, -1))  # before: an action dimension in the decoded paths

@@ -147,6 +147,13 @@ def test_envs_without_state_restore_capture_frames() -> None:
         with_render_state(Pixels())
 
 
+def test_an_env_that_cannot_restore_a_state_is_named_at_every_call() -> None:
+    renderer = SegmentRenderer("CartPole-v1")
+    for _ in range(2):  # before: the second call raised a bare AssertionError
+        with pytest.raises(ValueError, match=r"cannot restore a recorded state .* FrameStoreRenderer"):
+            renderer.render_states(np.zeros((3, 4)), np.ones(3, bool))
+
+
 def test_renderer_refuses_segments_without_states(hopper: dict) -> None:
     seg = hopper["segment"]
     with pytest.raises(ValueError, match="with_render_state"):
