@@ -108,7 +108,8 @@ class ScheduleConfig:
             _set(self, "background_lag", int(self.background_lag))
         check_choice("background_worker", self.background_worker, BACKGROUND_WORKERS)
         check_range("pretrain_steps", self.pretrain_steps, 0, None, integer=True)
-        check_range("pretrain_k", self.pretrain_k, 1, None, integer=True)
+        # the k-th nearest of the last StateEntropyReward.CAPACITY states (10,000)
+        check_range("pretrain_k", self.pretrain_k, 1, 9_999, integer=True)
         if self.checkpoint_freq is not None:
             check_range("checkpoint_freq", self.checkpoint_freq, 0, None, integer=True)
             _set(self, "checkpoint_freq", int(self.checkpoint_freq))

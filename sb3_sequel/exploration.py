@@ -80,7 +80,10 @@ class StateEntropyReward:
     :param capacity: how many recent states the neighbours are looked up among
     """
 
-    def __init__(self, obs_dim: int, k: int = 5, capacity: int = 10_000) -> None:
+    #: the recent states the callback's estimate looks its neighbours up among
+    CAPACITY = 10_000
+
+    def __init__(self, obs_dim: int, k: int = 5, capacity: int = CAPACITY) -> None:
         self.k = check_int("pretrain_k", k, 1)
         self.capacity = check_int("capacity", capacity, self.k + 1)
         self.memory = np.zeros((self.capacity, check_int("obs_dim", obs_dim, 1)), np.float32)

@@ -160,5 +160,7 @@ def test_pretraining_settings_are_checked():
         PreferenceCallback(pretrain_steps=-1)
     with pytest.raises(ValueError, match=r"^pretrain_k must be"):
         PreferenceCallback(pretrain_k=0)
+    with pytest.raises(ValueError, match=r"^pretrain_k must be in \[1, 9999\], got 10000$"):
+        PreferenceCallback(pretrain_k=10_000)  # before: an error about a "capacity" no setting reaches, at setup
     with pytest.raises(ValueError, match=r"^end_pretraining needs a wrapper whose exploration reward is set$"):
         end_pretraining(PreferenceRewardWrapper("Pendulum-v1"), None)

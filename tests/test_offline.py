@@ -108,6 +108,10 @@ def test_conflicting_recorded_answers_keep_the_latest():
         teacher.label(ds.segments(0), ds.segments(1)), [ds.labels[0], 1.0 - ds.labels[1], ds.labels[2], ds.labels[3]]
     )
     assert teacher.n_conflicts == 1
+    thrice = RecordedTeacher(PreferenceDataset.merge(ds, again, ds.subset([1])))  # one pair, answered 3 times
+    thrice.label(ds.segments(0), ds.segments(1))
+    thrice.label(ds.segments(0)[[0]], ds.segments(1)[[0]])  # looked up again: still one pair
+    assert thrice.n_conflicts == 1
 
 
 def test_a_run_with_the_recorded_teacher_asks_and_gets_the_same_answers(tmp_path):

@@ -64,6 +64,20 @@ def test_skip_and_equal_use_the_margin_once():
     np.testing.assert_array_equal(labels, [0.5, 1.0])
 
 
+def test_the_equal_test_uses_the_plain_returns_as_b_pref_before_the_myopic_weighting():
+    def segs(rows):
+        rewards = np.asarray(rows, np.float32)
+        n, h = rewards.shape
+        return Segments(np.zeros((n, h, 1), np.float32), np.zeros((n, h, 1), np.float32), rewards, np.ones((n, h), bool))
+
+    teacher = ScriptedTeacher(gamma=0.5, eps_equal=0.1)
+    teacher.set_margin(1.0)
+    # equal plain returns (1 and 1), unequal weighted ones (0.125 and 1): equal
+    # plain returns 0.85 apart, weighted ones 0.0625 apart (1 against 0.9 x 0.125 + 0.95): σ1 preferred
+    labels = teacher.label(segs([[1, 0, 0, 0], [0, 0, 0, 1]]), segs([[0, 0, 0, 1], [0.9, 0, 0, 0.95]]))
+    np.testing.assert_array_equal(labels, [0.5, 1.0])  # before: [1.0, 0.5]
+
+
 def test_presets_and_validation():
     assert set(PRESETS) == {"oracle", "mistake", "noisy", "skip", "myopic", "equal"}
     assert ScriptedTeacher("noisy").beta == 1.0 and ScriptedTeacher("myopic").gamma == 0.9
@@ -74,3 +88,6 @@ def test_presets_and_validation():
         ScriptedTeacher(eps_mistake=1.5)
     with pytest.raises(ValueError, match="gamma"):
         ScriptedTeacher(gamma=0.0)
+    for beta in (-2, 0, float("nan"), "1"):  # before: "beta must be in (0.0, inf)", which excluded inf and hid -1
+        with pytest.raises(ValueError, match=r"^beta must be > 0, or math.inf / -1 for a perfectly rational teacher"):
+            ScriptedTeacher(beta=beta)

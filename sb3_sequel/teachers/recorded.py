@@ -6,8 +6,9 @@ Two uses:
   order (σ1, σ0 gets the flipped label 1 − y). Segments match by content: the exact bytes of their float32
   observations, float32 actions and mask. A query that was never recorded is skipped (NaN) or raises, as chosen by
   ``on_missing``;
-- **replay**: :meth:`RecordedTeacher.next_queries` hands out the recorded pairs in their recorded order, so an
-  offline run asks exactly the queries that were answered.
+- **replay**: :meth:`RecordedTeacher.next_queries` hands out the recorded pairs in their recorded order, for code
+  that drives its own loop with them (the callback does not: it picks queries and looks them up; ``position`` is
+  not part of a checkpoint).
 
 Queries may be shorter than the recorded segments: the callback shows the teacher the central ``segment_length``
 steps of segments stored with a crop margin on each side, so a query of length l is matched against the central l
@@ -50,7 +51,8 @@ class RecordedTeacher(Teacher):
     """Answers queries with the labels of a recorded dataset (see the module docstring for how queries match).
 
     When the same pair was recorded more than once (e.g. in merged datasets), the answer that comes last in the
-    dataset wins; :attr:`n_conflicts` counts the pairs whose recorded answers disagree.
+    dataset wins; :attr:`n_conflicts` counts the distinct pairs whose recorded answers disagree (at the query length
+    looked up; the most over the lengths used).
 
     :param dataset: a :class:`~sb3_sequel.dataset.PreferenceDataset` or the path of a saved one
     :param on_missing: what :meth:`label` does with a query that was not recorded: ``"skip"`` answers NaN (the query is
@@ -113,6 +115,7 @@ class RecordedTeacher(Teacher):
         keys1 = segment_keys(self.dataset.segments(1).window(margin, length))
         table: dict[tuple[bytes, bytes], float] = {}
         seen: dict[tuple[bytes, bytes], float] = {}
+        conflicts: set[tuple[bytes, bytes]] = set()
         for k0, k1, y in zip(keys0, keys1, self.dataset.labels.tolist(), strict=True):
             # the swapped entry first, so that a pair of identical segments keeps its own answer
             for key, value in (((k1, k0), 1.0 - y), ((k0, k1), y)):
@@ -120,8 +123,9 @@ class RecordedTeacher(Teacher):
             pair = (k0, k1) if k0 <= k1 else (k1, k0)
             canonical = y if k0 <= k1 else 1.0 - y
             if pair in seen and seen[pair] != canonical:
-                self.n_conflicts += 1
+                conflicts.add(pair)
             seen[pair] = canonical
+        self.n_conflicts = max(self.n_conflicts, len(conflicts))
         self._index[length] = table
         return table
 

@@ -34,7 +34,8 @@ class ScriptedTeacher(Teacher):
     3. **rationality**: with β = ∞ the label is 1 if R1 > R0, 0 if R0 > R1 (0.5 on an exact tie); otherwise
        y ~ Bernoulli(softmax(β·[R0, R1])[1]);
     4. **mistake**: a 0/1 label is flipped with probability ``eps_mistake``;
-    5. **equal**: the label becomes 0.5 when |R0 − R1| < ``eps_equal × |margin|``.
+    5. **equal**: the label becomes 0.5 when |R0 − R1| < ``eps_equal × |margin|``, with the plain (unweighted)
+       returns, as B-Pref (its equal test comes before the myopic weighting).
 
     ``margin`` is the mean true return of recent segments (B-Pref: mean episode return × segment length /
     episode length), given by the callback through :meth:`set_margin` before each session; until it is given,
@@ -75,7 +76,10 @@ class ScriptedTeacher(Teacher):
                 params[key] = value
         if params["beta"] == -1:
             params["beta"] = math.inf
-        check_range("beta", params["beta"], 0.0, None, low_inclusive=False)
+        if not (isinstance(params["beta"], (int, float)) and not isinstance(params["beta"], bool) and params["beta"] > 0):
+            raise ValueError(
+                f"beta must be > 0, or math.inf / -1 for a perfectly rational teacher, got {params['beta']!r}"
+            )
         check_range("gamma", params["gamma"], 0.0, 1.0, low_inclusive=False)
         check_range("eps_mistake", params["eps_mistake"], 0.0, 1.0)
         check_range("eps_skip", params["eps_skip"], 0.0, None)
@@ -138,7 +142,7 @@ class ScriptedTeacher(Teacher):
             flip = (self.rng.random(n) < self.eps_mistake) & (labels != 0.5)
             labels = np.where(flip, 1.0 - labels, labels)
         if self.eps_equal > 0:
-            labels = np.where(np.abs(r1 - r0) < self.eps_equal * abs(margin), 0.5, labels)
+            labels = np.where(np.abs(raw1 - raw0) < self.eps_equal * abs(margin), 0.5, labels)
         if self.eps_skip > 0:
             labels = np.where(np.maximum(raw0, raw1) < self.eps_skip * margin, np.nan, labels)
         return labels
