@@ -63,6 +63,7 @@ class RunCheckpoint(BaseCallback):
         self.save_path: str | None = None
         self.restored_timesteps: int | None = None
         self._checkpointed_at = 0
+        self._wrote = False  # a learn() called again with this callback continues its own checkpoints
 
     @property
     def folder(self) -> str:
@@ -87,6 +88,14 @@ class RunCheckpoint(BaseCallback):
     def _on_training_start(self) -> None:
         self.save_path = self._resolve_save_path()
         self._checkpointed_at = int(self.model.num_timesteps)
+        if self.resume_from is None and not self._wrote:
+            there = read_manifest(self.folder, missing_ok=True, verify=False)
+            if there is not None:  # its next generations would rotate that run's checkpoint away
+                raise ValueError(
+                    f"save_path {self.save_path!r} already holds the checkpoint of a run (at "
+                    f"{int(there.get('num_timesteps', 0))} timesteps): continue it with resume_from={self.save_path!r} "
+                    "(and its agent), or choose another save_path"
+                )
         if self.resume_from is None or self.restored_timesteps is not None:
             return
         manifest = read_manifest(os.path.join(self.resume_from, "checkpoint"))  # the generation the agent came from
@@ -111,7 +120,7 @@ class RunCheckpoint(BaseCallback):
         """Write a new generation now; returns its number."""
         done = int(self.model.num_timesteps)
         generation = write_checkpoint(self.folder, {"num_timesteps": done}, self.model, extra={"num_timesteps": done})
-        self._checkpointed_at = done
+        self._checkpointed_at, self._wrote = done, True
         if self.verbose:
             print(f"[sb3-sequel] checkpoint {generation} at {done} timesteps: {self.folder}")
         return generation

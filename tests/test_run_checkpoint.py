@@ -82,6 +82,18 @@ def test_a_fresh_learn_starts_its_own_clock_and_auto_finds_the_monitor_folder(tm
     assert "vecnormalize" not in manifest["files"]  # none to save
 
 
+def test_a_fresh_run_refuses_a_folder_with_another_runs_checkpoint_and_a_learn_again_continues_its_own(tmp_path):
+    first = RunCheckpoint(tmp_path, checkpoint_freq=256)
+    agent = _agent(_venv())
+    agent.learn(768, callback=first)
+    before = (tmp_path / "checkpoint" / "manifest.json").read_bytes()
+    with pytest.raises(ValueError, match=r"already holds the checkpoint of a run \(at 512 timesteps\): continue it"):
+        _agent(_venv()).learn(768, callback=RunCheckpoint(tmp_path, checkpoint_freq=256))
+    assert (tmp_path / "checkpoint" / "manifest.json").read_bytes() == before  # before: rotated away in two writes
+    agent.learn(512, callback=first, reset_num_timesteps=False)  # the same callback goes on with its own
+    assert read_manifest(str(tmp_path / "checkpoint"))["num_timesteps"] == 1024
+
+
 @pytest.mark.parametrize("freq", [0, -5, 2.5, "20000", True])
 def test_checkpoint_freq_must_be_a_positive_integer(freq):
     with pytest.raises(ValueError, match=f"checkpoint_freq must be a positive integer \\(timesteps\\), got {freq!r}"):
