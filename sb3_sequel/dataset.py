@@ -51,8 +51,9 @@ and :meth:`PreferenceDataset.load` refuses versions it does not know with an err
 Writing: the ``.npz`` is written first and the ``.json`` last, each atomically (temporary file, fsync, rename), so a
 crash leaves whole files; a crash between the two leaves a ``.npz`` with more queries than the ``.json`` says:
 :meth:`~PreferenceDataset.load` then loads the newer ``.npz`` with a warning when its teachers are among the
-``.json``'s (nothing else can differ between two saves of one dataset), and reports any other disagreement. :meth:`~PreferenceDataset.save` refuses to replace files that are not a readable dataset (a truncated or
-foreign file may be the only copy of someone's labels) unless ``overwrite=True``.
+``.json``'s (nothing else can differ between two saves of one dataset), and reports any other disagreement.
+:meth:`~PreferenceDataset.save` refuses to replace files that are not a readable dataset (a truncated or foreign
+file may be the only copy of someone's labels) unless ``overwrite=True``.
 
 :meth:`~PreferenceDataset.export` writes the same data for other tools: a CSV with one row per query (labels and
 metadata, no segments) or a JSON-lines file with one self-contained query per line (segments included).
@@ -406,9 +407,7 @@ class PreferenceDataset:
         try:
             there = PreferenceDataset.load(base)
         except (ValueError, OSError) as exc:
-            raise ValueError(
-                f"{base}.npz/.json are not a readable preference dataset ({exc}): move them away first"
-            ) from exc
+            raise ValueError(f"{base}.npz/.json are not a readable preference dataset ({exc}): move them away first") from exc
         if len(there):
             raise ValueError(f"{base}.npz/.json hold another preference dataset ({len(there)} queries)")
         self._known_files[key] = signature

@@ -77,9 +77,7 @@ class ScriptedTeacher(Teacher):
         if params["beta"] == -1:
             params["beta"] = math.inf
         if not (isinstance(params["beta"], (int, float)) and not isinstance(params["beta"], bool) and params["beta"] > 0):
-            raise ValueError(
-                f"beta must be > 0, or math.inf / -1 for a perfectly rational teacher, got {params['beta']!r}"
-            )
+            raise ValueError(f"beta must be > 0, or math.inf / -1 for a perfectly rational teacher, got {params['beta']!r}")
         check_range("gamma", params["gamma"], 0.0, 1.0, low_inclusive=False)
         check_range("eps_mistake", params["eps_mistake"], 0.0, 1.0)
         check_range("eps_skip", params["eps_skip"], 0.0, None)

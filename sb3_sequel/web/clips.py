@@ -19,6 +19,7 @@ logger = logging.getLogger(__name__)
 class ClipUnavailable(RuntimeError):
     """A clip that could not be drawn (its segments unreadable, the disk full, ...) or whose worker has stopped."""
 
+
 #: Frame rate of clips whose renderer does not say (``render.fps``).
 DEFAULT_FPS = 10.0
 
