@@ -92,13 +92,14 @@ QUERY_ARRAYS = {
 EXPORT_FORMATS = ("csv", "jsonl")
 
 
-def _base(path: str | os.PathLike) -> str:
+def dataset_base(path: str | os.PathLike) -> str:
+    """``path`` without its suffix: ``prefs``, ``prefs.npz`` and ``prefs.json`` name one dataset."""
     return os.fspath(path).removesuffix(".npz").removesuffix(".json")
 
 
 def dataset_files(path: str | os.PathLike) -> list[str]:
     """The files of a dataset at ``path`` (with or without suffix) that exist: ``.npz``, ``.json``, both or none."""
-    base = _base(path)
+    base = dataset_base(path)
     return [base + suffix for suffix in (".npz", ".json") if os.path.exists(base + suffix)]
 
 
@@ -400,7 +401,7 @@ class PreferenceDataset:
         session leaves one) are fine, and the last are then replaced by the next save. Anything else raises
         ValueError: answers this object did not write (``overwrite`` would destroy them), or files that are not a
         readable dataset."""
-        base = _base(path)
+        base = dataset_base(path)
         key, signature = os.path.abspath(base), self._signature(base)
         if signature == (None, None) or self._known_files.get(key) == signature:
             return
@@ -419,7 +420,7 @@ class PreferenceDataset:
         else already at ``path`` raises ValueError unless ``overwrite=True``: another dataset (it may be the only
         copy of someone's answers), or files that are not one (truncated, corrupted, foreign, or one of the two).
         """
-        base = _base(path)
+        base = dataset_base(path)
         key = os.path.abspath(base)
         signature = self._signature(base)
         if not overwrite and signature != (None, None) and self._known_files.get(key) != signature:
@@ -450,7 +451,7 @@ class PreferenceDataset:
         then those queries are left out (with a warning that counts them) and the rest is loaded; the files on disk
         are not changed.
         """
-        base = _base(path)
+        base = dataset_base(path)
         meta = _read_metadata(base)
         if not os.path.exists(base + ".npz"):
             raise FileNotFoundError(f"{base}.json exists but its arrays {base}.npz are missing")
@@ -503,7 +504,7 @@ class PreferenceDataset:
             format = os.path.splitext(path)[1].lstrip(".").lower()
         check_choice("format", format, EXPORT_FORMATS)
         if path.endswith((".npz", ".json")) and len(dataset_files(path)) == 2:
-            raise ValueError(f"refusing to export over {path}: it is half of the preference dataset {_base(path)}")
+            raise ValueError(f"refusing to export over {path}: it is half of the preference dataset {dataset_base(path)}")
         if os.path.exists(path) and not overwrite:
             raise ValueError(f"refusing to overwrite {path}: it exists; choose another path, or pass overwrite=True")
         a = self.arrays()

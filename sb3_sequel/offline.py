@@ -36,7 +36,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from sb3_sequel.augment.registry import AUGMENTATIONS
-from sb3_sequel.dataset import EXPORT_FORMATS, PreferenceDataset, dataset_files
+from sb3_sequel.dataset import EXPORT_FORMATS, PreferenceDataset, dataset_base, dataset_files
 from sb3_sequel.utils import atomic_write_json, check_choice, check_range
 
 if TYPE_CHECKING:
@@ -351,7 +351,7 @@ def run_dataset(args: argparse.Namespace) -> int:
                 for key, value in info.items():
                     print(f"{key}: {value}")
         elif args.action == "merge":
-            bases = [os.path.abspath(p).removesuffix(".npz").removesuffix(".json") for p in args.datasets]
+            bases = [os.path.abspath(dataset_base(p)) for p in args.datasets]
             twice = sorted({p for p, b in zip(args.datasets, bases) if bases.count(b) > 1})
             if twice:  # its answers would be counted twice, and a later split could put copies on both sides
                 raise ValueError(f"merge names a dataset more than once: {', '.join(twice)}")
@@ -360,7 +360,7 @@ def run_dataset(args: argparse.Namespace) -> int:
             print(f"wrote {len(merged)} queries from {len(args.datasets)} datasets to {args.out}")
         elif args.action == "split":
             named = {"DATASET": args.dataset, "--train": args.train, "--heldout": args.heldout}
-            bases = [os.path.abspath(p).removesuffix(".npz").removesuffix(".json") for p in named.values()]
+            bases = [os.path.abspath(dataset_base(p)) for p in named.values()]
             if len(set(bases)) < 3:  # writing one part over the input or the other part loses answers
                 raise ValueError(f"split needs three different paths, got {named}")
             train, held = PreferenceDataset.load(args.dataset).split(args.holdout, args.seed)
