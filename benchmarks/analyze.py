@@ -28,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 import sb3_sequel  # noqa: F401  (registers SocialNav and the Meta-World aliases)
-from sb3_sequel.plotting import find_runs, plot, seed_mean
+from sb3_sequel.plotting import find_runs, last_episodes, plot, seed_mean
 
 ORDER = ["true", "pref", "surf", "sequel"]
 
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("suites", nargs="+", help="suite output folders, e.g. benchmarks/runs/quick")
     parser.add_argument("--out", required=True)
     parser.add_argument("--envs", nargs="+", default=None, help="only these envs")
-    parser.add_argument("--last", type=int, default=20, help="episodes averaged for the final return")
+    parser.add_argument("--last", type=int, default=20, help="episodes averaged for the final return (with those that ended on the step of the first of them)")
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     runs, wall = [], {}
@@ -155,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
         tag = run.method  # the folder's tag, set above
         if (run.env, tag, run.seed) not in wall or not reached_its_end(run):
             continue  # still running, failed, or set aside: only finished runs count
-        final = float(np.mean(ret[-args.last :]))
+        final_window = last_episodes(steps, args.last)  # as summarize(): ties at its first step included
+        final = float(np.mean(ret[final_window]))
         succ = run.successes()
         hist = (run.progress() or {}).get("history", [])
         accs = [h["eval_accuracy"] for h in hist if "eval_accuracy" in h and h["eval_accuracy"] == h["eval_accuracy"]]
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                 "method": tag,
                 "seed": run.seed,
                 "final_return": round(final, 2),
-                "final_success": round(float(np.mean(succ[1][-args.last :])), 4) if succ is not None else "",
+                "final_success": round(float(np.mean(succ[1][final_window])), 4) if succ is not None else "",
                 "episodes": len(ret),
                 "timesteps": int(steps[-1]),
                 "labels": run.labels_used() or 0,

@@ -222,10 +222,10 @@ def _print_summary(run_dir: str, seconds: float) -> None:
     if summary["labels_used"] is not None:
         print(f"  labels used:     {summary['labels_used']} of {summary['max_feedback']}, in {summary['sessions']} sessions")
     if summary["final_return"] is not None:
-        n = min(20, summary["episodes"])
+        n, window = summary["final_episodes"], min(20, summary["episodes"])
         print(
             f"  true return:     {summary['final_return']:.1f} (mean of the last {n} of {summary['episodes']} episodes; "
-            f"best {n}-episode mean {summary['best_return']:.1f})"
+            f"best {window}-episode mean {summary['best_return']:.1f})"
         )
     if summary["final_success"] is not None:
         print(f"  success rate:    {100 * summary['final_success']:.0f}% of the last episodes")

@@ -120,20 +120,24 @@ class StateEntropyReward:
 
 def reset_critic(algorithm: Any) -> bool:
     """Re-initialize the critic (and its target, and its optimizer) of an off-policy SB3 agent (SAC, TD3, TQC):
-    after the pre-training its Q-values estimate the intrinsic return, which the learned reward replaces. Returns
-    whether there was a critic to reset."""
+    after the pre-training its Q-values estimate the intrinsic return, which the learned reward replaces. A features
+    extractor the critic shares with the actor (``share_features_extractor=True``) is the actor's too and is kept.
+    Returns whether there was a critic to reset."""
     policy = getattr(algorithm, "policy", None)
     critic, target = getattr(policy, "critic", None), getattr(policy, "critic_target", None)
     if not isinstance(critic, torch.nn.Module) or not isinstance(target, torch.nn.Module):
         return False
-    # a seeded re-initialization that leaves the agent's own random streams (CPU, and the critic's GPU) where they were
-    device = next(critic.parameters()).device
-    gpus = [torch.cuda.current_device() if device.index is None else device.index] if device.type == "cuda" else []
+    # a seeded re-initialization that leaves the agent's own random streams where they were: the CPU's and every GPU's
+    # (torch.manual_seed seeds them all; the reward model may be on a GPU while the agent is not)
+    gpus = list(range(torch.cuda.device_count())) if torch.cuda.is_initialized() else []
+    # modules the critic shares with the actor (SAC/TD3 with share_features_extractor=True) keep the actor's weights
+    actor = getattr(policy, "actor", None)
+    shared = {id(m) for m in actor.modules()} if isinstance(actor, torch.nn.Module) else set()
     with torch.random.fork_rng(devices=gpus):
         torch.manual_seed(int(getattr(algorithm, "seed", None) or 0) + 7919)
         for module in critic.modules():
             reset = getattr(module, "reset_parameters", None)
-            if module is not critic and callable(reset):
+            if module is not critic and id(module) not in shared and callable(reset):
                 reset()
     target.load_state_dict(critic.state_dict())
     optimizer = getattr(critic, "optimizer", None)

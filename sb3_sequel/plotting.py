@@ -58,19 +58,32 @@ class Run:
     info: dict[str, Any] = field(default_factory=dict)
 
     def episodes(self) -> list[dict[str, str]]:
-        """The Monitor rows of every ``*.monitor.csv`` of the run, in the order they ended (wall time); each row's
+        """The Monitor rows of every ``*.monitor.csv`` of the run, in the order they ended; each row's
         ``"monitor_file"`` is the index of its file (one per env of the VecEnv) in name order, and
-        ``"monitor_files"`` the number of files (envs), those without a finished episode yet included."""
+        ``"monitor_files"`` the number of files (envs), those without a finished episode yet included.
+
+        The order is the agent's clock: the envs of a VecEnv step together, so an episode ends when its own env has
+        taken the steps of its file's episodes so far. Episodes that end on the same step (HalfCheetah's 8 envs, all
+        1,000 steps long) follow their wall time (each file's ``t_start`` + ``t``: every file counts ``t`` from its own
+        start, tens of milliseconds apart), then their file. Relative ``t`` alone put a later file's episodes before
+        an earlier file's that ended with them, or before.
+        """
         rows: list[dict[str, str]] = []
+        keys: list[tuple[float, float, int]] = []
         paths = sorted(glob.glob(os.path.join(self.path, "*.monitor.csv")))
         for k, path in enumerate(paths):
             with open(path) as f:
                 first = f.readline()
+                t_start = _header_start(first) if first.startswith("#") else 0.0
                 if not first.startswith("#"):  # Monitor's JSON header line; without it, the CSV header is first
                     f.seek(0)
-                rows += [{**row, "monitor_file": str(k), "monitor_files": str(len(paths))} for row in csv.DictReader(f)]
-        rows.sort(key=lambda r: float(r["t"]))  # several envs' files interleave as they ran
-        return rows
+                own = 0.0
+                for row in csv.DictReader(f):
+                    own += float(row["l"])
+                    keys.append((own, t_start + float(row["t"]), k))
+                    rows.append({**row, "monitor_file": str(k), "monitor_files": str(len(paths))})
+        order = sorted(range(len(rows)), key=keys.__getitem__)
+        return [rows[i] for i in order]
 
     def returns(self, smooth: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """(timesteps at each episode end (:func:`episode_ends`), true episode return averaged over the last
@@ -136,11 +149,31 @@ def episode_ends(rows: Sequence[dict[str, str]]) -> np.ndarray:
     return np.maximum.accumulate(out)
 
 
+def _header_start(line: str) -> float:
+    """``t_start`` of a Monitor file's ``#{...}`` header line (0 when it has none)."""
+    try:
+        return float(json.loads(line[1:]).get("t_start", 0.0))
+    except (ValueError, TypeError, AttributeError):
+        return 0.0
+
+
+def last_episodes(steps: np.ndarray, last: int) -> slice:
+    """The last ``last`` episodes of a run whose episodes ended at ``steps`` (non-decreasing, :func:`episode_ends`),
+    and every earlier one that ended on the same step as the first of them: episodes of several envs that end
+    together have no order among them, so none of them is cut off by a tie-break (HalfCheetah's 8 envs end every
+    1,000 steps together; its last 20 episodes are its last 24)."""
+    if len(steps) == 0:
+        return slice(0, 0)
+    first = steps[-min(last, len(steps))]
+    return slice(int(np.searchsorted(steps, first, side="left")), len(steps))
+
+
 def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
     """What a person wants to know about a finished run, from its files.
 
     :param last: episodes averaged for the final return, and the window of the best running mean
-    :return: ``episodes``, ``final_return`` (mean true return of the last ``last`` episodes), ``best_return`` (the
+    :return: ``episodes``, ``final_return`` (mean true return of the last ``last`` episodes, with those that ended on
+        the step of the first of them: :func:`last_episodes`; ``final_episodes`` says how many), ``best_return`` (the
         highest mean over ``last`` consecutive episodes), ``final_success`` (where the Monitor records success),
         ``labels_used``, ``max_feedback``, ``final_accuracy`` (the accuracy on fresh oracle queries of the last session
         that had pairs of different returns), ``accuracy_session`` (that session, from 1) and ``sessions``; None where
@@ -150,14 +183,16 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
     run = Run(os.fspath(run_dir), str(info.get("env")), str(info.get("algo")), str(info.get("method")), info.get("seed"), info)
     rows = run.episodes()
     returns = np.array([float(r["r"]) for r in rows])
-    out: dict[str, Any] = {"episodes": len(rows), "final_return": None, "best_return": None, "final_success": None}
+    final = last_episodes(episode_ends(rows) if rows else np.zeros(0), last)
+    out: dict[str, Any] = {"episodes": len(rows), "final_episodes": len(returns[final]), "final_return": None,
+                           "best_return": None, "final_success": None}  # fmt: skip
     if len(returns):
         window = min(last, len(returns))
-        out["final_return"] = float(returns[-window:].mean())
+        out["final_return"] = float(returns[final].mean())
         out["best_return"] = float(np.convolve(returns, np.ones(window) / window, mode="valid").max())
     successes = run.successes()
     if successes is not None and len(successes[1]):
-        out["final_success"] = float(successes[1][-min(last, len(successes[1])) :].mean())
+        out["final_success"] = float(successes[1][final].mean())
     progress = run.progress() or {}
     # NaN or absent: no model yet (session 1), or every fresh pair was a tie (e.g. a solved task)
     measured = [(k, float(h["eval_accuracy"])) for k, h in numbered_sessions(progress.get("history", []))

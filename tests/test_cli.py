@@ -252,6 +252,41 @@ def test_summarize_reads_final_and_best_return_from_the_monitor_files(tmp_path):
     assert plotting.summarize(tmp_path)["accuracy_session"] == 3
 
 
+def _monitor_file(path, t_start, rows):
+    lines = [f'#{{"t_start": {t_start}, "env_id": "X"}}', "r,l,t", *(f"{r},{l},{t}" for r, l, t in rows)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_episodes_follow_the_agents_clock_not_each_files_relative_time(tmp_path):
+    (tmp_path / "run_info.json").write_text(json.dumps({"env": "X", "algo": "ppo", "seed": 0, "method": "true"}))
+    # env 1's Monitor started 50 ms after env 0's: its episode (own step 20, wall 100.13) has the smaller relative t
+    # but ended after env 0's first (own step 10, wall 100.10)
+    _monitor_file(tmp_path / "0.monitor.csv", 100.0, [(1.0, 10, 0.10), (3.0, 30, 0.30)])
+    _monitor_file(tmp_path / "1.monitor.csv", 100.05, [(2.0, 20, 0.08)])
+    run = plotting.Run(str(tmp_path), "X", "ppo", "true", 0)
+    steps, returns = run.returns()
+    assert (steps.tolist(), returns.tolist()) == ([20, 40, 80], [1.0, 2.0, 3.0])  # before: [40, 40, 80], [2, 1, 3]
+    summary = plotting.summarize(tmp_path, last=2)
+    assert (summary["final_return"], summary["final_episodes"]) == (2.5, 2)  # before: 2.0 (episodes 1 and 3)
+
+
+def test_final_return_keeps_every_episode_that_ended_on_the_step_of_its_first(tmp_path):
+    (tmp_path / "run_info.json").write_text(json.dumps({"env": "X", "algo": "ppo", "seed": 0, "method": "true"}))
+    # two envs with fixed 10-step episodes: both end at agent steps 20, 40, 60; env 1's file started later, so its
+    # relative times are the smaller ones
+    _monitor_file(tmp_path / "0.monitor.csv", 10.0, [(0.0, 10, 1.0), (10.0, 10, 2.0), (20.0, 10, 3.0)])
+    _monitor_file(tmp_path / "1.monitor.csv", 10.5, [(100.0, 10, 0.6), (200.0, 10, 1.6), (300.0, 10, 2.6)])
+    episodes = plotting.Run(str(tmp_path), "X", "ppo", "true", 0).episodes()
+    assert [float(e["r"]) for e in episodes] == [0.0, 100.0, 10.0, 200.0, 20.0, 300.0]  # ties: wall time
+    summary = plotting.summarize(tmp_path, last=3)
+    # the last 3 would cut the pair that ended at step 40 in two (which one a tie-break's choice): both are kept
+    assert summary["final_episodes"] == 4
+    assert summary["final_return"] == pytest.approx((10.0 + 200.0 + 20.0 + 300.0) / 4)
+    assert summary["best_return"] == pytest.approx((200.0 + 20.0 + 300.0) / 3)
+    assert plotting.last_episodes(np.array([20.0, 20.0, 40.0]), 5) == slice(0, 3)
+    assert plotting.last_episodes(np.zeros(0), 20) == slice(0, 0)
+
+
 def test_train_ends_with_a_summary_a_person_can_read(tmp_path):
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
@@ -262,7 +297,8 @@ def test_train_ends_with_a_summary_a_person_can_read(tmp_path):
     summary = plotting.summarize(run_dir)
     assert re.search(r"^sb3-sequel: finished in 0 min \d\d s$", printed, re.M)
     assert "  labels used:     40 of 40, in 4 sessions\n" in printed
-    n = min(20, summary["episodes"])
+    n = summary["final_episodes"]
+    assert min(20, summary["episodes"]) <= n <= summary["episodes"]  # the last 20, with those ending on their step
     expected = f"  true return:     {summary['final_return']:.1f} (mean of the last {n} of {summary['episodes']} episodes"
     assert expected in printed
     assert f"  reward accuracy: {100 * summary['final_accuracy']:.1f}% on fresh oracle-judged queries" in printed

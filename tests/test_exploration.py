@@ -8,6 +8,7 @@ import pytest
 import torch
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper
@@ -107,6 +108,47 @@ def test_reset_critic_reinitializes_the_critic_and_its_target_but_not_the_actor(
     assert all(torch.equal(v, model.policy.actor.state_dict()[k]) for k, v in actor.items())
     assert len(model.policy.critic.optimizer.state) == 0
     assert not reset_critic(PPO("MlpPolicy", env, n_steps=64, batch_size=64))
+
+
+class _Extractor(BaseFeaturesExtractor):
+    """A features extractor with weights of its own (SB3's flat one has none)."""
+
+    def __init__(self, space):
+        super().__init__(space, 8)
+        self.net = torch.nn.Sequential(torch.nn.Linear(space.shape[0], 8), torch.nn.ReLU())
+
+    def forward(self, x):
+        return self.net(x)
+
+
+def test_reset_critic_keeps_a_features_extractor_it_shares_with_the_actor():
+    env = DummyVecEnv([lambda: gym.make("Pendulum-v1")])
+    kwargs = dict(net_arch=[16], features_extractor_class=_Extractor, share_features_extractor=True)
+    model = SAC("MlpPolicy", env, learning_starts=0, batch_size=8, seed=0, policy_kwargs=kwargs)
+    model.learn(30)
+    assert model.policy.critic.features_extractor is model.policy.actor.features_extractor
+    actor = {k: v.clone() for k, v in model.policy.actor.state_dict().items()}
+    q_net = {k: v.clone() for k, v in model.policy.critic.q_networks[0].state_dict().items()}
+    assert reset_critic(model)
+    assert all(torch.equal(v, model.policy.actor.state_dict()[k]) for k, v in actor.items())  # before: the extractor
+    after = model.policy.critic.q_networks[0].state_dict()
+    assert all(not torch.equal(q_net[k], after[k]) for k in q_net if k.endswith("weight"))
+
+
+def test_reset_critic_restores_every_initialized_gpus_random_stream(monkeypatch):
+    forked = []
+    real = torch.random.fork_rng
+
+    def recording(devices=None, **kwargs):
+        forked.append(list(devices))
+        return real(devices=[], **kwargs)  # no GPU here: record what would be kept, fork the CPU's
+
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.random, "fork_rng", recording)
+    model = SAC("MlpPolicy", DummyVecEnv([lambda: gym.make("Pendulum-v1")]), seed=0, policy_kwargs=dict(net_arch=[8]))
+    assert reset_critic(model)
+    assert forked == [[0, 1]]  # before: [] for a critic on the CPU (manual_seed reseeds both GPUs all the same)
 
 
 def _coverage(obs, bins=20):
