@@ -7,7 +7,9 @@ Two halves, so that rendering costs nothing unless a person looks:
    stores it with each segment step (``Segments.states``); nothing is drawn.
 
    - MuJoCo envs (Hopper, Walker2d, HalfCheetah, Swimmer, Reacher, Meta-World, …): the physics state
-     ``[qpos, qvel, mocap_pos, mocap_quat]`` of ``env.unwrapped.data`` (a few dozen floats per step);
+     ``[qpos, qvel, mocap_pos, mocap_quat]`` of ``env.unwrapped.data`` (a few dozen floats per step), followed by
+     the episode's layout where the env keeps one outside the physics state (:class:`EpisodeLayout`: Meta-World's
+     goal and object positions, a Fetch env's goal), so that a clip shows its own episode's goal;
    - envs with ``get_render_state()`` / ``set_render_state(state)`` (SocialNav): whatever that method returns;
    - any other env created with ``render_mode="rgb_array"``: the frame itself is captured into an in-memory
      :class:`FrameStore` ring, and the step stores only ``[store id, frame number]``. Such clips can only be drawn
@@ -112,6 +114,57 @@ def set_mujoco_state(model: Any, data: Any, state: np.ndarray) -> None:
     mujoco.mj_forward(model, data)
 
 
+class EpisodeLayout:
+    """What a MuJoCo env draws that the physics state does not hold: the per-episode layout it writes into the model.
+
+    - Meta-World: each episode's goal and object positions come from the task vector ``_last_rand_vec`` and are
+      written into ``model.site_pos`` / ``model.body_pos`` at reset (a door, a drawer, the goal marker). Restoring
+      sets the vector, frozen, and resets the env once (only when the vector changes).
+    - Goal envs of Gymnasium-Robotics (Fetch): ``goal``, from which ``_render_callback`` places the target marker.
+
+    Recorded after the physics state (:class:`RecordRenderState`); a state recorded without it (before this existed)
+    still renders, in the render env's own layout.
+    """
+
+    def __init__(self, unwrapped: Any, kind: str) -> None:
+        self.unwrapped = unwrapped
+        self.kind = kind
+
+    @classmethod
+    def of(cls, env: gym.Env) -> EpisodeLayout | None:
+        """The layout of ``env`` (None for envs whose scene the physics state describes, e.g. Hopper, Reacher)."""
+        unwrapped = env.unwrapped
+        if hasattr(unwrapped, "_last_rand_vec") and hasattr(unwrapped, "_freeze_rand_vec"):
+            return cls(unwrapped, "task_vector")
+        if callable(getattr(unwrapped, "_render_callback", None)) and isinstance(getattr(unwrapped, "goal", None), np.ndarray):
+            return cls(unwrapped, "goal")
+        return None
+
+    def get(self) -> np.ndarray:
+        value = self.unwrapped._last_rand_vec if self.kind == "task_vector" else self.unwrapped.goal
+        return np.asarray(value, dtype=np.float64).ravel()
+
+    @property
+    def size(self) -> int:
+        """Values :meth:`get` returns (read after a reset)."""
+        space = getattr(self.unwrapped, "_random_reset_space", None) if self.kind == "task_vector" else None
+        return int(space.low.size) if space is not None else int(self.get().size)
+
+    def set(self, values: np.ndarray) -> None:
+        u = self.unwrapped
+        if self.kind == "goal":
+            u.goal = np.asarray(values, dtype=np.float64).reshape(np.shape(u.goal)).copy()
+            return
+        if u._last_rand_vec is not None and np.array_equal(np.asarray(u._last_rand_vec, dtype=np.float64), values):
+            return
+        frozen = u._freeze_rand_vec
+        u._freeze_rand_vec, u._last_rand_vec = True, np.asarray(values, dtype=np.float64).copy()
+        try:
+            u.reset()  # reset_model places the goal and objects from the frozen vector
+        finally:
+            u._freeze_rand_vec = frozen
+
+
 class RecordRenderState(gym.Wrapper):
     """Puts ``info["render_state"]`` (the state after the step, float64 vector) into every step's info.
 
@@ -129,7 +182,11 @@ class RecordRenderState(gym.Wrapper):
             self._get: Callable[[], np.ndarray] = lambda: np.asarray(getter(), dtype=np.float64)
         elif parts is not None:
             model, data = parts
-            self._get = lambda: mujoco_state(model, data)
+            layout = EpisodeLayout.of(env)
+            if layout is None:
+                self._get = lambda: mujoco_state(model, data)
+            else:
+                self._get = lambda: np.concatenate([mujoco_state(model, data), layout.get()])
         else:
             raise ValueError(
                 f"RecordRenderState needs a MuJoCo env or one with get_render_state(), got {env.unwrapped!r}; "
@@ -140,6 +197,30 @@ class RecordRenderState(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         info["render_state"] = self._get()
         return obs, reward, terminated, truncated, info
+
+
+def _mujoco_restore(env: gym.Env, model: Any, data: Any) -> Callable[[np.ndarray], None]:
+    """A function that puts a recorded MuJoCo render state (physics state, then the :class:`EpisodeLayout` where the
+    env has one) back into ``env``."""
+    layout = EpisodeLayout.of(env)
+    if layout is None:
+        return lambda state: set_mujoco_state(model, data, state)
+    physics, extra = model.nq + model.nv + 7 * model.nmocap, layout.size
+
+    def restore(state: np.ndarray) -> None:
+        if state.shape == (physics + extra,):
+            if not np.isnan(state[physics:]).all():  # NaN: recorded without it (SegmentBuffer pads so)
+                layout.set(state[physics:])
+            state = state[:physics]
+        elif state.shape != (physics,):
+            raise ValueError(
+                f"a MuJoCo render state for this model has {physics + extra} values (nq={model.nq}, nv={model.nv}, "
+                f"nmocap={model.nmocap}, {extra} of the episode's layout; {physics} without it), got shape "
+                f"{state.shape}; was the segment recorded in a different environment?"
+            )
+        set_mujoco_state(model, data, state)
+
+    return restore
 
 
 class FrameStore:
@@ -331,8 +412,7 @@ class SegmentRenderer:
             if callable(setter):
                 self._restore = setter
             elif parts is not None:
-                model, data = parts
-                self._restore = lambda state: set_mujoco_state(model, data, state)
+                self._restore = _mujoco_restore(self._env, *parts)
             else:
                 self._env.close()
                 self._env = None  # the next call says the same, not a bare AssertionError

@@ -147,9 +147,16 @@ class SegmentBuffer:
         self.rewards[slots] = segments.rewards
         self.mask[slots] = segments.mask
         if segments.states is not None:
+            states = segments.states
             if self.states is None:
-                self.states = np.zeros((self.capacity, self.length, segments.states.shape[-1]), dtype=np.float64)
-            self.states[slots] = segments.states
+                self.states = np.zeros((self.capacity, self.length, states.shape[-1]), dtype=np.float64)
+            elif states.shape[-1] != self.states.shape[-1]:
+                # render states of another size (a run resumed from a checkpoint recorded before the render state
+                # carried the episode's layout): the narrower ones are padded with NaN, which the renderer reads
+                # as "not recorded" (sb3_sequel.render.EpisodeLayout)
+                width = max(states.shape[-1], self.states.shape[-1])
+                self.states, states = _pad_last(self.states, width), _pad_last(states, width)
+            self.states[slots] = states
         elif self.states is not None:  # no render states: zeros (as before the first), never a former segment's
             self.states[slots] = 0.0
         self.serial[slots] = self.total_added + np.arange(n)
@@ -208,6 +215,12 @@ class SegmentBuffer:
         self.states = None if state["states"] is None else np.asarray(state["states"])
         self.serial = np.asarray(state["serial"])
         self.total_added = int(state["total_added"])
+
+
+def _pad_last(values: np.ndarray, width: int) -> np.ndarray:
+    """``values`` (float64) widened along the last axis to ``width`` with NaN."""
+    values = np.asarray(values, dtype=np.float64)
+    return np.pad(values, [(0, 0)] * (values.ndim - 1) + [(0, width - values.shape[-1])], constant_values=np.nan)
 
 
 class SegmentRecorder:

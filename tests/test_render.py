@@ -10,6 +10,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import sb3_sequel  # noqa: F401 - registers SocialNav-v0
 from sb3_sequel.render import (
     TIMELINE_ROWS,
+    EpisodeLayout,
     FrameStoreRenderer,
     RecordFrames,
     RecordRenderState,
@@ -101,6 +102,43 @@ def test_social_nav_state_round_trip_draws_the_same_scene() -> None:
     assert frames.shape == (6, *live[0].shape)
     assert (scene(frames) == scene(np.stack(live))).all()
     assert renderer.fps == 10.0
+
+
+@pytest.mark.parametrize("env_id", ["MetaWorld-door-close-v3", "MetaWorld-reach-v3", "FetchReach-v4"])
+def test_a_clip_shows_its_own_episodes_goal_and_objects(env_id: str) -> None:
+    """Meta-World writes each episode's door/goal positions into the model, Fetch draws its target from ``goal``:
+    neither is in qpos/qvel. A clip drawn by the separate render env after training moved on shows the segment's
+    episode, not the render env's own (before: the door 17,935 of 25,120 pixels off)."""
+    if env_id.startswith("Fetch"):
+        gymnasium_robotics = pytest.importorskip("gymnasium_robotics")
+        gym.register_envs(gymnasium_robotics)
+    env = with_render_state(gym.make(env_id, render_mode="rgb_array", width=SIZE, height=SIZE))
+    layout = EpisodeLayout.of(env)
+    assert layout is not None
+    env.reset(seed=1)
+    env.action_space.seed(1)
+    states, live = [], []
+    for _ in range(6):
+        states.append(env.step(env.action_space.sample())[-1]["render_state"])
+        live.append(env.render())
+    episode_a = layout.get()
+    env.reset(seed=2)  # training moves on to another episode
+    assert not np.allclose(layout.get(), episode_a)
+    renderer = SegmentRenderer(env_id, width=SIZE, height=SIZE)
+    frames = renderer.render_states(np.stack(states), np.ones(6, dtype=bool))
+    assert (scene(frames) == scene(np.stack(live))).all()
+    assert np.array_equal(EpisodeLayout.of(renderer.env).get(), episode_a)
+    # a state recorded before the layout was (physics only) still draws, in the render env's own layout, as does one
+    # that a SegmentBuffer padded with NaN beside newer ones
+    physics = len(states[0]) - layout.size
+    old = renderer.render_states(np.stack(states)[:, :physics], np.ones(6, dtype=bool))
+    padded = np.stack(states).copy()
+    padded[:, physics:] = np.nan
+    assert (renderer.render_states(padded, np.ones(6, dtype=bool)) == old).all()
+    with pytest.raises(ValueError, match=rf"has {len(states[0])} values .* {physics} without it\), got shape \(5,\)"):
+        renderer.render_states(np.zeros((1, 5)), np.ones(1, dtype=bool))
+    renderer.close()
+    env.close()
 
 
 class Pixels(gym.Env):

@@ -86,6 +86,24 @@ def test_a_buffer_refuses_segments_of_other_sizes_and_never_mixes_render_states(
     assert len(buf.indices(most_recent=0)) == 0  # before: every slot
 
 
+def test_render_states_of_another_size_are_padded_with_nan_not_refused():
+    """A run resumed from a checkpoint whose render states lack the episode's layout (27 values on a Meta-World task
+    where they now have 30): both kinds stay in the pool, the narrower padded with NaN (the renderer skips it)."""
+    buf = SegmentBuffer(capacity=3, length=2, obs_dim=1, act_dim=1)
+
+    def segs(states):
+        return Segments(np.zeros((1, 2, 1), np.float32), np.zeros((1, 2, 1), np.float32), np.zeros((1, 2), np.float32),
+                        np.ones((1, 2), bool), states)  # fmt: skip
+
+    buf.add(segs(np.full((1, 2, 3), 1.0)))
+    buf.add(segs(np.full((1, 2, 5), 2.0)))  # before: "could not broadcast" mid-run
+    buf.add(segs(np.full((1, 2, 3), 3.0)))
+    states = buf.get(np.arange(3)).states
+    assert states.shape == (3, 2, 5)
+    np.testing.assert_array_equal(states[:, 0, :3], [[1.0] * 3, [2.0] * 3, [3.0] * 3])
+    assert np.isnan(states[[0, 2], :, 3:]).all() and (states[1, :, 3:] == 2.0).all()
+
+
 def test_bad_buffer_arguments():
     with pytest.raises(ValueError, match="capacity"):
         SegmentBuffer(1, 5, 2, 1)
