@@ -130,7 +130,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("suites", nargs="+", help="suite output folders, e.g. benchmarks/runs/quick")
     parser.add_argument("--out", required=True)
     parser.add_argument("--envs", nargs="+", default=None, help="only these envs")
-    parser.add_argument("--last", type=int, default=20, help="episodes averaged for the final return (with those that ended on the step of the first of them)")
+    parser.add_argument(
+        "--last",
+        type=int,
+        default=20,
+        help="episodes averaged for the final return (and those ending on the step of the first of them)",
+    )
     args = parser.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     runs, wall = [], {}

@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.vec_env import unwrap_vec_wrapper
+from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, unwrap_vec_wrapper
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_sequel import rundir
 from sb3_sequel.checkpoint import check_resumable, resume_arguments, write_checkpoint
@@ -39,6 +40,34 @@ from sb3_sequel.wrapper import PreferenceRewardWrapper
 #: the learner's attributes that are the callback's too (``callback.dataset`` is ``callback.learner.dataset``)
 LEARNER_ATTRIBUTES = ("teacher", "oracle", "rng", "torch_generator", "reward_model", "buffer", "dataset", "holdout",
                       "vae", "synthesized", "labels_used", "n_sessions", "last_session_serial")  # fmt: skip
+
+
+def check_algorithm(model: Any, training_env: Any) -> None:
+    """Refuse the agents that would learn from the env's own reward beside the learned one, naming why and what to do.
+
+    - ``HerReplayBuffer``: its relabelled transitions (``n_sampled_goal`` of every ``n_sampled_goal + 1`` sampled)
+      get their reward from ``env.compute_reward``, the env's reward, not r̂.
+    - sb3-contrib ``ARS`` ranks its candidate policies by the episode returns of ``evaluate_policy``, which reads the
+      Monitor below the :class:`PreferenceRewardWrapper` (the true return) unless a ``VecMonitor`` above the wrapper
+      records the returns of the reward paid.
+    """
+    if isinstance(getattr(model, "replay_buffer", None), HerReplayBuffer):
+        raise ValueError(
+            "PreferenceCallback cannot train an agent with HerReplayBuffer: its relabelled goals are paid by "
+            "env.compute_reward (the env's reward), not the learned one; use the default replay buffer "
+            "(replay_buffer_class=None)"
+        )
+    if type(model).__name__ == "ARS":
+        venv = training_env
+        while isinstance(venv, VecEnvWrapper) and not isinstance(venv, PreferenceRewardWrapper):
+            if isinstance(venv, VecMonitor):
+                return
+            venv = venv.venv
+        raise ValueError(
+            "ARS ranks its candidates by the episode returns its Monitor records, and the Monitor below the "
+            "PreferenceRewardWrapper records the env's reward: put a VecMonitor over the wrapper, "
+            "VecMonitor(PreferenceRewardWrapper(env)), so that ARS ranks them by the learned reward"
+        )
 
 
 class PreferenceCallback(BaseCallback):
@@ -163,6 +192,7 @@ class PreferenceCallback(BaseCallback):
                 f"got {type(self.training_env).__name__}; wrap it with sb3_sequel.PreferenceRewardWrapper(env)"
             )
         self.wrapper = wrapper
+        check_algorithm(self.model, self.training_env)
         try:
             spec = wrapper.venv.get_attr("spec", [0])[0]
         except Exception:  # some VecEnvs cannot answer; then there is nothing to check

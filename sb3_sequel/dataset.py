@@ -20,7 +20,7 @@ readable without sb3-sequel::
 - ``segment_length``: L, the *stored* steps per segment; ``crop_window`` (optional, default 0): w, the teacher judged
   the central steps ``w … L − w − 1`` (the margin lets SURF's temporal crop move; 0 means the whole segment);
 - ``obs_dim`` / ``act_dim``: the flat observation / action sizes (see :mod:`sb3_sequel.spaces`: Box spaces
-  reshaped, Discrete and MultiDiscrete one-hot encoded, Dict/Tuple concatenated in key / index order);
+  reshaped, Discrete and MultiDiscrete one-hot encoded, MultiBinary as 0/1, Dict/Tuple concatenated in key / index order);
 - ``teachers``: the list of names of who or what answered (``"human"``, ``"scripted:oracle"``, ...);
 - ``spaces``: the env's spaces, ``{"observation_space": repr, "action_space": repr, "obs_dim", "act_dim"}``, or null;
 - ``created_by`` (optional): the sb3-sequel version that wrote the file.

@@ -396,6 +396,7 @@ class RewardModel:
         """(M, batch) indices: every member draws its own batch (its own shuffle of the data)."""
         return torch.randint(0, n_pairs, (self.n_members, batch_size), generator=self.generator)
 
+    @torch.enable_grad()  # also when the algorithm runs its callbacks under no_grad (sb3-contrib ARS)
     def train_step(self, labeled: PairBatch, unlabeled: PairBatch | None = None, lambda_u: float = 1.0) -> dict[str, float]:
         """One Adam step on Eq. 4: L = L_CE(D_l) + λ · L_CE(D_u), summed over members."""
         self.ensemble.train()

@@ -18,7 +18,7 @@ def _check_supported(space: spaces.Space, what: str) -> None:
         if int(np.prod(space.shape)) == 0:
             raise ValueError(f"{what} space {space} has no dimensions (shape {space.shape}): there is nothing to learn from")
         return
-    if isinstance(space, (spaces.Discrete, spaces.MultiDiscrete)):
+    if isinstance(space, (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)):
         return
     if isinstance(space, spaces.Dict):
         for sub in space.spaces.values():
@@ -29,8 +29,8 @@ def _check_supported(space: spaces.Space, what: str) -> None:
             _check_supported(sub, what)
         return
     raise ValueError(
-        f"{what} space {space} ({type(space).__name__}) is not supported; supported spaces are Box, Discrete, MultiDiscrete "
-        "and Dict/Tuple of those"
+        f"{what} space {space} ({type(space).__name__}) is not supported; supported spaces are Box, Discrete, MultiDiscrete, "
+        "MultiBinary and Dict/Tuple of those"
     )
 
 
@@ -41,6 +41,8 @@ def _flat_dim(space: spaces.Space) -> int:
         return int(space.n)
     if isinstance(space, spaces.MultiDiscrete):
         return int(np.sum(space.nvec))
+    if isinstance(space, spaces.MultiBinary):
+        return int(np.prod(space.shape))
     if isinstance(space, spaces.Dict):
         return sum(_flat_dim(s) for s in space.spaces.values())
     if isinstance(space, spaces.Tuple):
@@ -74,6 +76,11 @@ def _flatten_batch(space: spaces.Space, x: Any, n: int) -> list[np.ndarray]:
         out = np.zeros((n, int(np.sum(space.nvec))), dtype=np.float32)
         out[np.arange(n)[:, None], idx + offsets] = 1.0
         return [out]
+    if isinstance(space, spaces.MultiBinary):
+        bits = np.asarray(x).reshape(n, -1)
+        if n and not np.isin(bits, (0, 1)).all():
+            raise ValueError(f"a value outside {space} was given (0 and 1 only): {bits[0].tolist()} ...")
+        return [bits.astype(np.float32)]
     if isinstance(space, spaces.Dict):
         blocks: list[np.ndarray] = []
         for key, sub in space.spaces.items():
@@ -90,8 +97,9 @@ def _flatten_batch(space: spaces.Space, x: Any, n: int) -> list[np.ndarray]:
 class SpaceFlattener:
     """Flattens batches of observations and actions into float32 matrices.
 
-    Box spaces are reshaped to vectors, Discrete and MultiDiscrete values are one-hot encoded, Dict and Tuple
-    spaces are concatenated in their key / index order (gymnasium keeps Dict keys sorted).
+    Box spaces are reshaped to vectors, Discrete and MultiDiscrete values are one-hot encoded, MultiBinary bits kept
+    as 0/1 floats, Dict and Tuple spaces are concatenated in their key / index order (gymnasium keeps Dict keys
+    sorted).
 
     :param observation_space: the environment's observation space
     :param action_space: the environment's action space

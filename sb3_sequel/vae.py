@@ -395,6 +395,7 @@ class SegmentVAE(nn.Module):
 
     # ------------------------------------------------------------------ training
 
+    @torch.enable_grad()  # also when the algorithm runs its callbacks under no_grad (sb3-contrib ARS)
     def fit(self, features: ArrayLike, mask: ArrayLike, epochs: int = 10, max_steps: int | None = None) -> dict[str, float]:
         """
         Fine-tune the VAE on the given segments (all of D_sigma, Algorithm 1 line 8) with Eq. 5.

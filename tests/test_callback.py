@@ -599,3 +599,103 @@ def test_reward_input_scaling_standardizes_the_labeled_steps_each_session_and_th
         by_hand = cb.reward_model.ensemble(torch.from_numpy(feats[:5].astype(np.float32)))
         by_hand = (by_hand - cb.reward_model.ensemble.paid_offset()[:, None]).mean(0).numpy()
     np.testing.assert_allclose(env.reward_snapshot.predict(obs, act), by_hand, rtol=1e-5, atol=1e-6)
+
+
+def test_ars_ranks_its_candidates_by_the_learned_return_under_a_vecmonitor(tmp_path, monkeypatch):
+    """sb3-contrib ARS runs its callbacks under torch.no_grad() (the sessions' training failed: "does not require
+    grad") and ranks candidates by evaluate_policy's returns, which the Monitor below the wrapper takes from the env's
+    reward: refused without a VecMonitor over the wrapper, and with one the candidates are ranked by the learned
+    return."""
+    ars = pytest.importorskip("sb3_contrib.ars.ars")
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    def make(monitor):
+        env = PreferenceRewardWrapper(DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"), str(tmp_path / "true"))]))
+        return VecMonitor(env, str(tmp_path / "learned")) if monitor else env
+
+    def callback():
+        return PreferenceCallback(ScriptedTeacher(), max_feedback=20, queries_per_session=10, feedback_freq=400,
+                                  max_reward_steps=5, vae_max_steps=5, seed=0, **SMALL)  # fmt: skip
+
+    with pytest.raises(ValueError, match=r"^ARS ranks its candidates .* VecMonitor\(PreferenceRewardWrapper\(env\)\)"):
+        ars.ARS("LinearPolicy", make(False), n_delta=2, n_top=2, seed=0).learn(400, callback=callback())
+    ranked = []
+    evaluate = ars.evaluate_policy
+
+    def recording(*args, **kwargs):
+        out = evaluate(*args, **kwargs)
+        ranked.extend(out[0])
+        return out
+
+    monkeypatch.setattr(ars, "evaluate_policy", recording)
+    cb = callback()
+    ars.ARS("LinearPolicy", make(True), n_delta=2, n_top=2, seed=0).learn(2000, callback=cb)
+    assert cb.labels_used == 20 and len(cb.history) == 2  # the sessions trained (before: RuntimeError)
+    rows = {}
+    for name in ("true", "learned"):
+        lines = (tmp_path / f"{name}.monitor.csv").read_text().splitlines()[2:]
+        rows[name] = np.array([float(line.split(",")[0]) for line in lines])
+    k = len(ranked)
+    assert k >= 8
+    np.testing.assert_allclose(ranked, rows["learned"][-k:], rtol=1e-5)
+    assert not np.allclose(ranked, rows["true"][-k:], rtol=1e-2)  # Pendulum's true returns are about -1,000
+
+
+def test_her_replay_buffers_are_refused_naming_why():
+    """HER pays its relabelled goals with env.compute_reward (the env's reward): 4 of 5 sampled transitions."""
+    from stable_baselines3 import HerReplayBuffer
+    from stable_baselines3.common.envs import BitFlippingEnv
+
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: BitFlippingEnv(n_bits=4, continuous=True, max_steps=8)]))
+    model = SAC("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer, learning_starts=16, seed=0)
+    cb = PreferenceCallback(ScriptedTeacher(), max_feedback=20, queries_per_session=10, feedback_freq=400, **SMALL)
+    with pytest.raises(ValueError, match=r"HerReplayBuffer: its relabelled goals are paid by env.compute_reward"):
+        model.learn(64, callback=cb)
+
+
+def _algorithm(name):
+    import sb3_contrib
+    import stable_baselines3
+
+    return getattr(stable_baselines3, name, None) or getattr(sb3_contrib, name)
+
+
+@pytest.mark.parametrize(
+    "name, env_id, kwargs",
+    [
+        ("A2C", "CartPole-v1", dict(n_steps=16)),
+        ("DQN", "CartPole-v1", dict(learning_starts=100, buffer_size=5000)),
+        ("QRDQN", "CartPole-v1", dict(learning_starts=100, buffer_size=5000)),
+        ("TRPO", "CartPole-v1", dict(n_steps=256, batch_size=64)),
+        ("RecurrentPPO", "CartPole-v1", dict(n_steps=128, batch_size=64, n_epochs=2)),
+        ("CrossQ", "Pendulum-v1", dict(learning_starts=100, buffer_size=5000, train_freq=4)),
+    ],
+)
+def test_the_loop_runs_with_the_algorithms_the_readme_names(name, env_id, kwargs):
+    """Every algorithm README lists: two sessions ask their labels, the env pays the learned reward, and an off-policy
+    agent's replay buffer holds the learned reward of each stored (observation, action) after the last session."""
+    wrapper = PreferenceRewardWrapper(gym.make(env_id))
+    policy = "MlpLstmPolicy" if name == "RecurrentPPO" else "MlpPolicy"
+    model = _algorithm(name)(policy, wrapper, seed=0, policy_kwargs=dict(net_arch=[16]) if name != "RecurrentPPO" else None,
+                             **kwargs)  # fmt: skip
+    cb = PreferenceCallback(ScriptedTeacher(), max_feedback=20, queries_per_session=10, feedback_freq=400,
+                            max_reward_steps=5, vae_max_steps=5, seed=0, background_lag=0, **SMALL)  # fmt: skip
+    model.learn(1200, callback=cb)
+    assert (cb.labels_used, len(cb.history)) == (20, 2)
+    obs = wrapper.reset()
+    action = np.array([wrapper.action_space.sample()])
+    paid = wrapper.step(action)[1]
+    flat = wrapper.flattener.flatten_obs(obs, 1), wrapper.flattener.flatten_actions(action, 1)
+    np.testing.assert_allclose(paid, cb.reward_model.predict_reward(*flat), rtol=1e-5)
+    rb = getattr(model, "replay_buffer", None)
+    if rb is not None:
+        relabelled = int(cb.history[-1]["relabelled_transitions"])
+        assert 0 < relabelled <= rb.pos
+        actions = rb.actions[:relabelled, 0]
+        if hasattr(model.policy, "unscale_action") and isinstance(wrapper.action_space, spaces.Box):
+            actions = model.policy.unscale_action(actions)
+        expected = cb.reward_model.predict_reward(
+            wrapper.flattener.flatten_obs(rb.observations[:relabelled, 0], relabelled),
+            wrapper.flattener.flatten_actions(actions, relabelled),
+        )
+        np.testing.assert_allclose(rb.rewards[:relabelled, 0], expected, rtol=1e-5, atol=1e-6)

@@ -176,9 +176,25 @@ def test_non_finite_observation_names_env_and_step():
         wrapper.step(np.zeros((2, 1)))
 
 
+def test_multibinary_spaces_are_flattened_as_their_bits():
+    """SB3 takes MultiBinary observations (BitFlippingEnv) and actions; the wrapper refused them."""
+    flattener = SpaceFlattener(gym.spaces.MultiBinary([2, 2]), gym.spaces.MultiBinary(3))
+    assert (flattener.obs_dim, flattener.act_dim) == (4, 3)
+    np.testing.assert_array_equal(flattener.flatten_obs(np.array([[[1, 0], [0, 1]]], np.int8), 1), [[1, 0, 0, 1]])
+    np.testing.assert_array_equal(flattener.flatten_actions(np.array([[0, 1, 1], [1, 0, 0]]), 2), [[0, 1, 1], [1, 0, 0]])
+    with pytest.raises(ValueError, match=r"^a value outside MultiBinary\(3\) was given \(0 and 1 only\): \[0, 2, 1\]"):
+        flattener.flatten_actions(np.array([[0, 2, 1]]), 1)
+    from stable_baselines3.common.envs import BitFlippingEnv
+
+    wrapper = PreferenceRewardWrapper(DummyVecEnv([lambda: BitFlippingEnv(n_bits=4, max_steps=8)]))
+    assert wrapper.flattener.obs_dim == 12  # achieved_goal, desired_goal, observation: 4 bits each
+    obs = wrapper.reset()
+    wrapper.step(np.array([1]))
+    assert wrapper._last_obs.shape == (1, 12) and set(np.unique(wrapper._last_obs)) <= {0.0, 1.0}
+    assert obs["observation"].shape == (1, 4)
+
+
 def test_unsupported_spaces_are_refused_clearly():
-    with pytest.raises(ValueError, match="MultiBinary"):
-        SpaceFlattener(gym.spaces.MultiBinary(3), gym.spaces.Discrete(2))
     with pytest.raises(ValueError, match="image"):
         SpaceFlattener(gym.spaces.Box(0, 255, (32, 32, 3), np.uint8), gym.spaces.Discrete(2))
     with pytest.raises(ValueError, match="venv must be"):
