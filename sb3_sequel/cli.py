@@ -147,7 +147,7 @@ def _resolve_entry(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     if source.kind == "sb3-sequel":
         return source.file, source.entry
     block = hyperparams.read_yaml(ours or default_conf_file("ppo")).get(hyperparams.PREFERENCE_BLOCK) or {}
-    entry = hyperparams.add_preference(source.entry, dict(block), args.env)
+    entry = hyperparams.add_preference(source.entry, dict(block), args.env, args.algo)
     name = f"{args.algo}-{args.env.replace('/', '_').replace(os.sep, '_')}.yml"
     return hyperparams.write_entry(os.path.join(args.log_folder, "hyperparams", name), args.env, entry, source), entry
 

@@ -29,6 +29,7 @@ import yaml
 #: The shared preference settings block of sb3-sequel's YAML files.
 PREFERENCE_BLOCK = "x-preference"
 WRAPPER = "sb3_sequel.PreferenceRewardWrapper"
+VEC_MONITOR = "stable_baselines3.common.vec_env.VecMonitor"
 CALLBACK = "sb3_sequel.PreferenceCallback"
 #: Segment length of the preference block (SURF/B-Pref); shorter episodes get half an episode.
 SEGMENT_LENGTH = 50
@@ -126,11 +127,13 @@ def _as_list(spec: Any) -> list[Any]:
     return [] if spec is None else list(spec) if isinstance(spec, list) else [spec]
 
 
-def add_preference(entry: dict[str, Any], preference: dict[str, Any], env_id: str) -> dict[str, Any]:
+def add_preference(entry: dict[str, Any], preference: dict[str, Any], env_id: str, algo: str | None = None) -> dict[str, Any]:
     """``entry`` with our wrapper (first) and callback (last), the callback set to ``preference``; a new dict.
 
     The policy becomes ``MultiInputPolicy`` for Dict observations (RL Zoo's default entry says ``MlpPolicy``) and the
-    segment length half an episode where ``env_id``'s episodes are shorter than two segments.
+    segment length half an episode where ``env_id``'s episodes are shorter than two segments. For ``algo="ars"`` a
+    ``VecMonitor`` follows the wrapper: ARS ranks its candidates by the returns a Monitor records, which must be the
+    learned reward's (:func:`sb3_sequel.callback.check_algorithm`).
     """
     import gymnasium as gym
 
@@ -148,7 +151,8 @@ def add_preference(entry: dict[str, Any], preference: dict[str, Any], env_id: st
                 out["policy"] = "MultiInputPolicy"
         finally:
             env.close()
-    out["vec_env_wrapper"] = [WRAPPER, *_as_list(out.get("vec_env_wrapper"))]
+    monitor = [VEC_MONITOR] if algo == "ars" else []
+    out["vec_env_wrapper"] = [WRAPPER, *monitor, *_as_list(out.get("vec_env_wrapper"))]
     out["callback"] = [*_as_list(out.get("callback")), {CALLBACK: settings}]
     return out
 

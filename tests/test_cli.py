@@ -210,6 +210,25 @@ def test_any_registered_env_trains_with_rl_zoo_or_default_hyperparameters(env_id
     assert generated.is_file() and source in generated.read_text().splitlines()[0]
 
 
+def test_ars_trains_from_rl_zoos_entry_ranking_by_the_learned_return(tmp_path):
+    """RL Zoo's ARS entry gets a VecMonitor over our wrapper (else the callback refuses ARS: it would rank its
+    candidates by the env's return)."""
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cli.main(["train", "--no-progress", "--verbose", "0", "--algo", "ars", "--env", "Pendulum-v1",
+                         "--method", "pref", "-n", "4800", "-f", str(tmp_path), "--max-feedback", "20",
+                         "--pref", "hidden_sizes:[32,32]", "max_reward_steps:5", "vae_max_steps:5", "eval_queries:20",
+                         "feedback_freq:400", "min_segments:4", "queries_per_session:10"])  # fmt: skip
+    assert code == 0
+    run_dir = re.findall(r"^Run directory: (.+)$", out.getvalue(), re.M)[-1]
+    config = zoo.load_run_file(os.path.join(run_dir, "Pendulum-v1", "config.yml"))
+    wrappers = config["vec_env_wrapper"]
+    assert "sb3_sequel.PreferenceRewardWrapper" in wrappers[0]  # (the run's config names the reward model it pays)
+    assert wrappers[1] == "stable_baselines3.common.vec_env.VecMonitor"
+    progress = json.loads(Path(run_dir, "preference", "progress.json").read_text())
+    assert progress["labels_used"] == 20 and progress["sessions"] == 2
+
+
 def test_summarize_reads_final_and_best_return_from_the_monitor_files(tmp_path):
     rows = [(float(r), 10, float(t)) for t, r in enumerate([0, 10, 20, 30, 40, 50, 5, 5])]
     for rank, part in enumerate((rows[0::2], rows[1::2])):  # two envs' files interleave by time

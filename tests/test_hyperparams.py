@@ -55,6 +55,9 @@ def test_preference_part_is_added_around_what_rl_zoo_had():
     assert out["callback"][0] == {"their.Callback": {"a": 1}}
     assert out["callback"][1] == {hyperparams.CALLBACK: block}
     assert entry["vec_env_wrapper"] == "their.Wrapper"  # the input is not changed
+    # ARS ranks its candidates by a Monitor's returns: a VecMonitor over our wrapper records the learned reward's
+    ars = hyperparams.add_preference(entry, block, "Pendulum-v1", "ars")
+    assert ars["vec_env_wrapper"] == [hyperparams.WRAPPER, hyperparams.VEC_MONITOR, "their.Wrapper"]
 
 
 def test_short_episodes_get_half_an_episode_and_dict_observations_a_multi_input_policy():
