@@ -42,6 +42,14 @@ LEARNER_ATTRIBUTES = ("teacher", "oracle", "rng", "torch_generator", "reward_mod
                       "vae", "synthesized", "labels_used", "n_sessions", "last_session_serial")  # fmt: skip
 
 
+def _is_ars(model: Any) -> bool:
+    try:
+        from sb3_contrib import ARS
+    except ImportError:  # sb3-contrib is optional
+        return False
+    return isinstance(model, ARS)
+
+
 def check_algorithm(model: Any, training_env: Any) -> None:
     """Refuse the agents that would learn from the env's own reward beside the learned one, naming why and what to do.
 
@@ -57,7 +65,7 @@ def check_algorithm(model: Any, training_env: Any) -> None:
             "env.compute_reward (the env's reward), not the learned one; use the default replay buffer "
             "(replay_buffer_class=None)"
         )
-    if type(model).__name__ == "ARS":
+    if _is_ars(model):
         venv = training_env
         while isinstance(venv, VecEnvWrapper) and not isinstance(venv, PreferenceRewardWrapper):
             if isinstance(venv, VecMonitor):

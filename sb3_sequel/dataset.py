@@ -71,7 +71,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_sequel.segments import Segments
+from sb3_sequel.segments import Segments, pad_last_axis
 from sb3_sequel.utils import atomic_write_bytes, atomic_write_json, check_choice, check_int, check_range
 from sb3_sequel.version import __version__
 
@@ -226,14 +226,16 @@ class PreferenceDataset:
     def arrays(self) -> dict[str, np.ndarray]:
         """All arrays, concatenated (cached until the next :meth:`add`).
 
-        Render states are kept only when every batch of queries has them, for both segments.
+        Render states are kept only when every batch of queries has them, for both segments; batches whose states
+        are of different widths (a run resumed from a checkpoint recorded before the render state carried the
+        episode's layout) are padded with NaN, "not recorded", as :class:`~sb3_sequel.segments.SegmentBuffer` does.
         """
         if self._cache is None:
             if not self._parts:
                 self._cache = self._empty()
             else:
                 keys = set.intersection(*(set(p) for p in self._parts))
-                self._cache = {k: np.concatenate([p[k] for p in self._parts]) for k in sorted(keys)}
+                self._cache = {k: _concatenate([p[k] for p in self._parts], k) for k in sorted(keys)}
                 self._parts = [self._cache]
         return self._cache
 
@@ -622,12 +624,22 @@ def _row_invalid(values: np.ndarray) -> np.ndarray:
 
 
 def _invalid_rows(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    """(N,) True for the queries whose segments or answer time hold non-finite values."""
+    """(N,) True for the queries whose segments or answer time hold non-finite values (render states are not
+    checked: NaN there marks values not recorded, and they only draw clips)."""
     n = len(arrays["labels"])
     bad = np.zeros(n, dtype=bool)
-    for value in arrays.values():
-        bad |= _row_invalid(value)
+    for key, value in arrays.items():
+        if not key.endswith("_states"):
+            bad |= _row_invalid(value)
     return bad
+
+
+def _concatenate(parts: list[np.ndarray], key: str) -> np.ndarray:
+    """``parts`` of the array ``key`` one after another; render states of different widths padded with NaN first."""
+    if key.endswith("_states") and len({p.shape[-1] for p in parts}) > 1:
+        width = max(p.shape[-1] for p in parts)
+        parts = [pad_last_axis(p, width) for p in parts]
+    return np.concatenate(parts)
 
 
 def _newer_arrays(base: str, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> dict[str, Any]:

@@ -62,14 +62,13 @@ class Run:
         ``"monitor_file"`` is the index of its file (one per env of the VecEnv) in name order, and
         ``"monitor_files"`` the number of files (envs), those without a finished episode yet included.
 
-        The order is the agent's clock: the envs of a VecEnv step together, so an episode ends when its own env has
-        taken the steps of its file's episodes so far. Episodes that end on the same step (HalfCheetah's 8 envs, all
-        1,000 steps long) follow their wall time (each file's ``t_start`` + ``t``: every file counts ``t`` from its own
-        start, tens of milliseconds apart), then their file. Relative ``t`` alone put a later file's episodes before
-        an earlier file's that ended with them, or before.
+        The order is the wall time each episode ended, ``t_start + t`` (every file counts ``t`` from its own
+        ``t_start``, tens of milliseconds apart: relative ``t`` alone put a later file's episodes before an earlier
+        file's that ended with them or before), then the file. A resumed run's files keep every episode's wall time
+        (:func:`~sb3_sequel.runinfo.continue_monitor_files`). A row a kill cut short (no length or time) is left out.
         """
         rows: list[dict[str, str]] = []
-        keys: list[tuple[float, float, int]] = []
+        keys: list[tuple[float, int]] = []
         paths = sorted(glob.glob(os.path.join(self.path, "*.monitor.csv")))
         for k, path in enumerate(paths):
             with open(path) as f:
@@ -77,10 +76,13 @@ class Run:
                 t_start = _header_start(first) if first.startswith("#") else 0.0
                 if not first.startswith("#"):  # Monitor's JSON header line; without it, the CSV header is first
                     f.seek(0)
-                own = 0.0
                 for row in csv.DictReader(f):
-                    own += float(row["l"])
-                    keys.append((own, t_start + float(row["t"]), k))
+                    try:
+                        float(row["r"]), float(row["l"])
+                        ended = t_start + float(row["t"])
+                    except (KeyError, TypeError, ValueError):
+                        continue
+                    keys.append((ended, k))
                     rows.append({**row, "monitor_file": str(k), "monitor_files": str(len(paths))})
         order = sorted(range(len(rows)), key=keys.__getitem__)
         return [rows[i] for i in order]

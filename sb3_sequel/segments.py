@@ -155,7 +155,7 @@ class SegmentBuffer:
                 # carried the episode's layout): the narrower ones are padded with NaN, which the renderer reads
                 # as "not recorded" (sb3_sequel.render.EpisodeLayout)
                 width = max(states.shape[-1], self.states.shape[-1])
-                self.states, states = _pad_last(self.states, width), _pad_last(states, width)
+                self.states, states = pad_last_axis(self.states, width), pad_last_axis(states, width)
             self.states[slots] = states
         elif self.states is not None:  # no render states: zeros (as before the first), never a former segment's
             self.states[slots] = 0.0
@@ -217,7 +217,7 @@ class SegmentBuffer:
         self.total_added = int(state["total_added"])
 
 
-def _pad_last(values: np.ndarray, width: int) -> np.ndarray:
+def pad_last_axis(values: np.ndarray, width: int) -> np.ndarray:
     """``values`` (float64) widened along the last axis to ``width`` with NaN."""
     values = np.asarray(values, dtype=np.float64)
     return np.pad(values, [(0, 0)] * (values.ndim - 1) + [(0, width - values.shape[-1])], constant_values=np.nan)

@@ -619,6 +619,12 @@ def test_ars_ranks_its_candidates_by_the_learned_return_under_a_vecmonitor(tmp_p
 
     with pytest.raises(ValueError, match=r"^ARS ranks its candidates .* VecMonitor\(PreferenceRewardWrapper\(env\)\)"):
         ars.ARS("LinearPolicy", make(False), n_delta=2, n_top=2, seed=0).learn(400, callback=callback())
+
+    class MyARS(ars.ARS):
+        pass
+
+    with pytest.raises(ValueError, match=r"^ARS ranks its candidates"):  # before: a subclass passed by its name
+        MyARS("LinearPolicy", make(False), n_delta=2, n_top=2, seed=0).learn(400, callback=callback())
     ranked = []
     evaluate = ars.evaluate_policy
 

@@ -276,7 +276,7 @@ def _monitor_file(path, t_start, rows):
     path.write_text("\n".join(lines) + "\n")
 
 
-def test_episodes_follow_the_agents_clock_not_each_files_relative_time(tmp_path):
+def test_episodes_follow_their_wall_time_not_each_files_relative_time(tmp_path):
     (tmp_path / "run_info.json").write_text(json.dumps({"env": "X", "algo": "ppo", "seed": 0, "method": "true"}))
     # env 1's Monitor started 50 ms after env 0's: its episode (own step 20, wall 100.13) has the smaller relative t
     # but ended after env 0's first (own step 10, wall 100.10)
@@ -304,6 +304,25 @@ def test_final_return_keeps_every_episode_that_ended_on_the_step_of_its_first(tm
     assert summary["best_return"] == pytest.approx((200.0 + 20.0 + 300.0) / 3)
     assert plotting.last_episodes(np.array([20.0, 20.0, 40.0]), 5) == slice(0, 3)
     assert plotting.last_episodes(np.zeros(0), 20) == slice(0, 0)
+
+
+def test_a_resumed_runs_episodes_keep_their_order_and_a_row_cut_by_a_kill_is_left_out(tmp_path):
+    """The resume drops the episode each env was in at the kill (each file's own step count lags by another amount):
+    the order is the episodes' wall time, which the resume keeps, not each file's step count."""
+    from sb3_sequel.runinfo import continue_monitor_files
+
+    (tmp_path / "run_info.json").write_text(json.dumps({"env": "X", "algo": "ppo", "seed": 0, "method": "true"}))
+    _monitor_file(tmp_path / "0.monitor.csv", 1000.0, [(1.0, 100, 1.0), (2.0, 100, 2.0)])
+    _monitor_file(tmp_path / "1.monitor.csv", 1000.0, [(3.0, 300, 3.0)])
+    continue_monitor_files(tmp_path, until=1003.5, now=2000.0)
+    with open(tmp_path / "0.monitor.csv", "a") as f:
+        f.write("10.0,40,0.5\n")  # after the resume: env 0 ends an episode at wall time 2000.5 ...
+    with open(tmp_path / "1.monitor.csv", "a") as f:
+        f.write("20.0,60,0.8\n5.0,1")  # ... env 1 at 2000.8, then a row the next kill cut short
+    episodes = plotting.Run(str(tmp_path), "X", "ppo", "true", 0).episodes()
+    # before: env 0's episode after the resume came before env 1's of before the kill; the cut row raised TypeError
+    assert [float(e["r"]) for e in episodes] == [1.0, 2.0, 3.0, 10.0, 20.0]
+    assert plotting.summarize(tmp_path)["episodes"] == 5
 
 
 def test_train_ends_with_a_summary_a_person_can_read(tmp_path):

@@ -635,3 +635,30 @@ def test_info_counts_labels_teachers_sessions_and_the_time_span():
     assert make_dataset(4, states=True).info()["has_render_states"] is True
     # a subset keeps the teachers list: one without answers in it counts 0, the last one too
     assert ds.subset([0, 1, 2]).info()["teachers"] == {"human:web": 3, "scripted:oracle": 0}
+
+
+def test_answers_with_render_states_of_two_widths_concatenate_save_and_load(tmp_path):
+    """A run resumed from a checkpoint whose render states lack the episode's layout (27 values) asks new queries
+    with 30: the first session after the resume failed to concatenate them, and a dataset holding the NaN padding
+    was refused as invalid (drop_invalid=True dropped every answer)."""
+    from sb3_sequel.segments import SegmentBuffer
+
+    def segs(width, value):
+        return Segments(np.zeros((1, 2, 1), np.float32), np.zeros((1, 2, 1), np.float32), np.zeros((1, 2), np.float32),
+                        np.ones((1, 2), bool), np.full((1, 2, width), value))  # fmt: skip
+
+    before = PreferenceDataset(2, 1, 1)
+    before.add(segs(27, 1.0), segs(27, 1.0), np.array([1.0]), "oracle")
+    before.save(tmp_path / "prefs")
+    resumed = PreferenceDataset.load(tmp_path / "prefs")
+    pool = SegmentBuffer(capacity=3, length=2, obs_dim=1, act_dim=1)
+    pool.add(segs(27, 1.0))
+    pool.add(segs(30, 2.0))  # the buffer pads the older one with NaN
+    both = pool.get(np.arange(2))
+    resumed.add(both[np.array([0])], both[np.array([1])], np.array([0.0]), "oracle")  # before: "dimension 2 ... 27 ... 30"
+    states = resumed.segments(0).states
+    assert states.shape == (2, 2, 30) and np.isnan(states[:, :, 27:]).all()
+    resumed.save(tmp_path / "prefs")
+    again = PreferenceDataset.load(tmp_path / "prefs")  # before: "'seg0_states' holds NaN or infinite values"
+    np.testing.assert_array_equal(again.labels, [1.0, 0.0])
+    assert len(PreferenceDataset.load(tmp_path / "prefs", drop_invalid=True)) == 2  # before: 0
