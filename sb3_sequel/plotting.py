@@ -99,12 +99,8 @@ class Run:
         """(timesteps at each episode end, 1.0 where the episode's last step succeeded), or None when the Monitor
         did not record ``success`` (Meta-World) or ``is_success`` (Gymnasium-Robotics, SocialNav)."""
         rows = self.episodes()
-        key = next((k for k in ("success", "is_success") if rows and k in rows[0]), None)
-        if key is None:
-            return None
-        steps = episode_ends(rows)
-        flags = np.array([r[key].strip().lower() in ("1", "1.0", "true") for r in rows], dtype=np.float64)
-        return steps, flags
+        flags = success_flags(rows)
+        return None if flags is None else (episode_ends(rows), flags)
 
     def progress(self) -> dict[str, Any] | None:
         path = os.path.join(self.path, "preference", "progress.json")
@@ -151,6 +147,15 @@ def episode_ends(rows: Sequence[dict[str, str]]) -> np.ndarray:
     return np.maximum.accumulate(out)
 
 
+def success_flags(rows: Sequence[dict[str, str]]) -> np.ndarray | None:
+    """1.0 where the episode of each of :meth:`Run.episodes`' rows succeeded at its last step, or None when the
+    Monitor did not record ``success`` (Meta-World) or ``is_success`` (Gymnasium-Robotics, SocialNav)."""
+    key = next((k for k in ("success", "is_success") if rows and k in rows[0]), None)
+    if key is None:
+        return None
+    return np.array([r[key].strip().lower() in ("1", "1.0", "true") for r in rows], dtype=np.float64)
+
+
 def _header_start(line: str) -> float:
     """``t_start`` of a Monitor file's ``#{...}`` header line (0 when it has none)."""
     try:
@@ -192,9 +197,9 @@ def summarize(run_dir: str | os.PathLike, last: int = 20) -> dict[str, Any]:
         window = min(last, len(returns))
         out["final_return"] = float(returns[final].mean())
         out["best_return"] = float(np.convolve(returns, np.ones(window) / window, mode="valid").max())
-    successes = run.successes()
-    if successes is not None and len(successes[1]):
-        out["final_success"] = float(successes[1][final].mean())
+    successes = success_flags(rows)  # the rows read above: each Monitor file read once
+    if successes is not None and len(successes):
+        out["final_success"] = float(successes[final].mean())
     progress = run.progress() or {}
     # NaN or absent: no model yet (session 1), or every fresh pair was a tie (e.g. a solved task)
     measured = [(k, float(h["eval_accuracy"])) for k, h in numbered_sessions(progress.get("history", []))

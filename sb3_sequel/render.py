@@ -95,12 +95,17 @@ def mujoco_state(model: Any, data: Any) -> np.ndarray:
     return np.concatenate([data.qpos, data.qvel, data.mocap_pos.ravel(), data.mocap_quat.ravel()])
 
 
+def mujoco_state_size(model: Any) -> int:
+    """Values in a :func:`mujoco_state` vector of ``model``: nq + nv + 7 per mocap body."""
+    return int(model.nq + model.nv + 7 * model.nmocap)
+
+
 def set_mujoco_state(model: Any, data: Any, state: np.ndarray) -> None:
     """Write a vector from :func:`mujoco_state` back into ``data`` and recompute positions (``mj_forward``)."""
     import mujoco
 
     nq, nv, nm = model.nq, model.nv, model.nmocap
-    expected = nq + nv + 7 * nm
+    expected = mujoco_state_size(model)
     if state.shape != (expected,):
         raise ValueError(
             f"a MuJoCo render state for this model has {expected} values (nq={nq}, nv={nv}, nmocap={nm}), got shape "
@@ -205,7 +210,7 @@ def _mujoco_restore(env: gym.Env, model: Any, data: Any) -> Callable[[np.ndarray
     layout = EpisodeLayout.of(env)
     if layout is None:
         return lambda state: set_mujoco_state(model, data, state)
-    physics, extra = model.nq + model.nv + 7 * model.nmocap, layout.size
+    physics, extra = mujoco_state_size(model), layout.size
 
     def restore(state: np.ndarray) -> None:
         if state.shape == (physics + extra,):

@@ -548,3 +548,12 @@ def test_a_conf_file_default_entry_is_used_for_an_env_it_does_not_list(tmp_path)
     assert config["gamma"] == 0.9 and config["n_epochs"] == 1
     progress = json.loads((Path(run_dir) / "preference" / "progress.json").read_text())
     assert progress["labels_used"] == 14  # two sessions of the default entry's 7 queries in 512 steps
+
+
+def test_final_success_is_the_success_rate_of_the_final_episodes(tmp_path):
+    (tmp_path / "run_info.json").write_text(json.dumps({"env": "X", "algo": "sac", "seed": 0, "method": "pref"}))
+    lines = ['#{"t_start": 0.0, "env_id": "X"}', "r,l,t,is_success", "1,10,1,0", "2,10,2,1", "3,10,3,1.0", "4,10,4,False"]
+    (tmp_path / "0.monitor.csv").write_text("\n".join(lines) + "\n")
+    assert plotting.summarize(tmp_path, last=3)["final_success"] == pytest.approx(2 / 3)
+    steps, flags = plotting.Run(str(tmp_path), "X", "sac", "pref", 0).successes()
+    assert steps.tolist() == [10, 20, 30, 40] and flags.tolist() == [0.0, 1.0, 1.0, 0.0]
