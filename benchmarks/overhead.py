@@ -7,7 +7,10 @@ Configurations, all PPO (seed 0, one torch thread) on Hopper-v5 for the same tim
   per-step reward inference;
 - ``loop_none``: the whole loop with sessions (scripted teacher, no augmentation: plain preference PPO);
 - ``loop_surf``: the whole loop with SURF (pseudo-labels + temporal cropping);
-- ``loop_sequel``: the whole loop with SEQUEL (VAE + latent interpolation).
+- ``loop_sequel``: the whole loop with SEQUEL (VAE + latent interpolation);
+- ``loop_none_per_step``, ``loop_sequel_per_step``: the same loops with ``reward_per_rollout=False``, the env paying
+  the learned reward step by step (one ensemble forward per step) instead of one batch per rollout
+  (:mod:`sb3_sequel.rollout_reward`): what computing the rewards at the rollout's end saves, in the same run.
 
 ``--ppo sb3`` is SB3's PPO defaults (one env, n_steps 2048, batch 64, 10 epochs), ``--ppo fast`` the settings of
 ``hyperparams/ppo_fast.yml`` (8 envs × 256 steps, batch 256, lin_3e-4, VecNormalize). The callback keeps the
@@ -46,7 +49,8 @@ from stable_baselines3 import PPO
 
 from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, ScriptedTeacher
 
-CONFIGS = ("plain", "wrapper", "loop_none", "loop_surf", "loop_sequel")
+CONFIGS = ("plain", "wrapper", "loop_none", "loop_surf", "loop_sequel", "loop_none_per_step", "loop_sequel_per_step")
+PER_STEP = "_per_step"
 PROFILES = {
     "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
     "surf": {"reward_profile": "surf"},
@@ -83,7 +87,8 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
         callback = PreferenceCallback(
             ScriptedTeacher(),
             max_feedback=1000,
-            augmentation=config[5:],
+            augmentation=config[5:].removesuffix(PER_STEP),
+            reward_per_rollout=not config.endswith(PER_STEP),
             save_path=run_dir,
             seed=0,
             verbose=0,
@@ -103,7 +108,8 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     extra: dict[str, Any] = {"main_cpu_seconds": time.thread_time() - main_start,
                              "cpu_seconds": _cpu() - cpu_start}  # fmt: skip
     if callback is not None:
-        extra.update(sessions=callback.n_sessions, labels=callback.labels_used)
+        extra.update(sessions=callback.n_sessions, labels=callback.labels_used,
+                     rollouts_rewarded_at_end=callback.rollout_reward.rollouts)  # fmt: skip
         for part in PARTS:
             extra[part] = sum(h.get(part, 0.0) for h in callback.history)
         if config == "loop_none":
@@ -163,7 +169,7 @@ def main(argv: list[str] | None = None) -> None:
                                "seconds": round(statistics.median(seconds), 2),
                                "runs": " / ".join(f"{x:.1f}" for x in seconds)}  # fmt: skip
         row["steps_per_second"] = round(args.timesteps / row["seconds"], 1)
-        for key in ("sessions", "labels", *CPU, *PARTS):
+        for key in ("sessions", "labels", "rollouts_rewarded_at_end", *CPU, *PARTS):
             if key in results[0][1]:
                 row[key] = round(statistics.median(r[1][key] for r in results), 2)
         rows.append(row)
@@ -172,7 +178,7 @@ def main(argv: list[str] | None = None) -> None:
         r["ratio_vs_plain"] = round(r["seconds"] / plain["seconds"], 3) if plain else ""
         r["main_cpu_ratio_vs_plain"] = round(r["main_cpu_seconds"] / plain["main_cpu_seconds"], 3) if plain else ""
     keys = ["profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
-            "main_cpu_ratio_vs_plain", "sessions", "labels", *PARTS]  # fmt: skip
+            "main_cpu_ratio_vs_plain", "sessions", "labels", "rollouts_rewarded_at_end", *PARTS]  # fmt: skip
     name = f"overhead_{args.ppo}"
     with open(os.path.join(args.out, name + ".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, keys, extrasaction="ignore")
@@ -187,11 +193,12 @@ def main(argv: list[str] | None = None) -> None:
         )
         f.write("| reward profile | background worker | config | seconds (median) | runs | steps/s | × plain PPO | "
                 "agent thread CPU (s) | process CPU (s) | agent thread CPU × plain | sessions | "
-                "agent waited for sessions (s) | eval (s) | reward training (s) | VAE + synthesis (s) |\n"
-                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
+                "rollouts rewarded at their end | agent waited for sessions (s) | eval (s) | reward training (s) | "
+                "VAE + synthesis (s) |\n"
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
         for r in rows:
             columns = ("profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
-                       "main_cpu_ratio_vs_plain", "sessions", *PARTS)  # fmt: skip
+                       "main_cpu_ratio_vs_plain", "sessions", "rollouts_rewarded_at_end", *PARTS)  # fmt: skip
             cells = [r.get(k, "") for k in columns]
             f.write("| " + " | ".join(str(c) for c in cells) + " |\n")
 

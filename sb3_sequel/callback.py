@@ -31,6 +31,7 @@ from sb3_sequel.config import (
 from sb3_sequel.exploration import StateEntropyReward, end_pretraining
 from sb3_sequel.learner import PreferenceLearner
 from sb3_sequel.relabel import relabel_replay_buffer
+from sb3_sequel.rollout_reward import RolloutReward
 from sb3_sequel.schedule import BackgroundTraining, Schedule, Stage, resolve_worker
 from sb3_sequel.segments import SegmentRecorder, Segments
 from sb3_sequel.session import Session
@@ -139,6 +140,7 @@ class PreferenceCallback(BaseCallback):
         eval_queries: int = 1000,
         holdout_fraction: float = 0.0,
         relabel_buffer: bool = True,
+        reward_per_rollout: bool = True,
         background_training: bool = True,
         background_lag: int | None = None,
         background_worker: str = "auto",
@@ -175,6 +177,8 @@ class PreferenceCallback(BaseCallback):
         self._resumed = False
         #: True until the run of resume_from is restored: nothing may be written over it before (see save())
         self._restore_pending = resume_from is not None
+        #: an on-policy rollout's rewards computed at its end (:mod:`sb3_sequel.rollout_reward`)
+        self.rollout_reward = RolloutReward()
 
     @property
     def config(self) -> PreferenceConfig:
@@ -232,6 +236,8 @@ class PreferenceCallback(BaseCallback):
         self._training_ended = False
 
     def _on_step(self) -> bool:
+        if self.rollout_reward.active:  # the rollout's loop goes on (rollout_reward.py)
+            self.wrapper.acknowledge_step()  # type: ignore[union-attr]
         return True
 
     def _on_rollout_start(self) -> None:
@@ -240,9 +246,15 @@ class PreferenceCallback(BaseCallback):
         # Nothing else changes in between: the answers and the learner's state are what the session left.
         if self._checkpoint_due and self.background.pending is None:
             self.checkpoint()
+        if self.wrapper is not None:
+            self.rollout_reward.enabled = self.config.run.reward_per_rollout
+            self.rollout_reward.start(self.model, self.wrapper)
 
     def _on_rollout_end(self) -> None:
         assert self.wrapper is not None and self.learner.buffer is not None
+        # first: the algorithm has not read the rollout's rewards yet, and a session below may publish a new reward
+        if self.rollout_reward.finish(self.model, self.wrapper):
+            self.logger.record("preference/rollout_reward_rollouts", self.rollout_reward.rollouts)
         if self.wrapper.true_episode_returns:
             self.logger.record("preference/true_return", float(np.mean(self.wrapper.true_episode_returns)))
         if self.wrapper.exploration is not None and self.num_timesteps >= self.config.schedule.pretrain_steps:
@@ -269,6 +281,8 @@ class PreferenceCallback(BaseCallback):
         if self._training_ended:
             return
         self._training_ended = True
+        if self.wrapper is not None:  # stopped mid-rollout: VecNormalize's statistics as if the steps were paid
+            self.rollout_reward.abandon(self.wrapper)
         if self.background.pending is not None:
             self._join_background()
         self.save()

@@ -388,6 +388,9 @@ class RunConfig:
     """Where a run writes, how it is seeded and what it reports.
 
     :param relabel_buffer: relabel an off-policy replay buffer with the new reward after each session
+    :param reward_per_rollout: with an on-policy algorithm, compute a rollout's learned rewards in one batch at its
+        end instead of one forward per step (the same rewards; :mod:`sb3_sequel.rollout_reward` says when it applies);
+        False: step by step, for a callback that reads ``locals["rewards"]`` during the rollout
     :param save_path: run directory for reward model, VAE and preference data; ``"auto"`` uses ``preference/`` in
         the folder of the training env's Monitor files (RL Zoo's run directory), else in the logger's folder (or
         ``./runs/preference-<time>``); None saves nothing
@@ -401,6 +404,7 @@ class RunConfig:
     """
 
     relabel_buffer: bool = True
+    reward_per_rollout: bool = True
     save_path: str | None = "auto"
     seed: int = 0
     device: str = "cpu"
@@ -414,10 +418,12 @@ class RunConfig:
         if self.save_path is not None and not isinstance(self.save_path, (str, os.PathLike)):
             raise ValueError(f"save_path must be a folder (str or path), 'auto' or None, got {self.save_path!r}")
         check_bool("relabel_buffer", self.relabel_buffer)
+        check_bool("reward_per_rollout", self.reward_per_rollout)
         resolve_device(self.device)  # fail here, not at the first session
         _set(self, "seed", int(self.seed))
         _set(self, "save_path", None if self.save_path is None else os.fspath(self.save_path))
         _set(self, "relabel_buffer", bool(self.relabel_buffer))
+        _set(self, "reward_per_rollout", bool(self.reward_per_rollout))
 
 
 #: The groups of :class:`PreferenceConfig`, in the order their values are checked.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import warnings
 from collections import deque
 from typing import Any
 
@@ -17,9 +18,13 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepR
 
 from sb3_sequel.exploration import StateEntropyReward
 from sb3_sequel.reward_model import RewardModel, RewardSnapshot
+from sb3_sequel.rollout_reward import PendingRollout
 from sb3_sequel.segments import SegmentRecorder
 from sb3_sequel.spaces import SpaceFlattener
 from sb3_sequel.utils import atomic_write_bytes, check_bool, safe_torch_load
+
+#: rows of one batched forward of a kept rollout (its activations are members × rows × hidden floats)
+CHUNK_ROWS = 65_536
 
 
 class EnvWorkerDiedError(RuntimeError):
@@ -124,9 +129,15 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         self._episode_true_return = np.zeros(n, dtype=np.float64)
         self.true_episode_returns: deque[float] = deque(maxlen=100)
         self.total_steps = 0
+        #: a rollout whose learned rewards are computed at its end (:meth:`begin_rollout`); None: paid step by step
+        self._rollout: PendingRollout | None = None
+        #: the rewards and dones of steps of rollouts given up before their end (:meth:`take_abandoned_rollout`)
+        self._abandoned: tuple[np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------------------------------------ VecEnv API
     def reset(self) -> VecEnvObs:
+        if self._rollout is not None:  # a reset ends any rollout (learn() resets before its first one)
+            self._abandon_rollout("the env was reset before the rollout it kept for its end was ended")
         obs = self.venv.reset()
         self._last_obs = self.flattener.flatten_obs(obs, self.num_envs)
         if self.check_finite:
@@ -150,14 +161,15 @@ class PreferenceRewardWrapper(VecEnvWrapper):
             ) from exc
         n = self.num_envs
         flat_obs = self.flattener.flatten_obs(obs, n)
-        if self.exploration is not None:  # unsupervised pre-training: the state-entropy reward of s_{t+1}
-            rewards = self.exploration(self._reached(flat_obs, dones, infos))
-        elif self.reward_snapshot is not None:
-            rewards = self.reward_snapshot.predict(self._last_obs, self._actions)
-        elif self.reward_model is None:
+        if self._rollout is not None and self._rollout.left:  # its learn() raised mid-rollout
+            self._abandon_rollout("the rollout it kept for its end was left before its end")
+        if self._rollout is not None:  # computed at the rollout's end (end_rollout): a placeholder 0 now
+            self._rollout.add(self._last_obs, self._actions, dones)
             rewards = self._zeros.copy()
+        elif self.exploration is not None:  # unsupervised pre-training: the state-entropy reward of s_{t+1}
+            rewards = self.exploration(self._reached(flat_obs, dones, infos))
         else:
-            rewards = self.reward_model.predict_reward(self._last_obs, self._actions)
+            rewards = self._learned_reward(self._last_obs, self._actions)
         if self.check_finite:
             self._check_finite(flat_obs, true_rewards)
         for i in range(n):
@@ -175,6 +187,86 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         self._last_obs = flat_obs
         self.total_steps += n
         return obs, rewards, dones, infos
+
+    def _learned_reward(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The reward paid for rows of flat (obs, action): the published snapshot's, else the model's current one,
+        else 0 (no model yet)."""
+        if self.reward_snapshot is not None:
+            return self.reward_snapshot.predict(obs, actions)
+        if self.reward_model is None:
+            return np.zeros(len(obs), dtype=np.float32)
+        return self.reward_model.predict_reward(obs, actions)
+
+    # -------------------------------------------------------------------------------------- rollout-end rewards
+    def begin_rollout(self, n_steps: int, heartbeat: bool = False) -> None:
+        """Pay a placeholder 0 for the next ``n_steps`` steps and keep their (s_t, a_t): :meth:`end_rollout` computes
+        their learned rewards in one batch (:mod:`sb3_sequel.rollout_reward`, used by the callback for on-policy
+        algorithms). Not while the exploration reward is paid (it depends on every state reached before).
+
+        The rollout is given up, and the env pays step by step again (:meth:`take_abandoned_rollout` has its rewards),
+        at a reset, at a step beyond ``n_steps``, and with ``heartbeat`` at a step that follows one the algorithm's
+        loop did not acknowledge (:meth:`acknowledge_step`): its ``learn()`` raised (Ctrl-C) and someone else steps."""
+        if self.exploration is not None:
+            raise RuntimeError("the exploration reward is paid step by step: a rollout's rewards cannot wait for its end")
+        fl = self.flattener
+        self._rollout = PendingRollout.allocate(int(n_steps), self.num_envs, fl.obs_dim, fl.act_dim)
+        self._rollout.heartbeat = bool(heartbeat)
+
+    def acknowledge_step(self) -> None:
+        """The algorithm's loop took the last step of a rollout begun with ``heartbeat`` (its callback's on_step)."""
+        if self._rollout is not None:
+            self._rollout.acknowledged = self._rollout.steps
+
+    def end_rollout(self) -> tuple[np.ndarray, np.ndarray]:
+        """The learned rewards (T, n_envs) of the T steps since :meth:`begin_rollout` and their done flags (T, n_envs);
+        from now on the env pays step by step again."""
+        if self._rollout is None:
+            raise RuntimeError("end_rollout without begin_rollout: no rollout's rewards are waiting")
+        self._compute_pending()
+        pending, self._rollout = self._rollout, None
+        return pending.rewards[: pending.steps], pending.dones[: pending.steps]
+
+    @property
+    def rollout_pending(self) -> bool:
+        """Whether a rollout begun with :meth:`begin_rollout` waits for :meth:`end_rollout`."""
+        return self._rollout is not None
+
+    def take_abandoned_rollout(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The rewards and done flags of the steps of a rollout that was never ended (:meth:`end_rollout`), kept since
+        it was given up (see :meth:`_abandon_rollout`), or None; taken once. The rollout still pending, if any, is
+        given up first."""
+        if self._rollout is not None:
+            self._abandon_rollout(None)
+        abandoned, self._abandoned = self._abandoned, None
+        return abandoned
+
+    def _abandon_rollout(self, why: str | None) -> None:
+        """Give up the pending rollout (its ``learn()`` raised or was interrupted): its rewards are computed and kept
+        for the callback (a VecNormalize above is replayed over them at the next rollout's start), and the env pays
+        step by step until a new one begins."""
+        if why is not None:
+            warnings.warn(f"PreferenceRewardWrapper: {why}; paying the learned reward step by step", stacklevel=3)
+        rewards, dones = self.end_rollout()
+        if self._abandoned is not None:
+            rewards = np.concatenate([self._abandoned[0], rewards])
+            dones = np.concatenate([self._abandoned[1], dones])
+        self._abandoned = (rewards, dones)
+
+    def _compute_pending(self) -> None:
+        """The rewards of the kept steps not computed yet, with the reward paid now (before it changes)."""
+        pending = self._rollout
+        if pending is None or pending.computed == pending.steps:
+            return
+        rows = slice(pending.computed, pending.steps)
+        n = (pending.steps - pending.computed) * self.num_envs
+        obs = pending.obs[rows].reshape(n, -1)
+        actions = pending.actions[rows].reshape(n, -1)
+        rewards = np.empty(n, np.float32)
+        for start in range(0, n, CHUNK_ROWS):  # the ensemble's activations are (members, rows, hidden)
+            chunk = slice(start, start + CHUNK_ROWS)
+            rewards[chunk] = self._learned_reward(obs[chunk], actions[chunk])
+        pending.rewards[rows] = rewards.reshape(-1, self.num_envs)
+        pending.computed = pending.steps
 
     def _reached(self, flat_obs: np.ndarray, dones: np.ndarray, infos: list[dict[str, Any]]) -> np.ndarray:
         """s_{t+1} of every env: where the VecEnv reset an env at this step, the state its episode ended in (SB3 puts
@@ -205,6 +297,7 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         """Pay ``reward_model`` (its current weights, as they change) from now on; None pays 0."""
         if reward_model is not None:
             reward_model.check_compatible(self.flattener.describe())
+        self._compute_pending()  # the steps of a kept rollout so far are paid the reward until now
         self.reward_model = reward_model
         self.reward_snapshot = None
 
@@ -213,6 +306,7 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         the next publish: the model may train meanwhile (the callback trains it on another thread)."""
         if reward_model is not self.reward_model:
             self.set_reward_model(reward_model)
+        self._compute_pending()
         self.reward_snapshot = reward_model.snapshot
 
     def save(self, path: str | os.PathLike) -> None:
@@ -245,10 +339,12 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         del state["class_attributes"]
         state["recorder"] = None
         state["exploration"] = None
+        state["_rollout"] = None
+        state["_abandoned"] = None
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update({"exploration": None, **state})
+        self.__dict__.update({"exploration": None, "_rollout": None, "_abandoned": None, **state})
         assert "venv" not in state
         self.venv = None  # type: ignore[assignment]
 

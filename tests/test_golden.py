@@ -9,11 +9,23 @@ The runs are small (Pendulum with PPO for each method and SAC for SEQUEL, 3 sess
 foreground training; the checkpoint's buffer and reward weights and SAC's relabelled rewards are pinned too) so that they are
 exactly reproducible on one thread: background training is off because its timing decides which reward the agent
 sees at each step.
+
+The values are pinned for x86-64 CPUs under the numerics :data:`PINNED` sets, in a child process (the settings must
+precede the first import of torch and numpy): torch's kernels without CPU-specific vector code, MKL's code path
+that is the same on every CPU (``MKL_CBWR=COMPATIBLE``: by default MKL takes other paths on AMD than on Intel), and
+one OpenBLAS and oneDNN kernel set. Without them a run's floats differ between CPUs in their last bits, and a seeded
+RL run amplifies that into other segments, labels and weights: the values written on one machine failed on another.
+Elsewhere (ARM) the test is skipped.
 """
 
 import hashlib
 import json
 import os
+import pathlib
+import platform
+import subprocess
+import sys
+import tempfile
 
 import gymnasium as gym
 import numpy as np
@@ -28,6 +40,18 @@ from sb3_sequel.offline import fit_reward_model
 
 GOLDEN = os.path.join(os.path.dirname(__file__), "data", "golden.json")
 WRITE = os.environ.get("SB3_SEQUEL_WRITE_GOLDEN") == "1"
+#: the numerics the golden values are pinned under (see the module docstring), one thread each
+PINNED = {
+    "ATEN_CPU_CAPABILITY": "default",
+    "MKL_CBWR": "COMPATIBLE",
+    "OPENBLAS_CORETYPE": "Haswell",
+    "ONEDNN_MAX_CPU_ISA": "AVX2",
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+}
+CALLBACK_RUNS = [("ppo", "none"), ("ppo", "surf"), ("ppo", "sequel"), ("sac", "sequel")]
+OFFLINE_RUNS = ["none", "surf", "sequel"]
 #: session statistics compared exactly (counts) and to 4 decimals (losses, accuracies, ζ, errors)
 COUNTS = ("labels_used", "labels_answered", "D_l_size", "D_u_size", "synthesized_pairs", "reward_steps")
 VALUES = ("eval_accuracy", "loss", "train_accuracy", "synthesized_per_query", "zeta_reached",
@@ -94,6 +118,31 @@ def _offline_run(method):
     return {"report": keep, "reward_weights": _weights(model)}
 
 
+def _all_runs() -> dict:
+    """Every golden run, seeded as the test suite seeds a test (the child process's work)."""
+    torch.set_num_threads(1)
+    results = {}
+    for algo, method in CALLBACK_RUNS:
+        np.random.seed(0)
+        results[f"callback-{algo}-{method}"] = _callback_run(algo, method, pathlib.Path(tempfile.mkdtemp()))
+    for method in OFFLINE_RUNS:
+        np.random.seed(0)
+        torch.manual_seed(0)
+        results[f"offline-{method}"] = _offline_run(method)
+    return json.loads(json.dumps(results))
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip(f"the golden values are pinned for x86-64 CPUs, this is {platform.machine()}")
+    out = tmp_path_factory.mktemp("golden") / "results.json"
+    env = {**os.environ, **PINNED, "PYTHONHASHSEED": "0"}
+    subprocess.run([sys.executable, __file__, str(out)], env=env, check=True, timeout=1200)
+    with open(out) as f:
+        return json.load(f)
+
+
 def _compare(key, result):
     golden = {}
     if os.path.exists(GOLDEN):
@@ -106,14 +155,19 @@ def _compare(key, result):
             f.write("\n")
         return
     assert key in golden, f"no golden values for {key}: run with SB3_SEQUEL_WRITE_GOLDEN=1"
-    assert json.loads(json.dumps(result)) == golden[key]
+    assert result == golden[key]
 
 
-@pytest.mark.parametrize(("algo", "method"), [("ppo", "none"), ("ppo", "surf"), ("ppo", "sequel"), ("sac", "sequel")])
-def test_a_seeded_callback_run_repeats_its_golden_sessions(algo, method, tmp_path):
-    _compare(f"callback-{algo}-{method}", _callback_run(algo, method, tmp_path))
+@pytest.mark.parametrize(("algo", "method"), CALLBACK_RUNS)
+def test_a_seeded_callback_run_repeats_its_golden_sessions(algo, method, results):
+    _compare(f"callback-{algo}-{method}", results[f"callback-{algo}-{method}"])
 
 
-@pytest.mark.parametrize("method", ["none", "surf", "sequel"])
-def test_a_seeded_offline_fit_repeats_its_golden_report(method):
-    _compare(f"offline-{method}", _offline_run(method))
+@pytest.mark.parametrize("method", OFFLINE_RUNS)
+def test_a_seeded_offline_fit_repeats_its_golden_report(method, results):
+    _compare(f"offline-{method}", results[f"offline-{method}"])
+
+
+if __name__ == "__main__":  # the child process of the ``results`` fixture
+    with open(sys.argv[1], "w") as f:
+        json.dump(_all_runs(), f)
