@@ -42,6 +42,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -66,6 +67,8 @@ PPO_SETTINGS = {
 PARTS = ("session_seconds", "eval_seconds", "train_seconds", "deferred_seconds")
 #: CPU time of every run, beside its wall time
 CPU = ("main_cpu_seconds", "cpu_seconds")
+#: the agent's time in the loop's own code (see _time_the_loop)
+OWN = ("loop_own_seconds", "wrapper_own_seconds", "callback_own_seconds", "loop_own_ratio")
 
 
 def _linear(start: float):
@@ -95,6 +98,7 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
             background_worker=worker,
             **profile,
         )
+    read_own = _time_the_loop(env, callback) if config != "plain" else dict
     if settings["normalize"]:
         env = VecNormalize(env)
     kwargs = dict(settings["kwargs"])
@@ -107,6 +111,10 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     # CPU seconds of the agent's (main) thread and of the whole process (the reward-training thread or process included)
     extra: dict[str, Any] = {"main_cpu_seconds": time.thread_time() - main_start,
                              "cpu_seconds": _cpu() - cpu_start}  # fmt: skip
+    own = read_own()
+    extra["loop_own_seconds"] = sum(own.values())
+    extra["loop_own_ratio"] = seconds / (seconds - extra["loop_own_seconds"])
+    extra.update({f"{k}_seconds": v for k, v in own.items()})
     if callback is not None:
         extra.update(sessions=callback.n_sessions, labels=callback.labels_used,
                      rollouts_rewarded_at_end=callback.rollout_reward.rollouts)  # fmt: skip
@@ -115,6 +123,38 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
         if config == "loop_none":
             callback.reward_model.save(reward_model_path)
     return seconds, extra
+
+
+def _time_the_loop(wrapper: Any, callback: Any) -> Callable[[], dict[str, float]]:
+    """Accumulate the agent's time spent in the loop's own code: the wrapper's step (without the env's own step
+    below it) and the callback's hooks (sessions, their waits, rollout-end rewards), by timing those methods of these
+    objects. The rest of a run's wall time is PPO's and the env's, whatever the reward made the agent do: ``wall /
+    (wall − own)`` is then what the loop costs that very run, apart from how the learned reward changed the agent's
+    behaviour (e.g. its episode lengths, and so the env's resets and contacts)."""
+    own = {"wrapper": 0.0, "callback": 0.0}
+    inner = {"env": 0.0}
+
+    def timed(obj: Any, name: str, into: dict[str, float], key: str) -> None:
+        method = getattr(obj, name)
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                into[key] += time.perf_counter() - start
+
+        setattr(obj, name, call)
+
+    timed(wrapper.venv, "step_wait", inner, "env")
+    timed(wrapper.venv, "step_async", inner, "env")
+    timed(wrapper, "step_wait", own, "wrapper")
+    timed(wrapper, "step_async", own, "wrapper")
+    if callback is not None:
+        for hook in ("_on_step", "_on_rollout_start", "_on_rollout_end", "_on_training_end"):
+            timed(callback, hook, own, "callback")
+
+    return lambda: {"wrapper_own": own["wrapper"] - inner["env"], "callback_own": own["callback"]}
 
 
 def _cpu() -> float:
@@ -169,7 +209,7 @@ def main(argv: list[str] | None = None) -> None:
                                "seconds": round(statistics.median(seconds), 2),
                                "runs": " / ".join(f"{x:.1f}" for x in seconds)}  # fmt: skip
         row["steps_per_second"] = round(args.timesteps / row["seconds"], 1)
-        for key in ("sessions", "labels", "rollouts_rewarded_at_end", *CPU, *PARTS):
+        for key in ("sessions", "labels", "rollouts_rewarded_at_end", *CPU, *PARTS, *OWN):
             if key in results[0][1]:
                 row[key] = round(statistics.median(r[1][key] for r in results), 2)
         rows.append(row)
@@ -178,7 +218,7 @@ def main(argv: list[str] | None = None) -> None:
         r["ratio_vs_plain"] = round(r["seconds"] / plain["seconds"], 3) if plain else ""
         r["main_cpu_ratio_vs_plain"] = round(r["main_cpu_seconds"] / plain["main_cpu_seconds"], 3) if plain else ""
     keys = ["profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
-            "main_cpu_ratio_vs_plain", "sessions", "labels", "rollouts_rewarded_at_end", *PARTS]  # fmt: skip
+            "main_cpu_ratio_vs_plain", "sessions", "labels", "rollouts_rewarded_at_end", *PARTS, *OWN]  # fmt: skip
     name = f"overhead_{args.ppo}"
     with open(os.path.join(args.out, name + ".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, keys, extrasaction="ignore")
@@ -194,11 +234,12 @@ def main(argv: list[str] | None = None) -> None:
         f.write("| reward profile | background worker | config | seconds (median) | runs | steps/s | × plain PPO | "
                 "agent thread CPU (s) | process CPU (s) | agent thread CPU × plain | sessions | "
                 "rollouts rewarded at their end | agent waited for sessions (s) | eval (s) | reward training (s) | "
-                "VAE + synthesis (s) |\n"
-                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
+                "VAE + synthesis (s) | loop's own time (s) | wrapper's own (s) | callback's own (s) | "
+                "wall / (wall − loop's own) |\n"
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
         for r in rows:
             columns = ("profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
-                       "main_cpu_ratio_vs_plain", "sessions", "rollouts_rewarded_at_end", *PARTS)  # fmt: skip
+                       "main_cpu_ratio_vs_plain", "sessions", "rollouts_rewarded_at_end", *PARTS, *OWN)  # fmt: skip
             cells = [r.get(k, "") for k in columns]
             f.write("| " + " | ".join(str(c) for c in cells) + " |\n")
 

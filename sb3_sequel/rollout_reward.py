@@ -24,8 +24,20 @@ the :class:`~sb3_sequel.PreferenceRewardWrapper` pass the reward through or are 
 (:data:`TRANSPARENT`; a ``VecMonitor`` above it would record the placeholders), a learned reward being paid (not
 PEBBLE's exploration reward, which depends on every state so far, nor the 0 before the first session), and a
 rollout of at most :data:`MAX_FLOATS` input values (the wrapper keeps its own copy of the raw observations). Else
-the env pays step by step, as it does without the callback. A callback that reads ``locals["rewards"]`` during a
-rollout sees the placeholder; set ``reward_per_rollout=False`` for the rewards step by step.
+the env pays step by step, as it does without the callback.
+
+What others see during a rollout: a callback reading ``locals["rewards"]`` or ``VecNormalize.get_original_reward()``
+sees the placeholder, and so does one ordered *before* the PreferenceCallback in a ``CallbackList`` that reads the
+rollout buffer at the rollout's end; a ``VecNormalize`` saved mid-rollout (``CheckpointCallback(save_vecnormalize=
+True)``, RL Zoo's ``SaveVecNormalizeCallback`` at a new best evaluation) holds return statistics updated with the
+placeholders since the rollout's start (its observation statistics are exact; the rollout's end puts the return
+statistics right, and a save at a rollout's end or after ``learn()`` is exact). For any of these, set
+``reward_per_rollout=False``.
+
+A ``learn()`` that raises mid-rollout (Ctrl-C) calls no callback at its end: the env's next step is still kept (and
+paid 0), the one after gives the rollout up (a warning) and is paid step by step; the next ``learn()`` replays a
+``VecNormalize`` over the steps given up (its return statistics as if they had been paid; the step after the
+interrupt counts as the rollout's).
 """
 
 from __future__ import annotations

@@ -294,7 +294,9 @@ class PreferenceRewardWrapper(VecEnvWrapper):
 
     # --------------------------------------------------------------------------------------------- persistence
     def set_reward_model(self, reward_model: RewardModel | None) -> None:
-        """Pay ``reward_model`` (its current weights, as they change) from now on; None pays 0."""
+        """Pay ``reward_model`` (its current weights, as they change) from now on; None pays 0. The steps of a rollout
+        kept for its end (:meth:`begin_rollout`) are paid the weights they have when it ends (or at the next call of
+        this or :meth:`publish`, which computes the steps kept so far first)."""
         if reward_model is not None:
             reward_model.check_compatible(self.flattener.describe())
         self._compute_pending()  # the steps of a kept rollout so far are paid the reward until now
