@@ -103,9 +103,19 @@ class _Spy(BaseCallback):
         self.rollouts.append([buffer.rewards.copy(), buffer.advantages.copy(), buffer.returns.copy(), *stats])
 
 
-def _ppo_run(per_rollout, algo=PPO, policy="MlpPolicy", **kwargs):
+def _masked_env():
+    from sb3_contrib.common.envs import InvalidActionEnvDiscrete
+
+    env = InvalidActionEnvDiscrete(dim=8, ep_length=60, n_invalid_actions=3)  # a time limit every 60 steps
+    env.action_space.seed(0)  # its states are drawn from its action space, which env.seed does not seed
+    return env
+
+
+def _ppo_run(per_rollout, algo=PPO, policy="MlpPolicy", make_env=None, **kwargs):
     torch.manual_seed(0)
-    env = VecNormalize(PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")] * 2)), gamma=0.98)
+    make_env = make_env or (lambda: gym.make("Pendulum-v1"))
+    env = PreferenceRewardWrapper(DummyVecEnv([make_env] * 2))
+    env = VecNormalize(env, gamma=0.98, norm_obs=isinstance(env.observation_space, spaces.Box))
     env.seed(0)
     model = algo(policy, env, n_steps=128, seed=0, gamma=0.98, policy_kwargs=dict(net_arch=[16]), **kwargs)
     cb, spy = PreferenceCallback(seed=0, reward_per_rollout=per_rollout, **SMALL), _Spy()
@@ -120,11 +130,13 @@ def _ppo_run(per_rollout, algo=PPO, policy="MlpPolicy", **kwargs):
         (A2C, {}),
         ("TRPO", dict(batch_size=64)),
         ("RecurrentPPO", dict(policy="MlpLstmPolicy", batch_size=64, n_epochs=2)),
+        ("MaskablePPO", dict(batch_size=64, n_epochs=2, make_env=_masked_env)),
     ],
 )
 def test_rollout_end_rewards_are_the_step_by_step_ones_in_buffer_and_vecnormalize(algo, kwargs):
-    """Also for sb3-contrib's TRPO and RecurrentPPO (whose collect_rollouts does not update the callback's locals
-    before the rollout's end: the rewards are added to the buffer without its last values)."""
+    """Also for sb3-contrib's TRPO, RecurrentPPO and MaskablePPO (the last two's collect_rollouts do not update the
+    callback's locals before the rollout's end: the rewards are added to the buffer without its last values;
+    MaskablePPO on discrete observations and actions with a time limit, whose bootstrap is in the buffer)."""
     if isinstance(algo, str):
         algo = getattr(pytest.importorskip("sb3_contrib"), algo)
     batched, spy = _ppo_run(True, algo, **kwargs)
@@ -198,13 +210,18 @@ class _StopAt(BaseCallback):
         return self.num_timesteps < self.step
 
 
+def _pendulum_ppo(per_rollout):
+    """PPO on one Pendulum under VecNormalize with the callback (1st session after the 1st rollout of 256 steps)."""
+    torch.manual_seed(0)
+    env = VecNormalize(PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
+    env.seed(0)
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    return env, model, PreferenceCallback(seed=0, reward_per_rollout=per_rollout, **SMALL)
+
+
 def test_a_training_stopped_mid_rollout_leaves_vecnormalize_as_if_its_steps_were_paid():
     def run(per_rollout):
-        torch.manual_seed(0)
-        env = VecNormalize(PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
-        env.seed(0)
-        model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-        cb = PreferenceCallback(seed=0, reward_per_rollout=per_rollout, **SMALL)
+        env, model, cb = _pendulum_ppo(per_rollout)
         model.learn(2048, callback=CallbackList([cb, _StopAt(900)]))
         assert model.num_timesteps == 900 and cb.wrapper._rollout is None
         return cb, env.ret_rms
@@ -228,11 +245,7 @@ def test_a_learn_interrupted_mid_rollout_leaves_an_env_that_pays_and_a_next_lear
     reset at its start gave the rollout up)."""
 
     def run(per_rollout):
-        torch.manual_seed(0)
-        env = VecNormalize(PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")])))
-        env.seed(0)
-        model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
-        cb = PreferenceCallback(seed=0, reward_per_rollout=per_rollout, **SMALL)
+        env, model, cb = _pendulum_ppo(per_rollout)
         with pytest.raises(KeyboardInterrupt):
             model.learn(2048, callback=CallbackList([cb, _RaiseAt(900)]))
         wrapper = cb.wrapper
