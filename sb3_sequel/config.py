@@ -360,6 +360,11 @@ class VAEConfig:
     :param vae_max_steps: cap on VAE gradient steps per session (3× epochs and steps for the first fit); with the
         defaults a session's fit takes ~5 s on one CPU core (HalfCheetah, 50-step segments) and the held-out error
         reaches ~0.2 within ~1,000 steps (``benchmarks/vae_quality.py``)
+    :param vae_stop_error: a session's fit stops early once the VAE's error on the held-out segments of D_σ (every
+        ``VAE_HELDOUT``-th one, never trained on; checked every ``SegmentVAE.CHECK_EVERY`` = 25 steps) is at most
+        this (None: always the whole budget). Once the VAE knows the env, a fine-tune on a D_σ that grew by a few
+        percent is down there within its first 25 steps, so the later sessions cost a tenth of the budget; the early
+        ones, far above it, use all of it
     :param vae_max_error: synthesize only while the VAE's reconstruction error on D_σ (MSE in normalized units,
         decoding the encoder mean; 1 is what predicting the mean segment gets) is at most this: a decoder that
         cannot reproduce segments yet would turn labeled queries into noise carrying confident labels
@@ -369,6 +374,7 @@ class VAEConfig:
     vae_beta: float = 0.1
     vae_epochs: int = 50
     vae_max_steps: int = 300
+    vae_stop_error: float | None = 0.1
     vae_max_error: float = 0.5
 
     def __post_init__(self) -> None:
@@ -377,6 +383,9 @@ class VAEConfig:
         check_range("vae_epochs", self.vae_epochs, 1, None, integer=True)
         check_range("vae_max_steps", self.vae_max_steps, 1, None, integer=True)
         check_range("vae_max_error", self.vae_max_error, 0.0, None, low_inclusive=False)
+        if self.vae_stop_error is not None:
+            check_range("vae_stop_error", self.vae_stop_error, 0.0, None, low_inclusive=False, finite=True)
+            _set(self, "vae_stop_error", float(self.vae_stop_error))
         for name in ("vae_latent_dim", "vae_epochs", "vae_max_steps"):
             _set(self, name, int(getattr(self, name)))
         _set(self, "vae_beta", float(self.vae_beta))

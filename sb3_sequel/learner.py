@@ -7,7 +7,7 @@ that measures accuracy, and the random generators. A feedback session is a few s
 
     learner = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, segment_length=20, augmentation="surf")
     learner.add_segments(segments)              # Segments of numpy arrays (stored length: l + 2w with SURF's crop)
-    session = learner.open_session()            # accuracy on fresh pairs, the parts' before-query steps
+    session = learner.open_session()            # fresh pairs to judge the model on, the parts' before-query steps
     learner.query(session)                      # select, ask the teacher, hold out a share, grow D_l
     learner.augment(session)                    # unlabeled sources of the augmentation parts
     stats = learner.close_session(session, learner.train_session(session))  # Eq. 4, then publish the reward
@@ -286,12 +286,18 @@ class PreferenceLearner:
     def evaluate(self, segments: Segments | None = None, n_queries: int | None = None) -> float:
         """Accuracy of the reward model on uniformly drawn pairs of ``segments`` (default: the fresh ones) judged by
         the oracle, over the judged steps (ties left out)."""
-        model = self._models()[0]
+        return self._models()[0].accuracy(*self.eval_queries(segments, n_queries))
+
+    def eval_queries(
+        self, segments: Segments | None = None, n_queries: int | None = None
+    ) -> tuple[Segments, Segments, np.ndarray]:
+        """The pairs :meth:`evaluate` judges: uniformly drawn pairs of ``segments`` (default: the fresh ones), over the
+        judged steps, and the oracle's labels of them."""
         segments = self.fresh_segments() if segments is None else segments
         judged = segments.window(self.margin, self.segment_length)
         n = self.config.queries.eval_queries if n_queries is None else n_queries
         i, j = random_pairs(len(judged), n, self.rng)
-        return model.accuracy(judged[i], judged[j], self.oracle.label(judged[i], judged[j]))
+        return judged[i], judged[j], self.oracle.label(judged[i], judged[j])
 
     def fit_vae(
         self,
@@ -307,22 +313,28 @@ class PreferenceLearner:
         :param trained: the segments to fit (default with ``unseen``: :meth:`vae_segments`)
         :param unseen: segments to measure only
         :param epochs: passes over ``trained``, up to ``max_steps`` gradient steps (None: a session's budget,
-            ``vae_epochs`` and ``vae_max_steps``, three times both for the first fit, which starts from scratch)
+            ``vae_epochs`` and ``vae_max_steps``, three times both for the first fit, which starts from scratch, and
+            stopped early once the error on ``unseen`` is at most ``vae_stop_error``)
         """
         if self.vae is None:
             self.vae = self.build_vae()
         if trained is None:
             trained, unseen = self.vae_segments()
+        stop_error = None
         if epochs is None:
             first = int(self.vae.n_updates) == 0
             epochs = self.config.vae.vae_epochs * (3 if first else 1)
             max_steps = self.config.vae.vae_max_steps * (3 if first else 1)
+            stop_error = self.config.vae.vae_stop_error if unseen is not None else None
+        check = None if unseen is None else (unseen.features(), unseen.mask)
         start = time.perf_counter()
-        fit = self.vae.fit(trained.features(), trained.mask, epochs=epochs, max_steps=max_steps)
+        fit = self.vae.fit(trained.features(), trained.mask, epochs=epochs, max_steps=max_steps,
+                           stop_error=stop_error, check=check)  # fmt: skip
+        heldout = fit.pop("check_error", None)
         out = {"vae_seconds": time.perf_counter() - start, **{f"vae_{k}": float(v) for k, v in fit.items()}}
         out["vae_reconstruction_error"] = self.vae.reconstruction_error(trained.features(), trained.mask)
-        if unseen is not None:
-            out["vae_heldout_error"] = self.vae.reconstruction_error(unseen.features(), unseen.mask)
+        if heldout is not None:
+            out["vae_heldout_error"] = float(heldout)
         return out
 
     def open_session(self, timestep: int = 0) -> Session:
@@ -337,9 +349,8 @@ class PreferenceLearner:
         n_queries = min(config.schedule.queries_per_session, self.labels_left)
         session = Session(self.n_sessions, int(timestep), time.perf_counter(), pool, n_queries)
         session.stats["timesteps"] = float(timestep)
-        if config.queries.eval_queries and model.n_updates > 0:
-            session.stats["eval_accuracy"] = self.evaluate(self.fresh_segments())
-            session.stats["eval_seconds"] = time.perf_counter() - session.started
+        if config.queries.eval_queries and model.n_updates > 0:  # judged where the training runs, before it
+            session.eval_queries = self.eval_queries(self.fresh_segments())
         judged = pool.window(self.margin, self.segment_length)
         self.teacher.set_margin(float(np.mean(judged.returns())))
         self.teacher.set_progress(self.labels_used, config.schedule.max_feedback)
@@ -461,11 +472,18 @@ class PreferenceLearner:
         return trainer.train(labeled, list(sources), self.crop())
 
     def train_session(self, session: Session, deferred: bool = True) -> dict[str, float]:
-        """The session's reward training, then (unless ``deferred=False``) the work the parts deferred until after it
-        (:meth:`run_deferred`). It touches only the learner's models: the callback runs it on a background thread
-        while the env pays the last published reward."""
+        """The accuracy of the reward model before the session on its fresh pairs (``eval_accuracy``, drawn by
+        :meth:`open_session`), the session's reward training, then (unless ``deferred=False``) the work the parts
+        deferred until after it (:meth:`run_deferred`). It touches only the learner's models: the callback runs it in
+        the background while the env pays the last published reward."""
+        out: dict[str, float] = {}
+        if session.eval_queries is not None:
+            start = time.perf_counter()
+            out["eval_accuracy"] = self._models()[0].accuracy(*session.eval_queries)
+            out["eval_seconds"] = time.perf_counter() - start
+            session.eval_queries = None
         start = time.perf_counter()
-        out = self.train(session.sources, labeled=session.labeled)
+        out.update(self.train(session.sources, labeled=session.labeled))
         out["train_seconds"] = time.perf_counter() - start
         if deferred:
             out.update(self.run_deferred(session))

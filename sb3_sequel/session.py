@@ -40,6 +40,9 @@ class Session:
     :param deferred: work to run after the reward training, on the same thread (e.g. SEQUEL's VAE fit and synthesis
         judged by the trained model); each returns numbers to log
     :param notes: what the augmentation parts keep between their steps, by part name
+    :param eval_queries: the fresh pairs the reward model before the session is judged on (σ0, σ1, the oracle's
+        labels), once the reward training takes them up (the training's thread or worker measures them: the agent does
+        not wait for it); None: none
     :param source_stats: what each of ``sources`` logs, when its training ran in a worker process (whose sources
         are copies: these objects did not see it); None: ask the sources
     """
@@ -56,3 +59,4 @@ class Session:
     deferred: list[Callable[[], dict[str, float]]] = field(default_factory=list)
     notes: dict[str, Any] = field(default_factory=dict)
     source_stats: list[dict[str, float]] | None = None
+    eval_queries: tuple[Segments, Segments, np.ndarray] | None = None

@@ -128,6 +128,8 @@ class SegmentVAE(nn.Module):
     feature_std: torch.Tensor
     n_updates: torch.Tensor
     normalization_fitted: torch.Tensor
+    #: gradient steps between two measurements of :meth:`fit`'s ``stop_error``
+    CHECK_EVERY = 25
 
     def __init__(
         self,
@@ -396,25 +398,43 @@ class SegmentVAE(nn.Module):
     # ------------------------------------------------------------------ training
 
     @torch.enable_grad()  # also when the algorithm runs its callbacks under no_grad (sb3-contrib ARS)
-    def fit(self, features: ArrayLike, mask: ArrayLike, epochs: int = 10, max_steps: int | None = None) -> dict[str, float]:
+    def fit(
+        self,
+        features: ArrayLike,
+        mask: ArrayLike,
+        epochs: int = 10,
+        max_steps: int | None = None,
+        *,
+        stop_error: float | None = None,
+        check: tuple[ArrayLike, ArrayLike] | None = None,
+    ) -> dict[str, float]:
         """
         Fine-tune the VAE on the given segments (all of D_sigma, Algorithm 1 line 8) with Eq. 5.
 
         The normalization statistics are first recomputed over these segments; the weights and the optimizer state
         carry over from earlier calls. Each epoch visits the segments once in a random order (private generator).
+        With ``stop_error`` and ``check`` (features and mask of segments to measure), the fit stops early once the
+        :meth:`reconstruction_error` on ``check`` is at most ``stop_error``, measured every :attr:`CHECK_EVERY` steps.
 
         :param features: (N, L, D) segments in original units.
         :param mask: (N, L) 1 on real steps, 0 on padding (floats in [0, 1] are accepted as weights).
         :param epochs: passes over the data, >= 1. Default 10: the VAE is fine-tuned every session on a dataset that
             grows slowly, so a few passes per session suffice after the first one.
         :param max_steps: optional cap on gradient steps for this call (>= 1), to bound the time per session.
+        :param stop_error: stop once the error on ``check`` is at most this (> 0; None: no early stop)
+        :param check: the segments ``stop_error`` is measured on, ``(features, mask)`` (segments not trained on)
         :return: ``recon``, ``kl``, ``loss`` (per-segment sums as in the loss, averaged over the segments seen in
-            the last, possibly partial, epoch) and ``mse`` (feature squared error per real step and dimension, in
-            normalized units, over the same batches).
+            the last, possibly partial, epoch), ``mse`` (feature squared error per real step and dimension, in
+            normalized units, over the same batches), ``steps`` (gradient steps taken) and, with ``check``,
+            ``check_error`` (the last error measured on it).
         """
         epochs = check_int("epochs", epochs, 1)
         if max_steps is not None:
             max_steps = check_int("max_steps", max_steps, 1)
+        if stop_error is not None:
+            _check_float("stop_error", stop_error, 0.0, strict=True)
+            if check is None:
+                raise ValueError("stop_error needs check: the (features, mask) of the segments it is measured on")
         features_t, mask_t = self._as_tensors(features, mask)
         n_segments = features_t.shape[0]
         if n_segments == 0:
@@ -423,7 +443,7 @@ class SegmentVAE(nn.Module):
         x_all = self._normalize(features_t)
 
         self.train()
-        steps = 0
+        steps, stopped, check_error, checked_at = 0, False, 0.0, -1
         sums = {"recon": 0.0, "kl": 0.0, "loss": 0.0, "squared": 0.0, "segments": 0.0, "real": 0.0}
         for _ in range(epochs):
             sums = dict.fromkeys(sums, 0.0)
@@ -444,18 +464,25 @@ class SegmentVAE(nn.Module):
                 sums["squared"] += float(squared.detach().sum())
                 sums["segments"] += len(index)
                 sums["real"] += float(m.sum())
-                if max_steps is not None and steps >= max_steps:
+                if stop_error is not None and steps % self.CHECK_EVERY == 0:
+                    check_error, checked_at = self.reconstruction_error(*check), steps  # type: ignore[misc]
+                    stopped = check_error <= stop_error
+                if stopped or (max_steps is not None and steps >= max_steps):
                     break
-            if max_steps is not None and steps >= max_steps:
+            if stopped or (max_steps is not None and steps >= max_steps):
                 break
         self.eval()
         n_seen = max(sums["segments"], 1.0)
-        return {
+        out = {
             "recon": sums["recon"] / n_seen,
             "kl": sums["kl"] / n_seen,
             "loss": sums["loss"] / n_seen,
             "mse": sums["squared"] / max(sums["real"] * self.feature_dim, 1.0),
+            "steps": float(steps),
         }
+        if check is not None:
+            out["check_error"] = check_error if checked_at == steps else self.reconstruction_error(*check)
+        return out
 
     # ------------------------------------------------------------------ inference (no_grad, batched)
 

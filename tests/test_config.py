@@ -40,6 +40,8 @@ def test_flat_settings_round_trip_and_resolve_in_their_groups():
         ({"background_lag": 30_000}, r"^background_lag must be in \[0, 20000\], got 30000"),
         ({"hidden_sizes": []}, r"^hidden_sizes must be a non-empty list of positive widths, got \[\]"),
         ({"reward_input_scaling": "false"}, r"^reward_input_scaling must be True or False, got 'false'"),
+        ({"vae_stop_error": 0}, r"^vae_stop_error must be in \(0.0, inf\), got 0"),
+        ({"vae_stop_error": float("inf")}, r"^vae_stop_error must be a finite number, got inf"),
     ],
 )
 def test_a_wrong_value_is_named_by_the_config_and_by_the_callback(flat, message):

@@ -17,6 +17,7 @@ from sb3_sequel.checkpoint import load_agent, read_state
 from sb3_sequel.learner import PreferenceLearner
 from sb3_sequel.segments import SegmentBuffer, Segments
 from sb3_sequel.teachers import make_teacher
+from sb3_sequel.vae import SegmentVAE
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
@@ -268,3 +269,22 @@ def test_what_a_worker_sends_back_makes_the_learner_the_worker_s():
     assert torch.equal(agent.torch_generator.get_state(), itself.torch_generator.get_state())
     timeless = {k: v for k, v in stats.items() if "seconds" not in k}
     assert timeless == {k: v for k, v in done.items() if "seconds" not in k} and timeless["D_u_size"] == 30
+
+
+def test_a_session_s_vae_fit_stops_once_its_held_out_error_reaches_vae_stop_error():
+    """The session budget (vae_epochs, vae_max_steps) ends early at the first check at or below vae_stop_error on
+    D_σ's held-out segments, and the session logs the steps it took and that error; None: the whole budget."""
+    rng = np.random.default_rng(0)
+    segments = _segments(rng, 400, 10)
+    done = {}
+    for stop in (None, 10.0):  # 10: the random data's error is far below it at the first check
+        learner = PreferenceLearner.from_flat(obs_dim=3, act_dim=1, augmentation="sequel", vae_max_steps=60,
+                                              vae_stop_error=stop, **SETTINGS)  # fmt: skip
+        learner.add_segments(segments)
+        trained, unseen = learner.vae_segments()
+        assert unseen is not None and len(unseen) == 20  # every 20th segment by serial
+        done[stop] = out = learner.fit_vae()
+        assert out["vae_heldout_error"] == learner.vae.reconstruction_error(unseen.features(), unseen.mask)
+    assert done[None]["vae_steps"] == 3 * 60  # the first fit: three times the budget
+    assert done[10.0]["vae_steps"] == SegmentVAE.CHECK_EVERY == 25
+    assert done[10.0]["vae_heldout_error"] <= 10.0 and done[None]["vae_heldout_error"] < done[10.0]["vae_heldout_error"]

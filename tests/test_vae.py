@@ -313,7 +313,36 @@ def test_bad_fit_arguments(data: dict[str, np.ndarray]) -> None:
         vae.fit(features, mask, max_steps=0)
     with pytest.raises(ValueError, match="z"):
         vae.decode(torch.zeros(3, vae.z_dim + 1))
+    with pytest.raises(ValueError, match=r"stop_error must be in \(0.0, inf\), got 0.0"):
+        vae.fit(features, mask, stop_error=0.0, check=(features, mask))
+    with pytest.raises(ValueError, match="stop_error needs check"):
+        vae.fit(features, mask, stop_error=0.1)
     assert int(vae.n_updates) == 0
+
+
+def test_a_fit_stops_at_the_first_check_below_stop_error(data: dict[str, np.ndarray]) -> None:
+    """``stop_error``: the error on the check segments is measured every CHECK_EVERY steps, and the fit stops at the
+    first measurement at or below it; the result reports the steps and that measurement. The checks draw no random
+    numbers: the stopped fit is the plain fit of as many steps."""
+    features, mask = data["features"], data["mask"]
+    check = (data["heldout_features"], data["heldout_mask"])
+    every = SegmentVAE.CHECK_EVERY
+
+    def plain(steps: int) -> float:
+        vae = small_vae()
+        vae.fit(features, mask, epochs=10**6, max_steps=steps)
+        return vae.reconstruction_error(*check)
+
+    start, later = plain(every), plain(4 * every)
+    assert later < start * 0.8
+    target = (start + later) / 2
+    out = small_vae().fit(features, mask, epochs=10**6, max_steps=8 * every, stop_error=target, check=check)
+    steps = int(out["steps"])
+    assert steps % every == 0 and every < steps <= 4 * every
+    assert out["check_error"] == plain(steps) <= target < plain(steps - every)
+    # not reached: the whole budget, and the error measured after its last step
+    rest = small_vae().fit(features, mask, epochs=10**6, max_steps=30, stop_error=1e-9, check=check)
+    assert rest["steps"] == 30 and rest["check_error"] == plain(30) > 1e-9
 
 
 # ---------------------------------------------------------------------------- speed (batching asserted, time printed)
