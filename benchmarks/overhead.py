@@ -22,8 +22,10 @@ batch 128, ≤ 100 steps per session). Every configuration runs
 wall time and its ratio to plain PPO's median, the CPU seconds of the agent's thread (the work the loop adds where
 PPO runs; the reward training's thread is not in it) and of the whole process, and the ratio of the former to
 plain PPO's, with the loop's own accounting summed over its sessions: time the
-agent waited for a session (``session``), evaluation on fresh queries (``eval``), reward training (``train``: in
-the background from the second session on) and the VAE fit and synthesis after it (``deferred``).
+agent waited for a session (``session``), evaluation on fresh queries (``eval``: where the reward training runs,
+before it), reward training (``train``: in the background from the second session on) and the VAE fit and synthesis
+after it (``deferred``), and the callback's time in its training-end hook (the last session's join and the saves).
+The files are ``overhead_<ppo>.{md,csv}`` (``overhead_<ppo>_<timesteps>`` for other timesteps than 40,960).
 
 ``--worker`` runs the loops once per background worker (``background_worker``: ``process``, the default on Linux,
 or ``thread``). The process's CPU seconds count the worker processes' too (reaped at each join).
@@ -68,7 +70,7 @@ PARTS = ("session_seconds", "eval_seconds", "train_seconds", "deferred_seconds")
 #: CPU time of every run, beside its wall time
 CPU = ("main_cpu_seconds", "cpu_seconds")
 #: the agent's time in the loop's own code (see _time_the_loop)
-OWN = ("loop_own_seconds", "wrapper_own_seconds", "callback_own_seconds", "loop_own_ratio")
+OWN = ("loop_own_seconds", "wrapper_own_seconds", "callback_own_seconds", "training_end_seconds", "loop_own_ratio")
 
 
 def _linear(start: float):
@@ -112,7 +114,7 @@ def run(config: str, timesteps: int, env_id: str, reward_model_path: str, run_di
     extra: dict[str, Any] = {"main_cpu_seconds": time.thread_time() - main_start,
                              "cpu_seconds": _cpu() - cpu_start}  # fmt: skip
     own = read_own()
-    extra["loop_own_seconds"] = sum(own.values())
+    extra["loop_own_seconds"] = own.get("wrapper_own", 0.0) + own.get("callback_own", 0.0)
     extra["loop_own_ratio"] = seconds / (seconds - extra["loop_own_seconds"])
     extra.update({f"{k}_seconds": v for k, v in own.items()})
     if callback is not None:
@@ -132,7 +134,7 @@ def _time_the_loop(wrapper: Any, callback: Any) -> Callable[[], dict[str, float]
     (wall − own)`` is then what the loop costs that very run, apart from how the learned reward changed the agent's
     behaviour (e.g. its episode lengths, and so the env's resets and contacts)."""
     own = {"wrapper": 0.0, "callback": 0.0}
-    inner = {"env": 0.0}
+    inner = {"env": 0.0, "end": 0.0}
 
     def timed(obj: Any, name: str, into: dict[str, float], key: str) -> None:
         method = getattr(obj, name)
@@ -151,10 +153,12 @@ def _time_the_loop(wrapper: Any, callback: Any) -> Callable[[], dict[str, float]
     timed(wrapper, "step_wait", own, "wrapper")
     timed(wrapper, "step_async", own, "wrapper")
     if callback is not None:
+        timed(callback, "_on_training_end", inner, "end")  # inside the callback's own time, also apart
         for hook in ("_on_step", "_on_rollout_start", "_on_rollout_end", "_on_training_end"):
             timed(callback, hook, own, "callback")
 
-    return lambda: {"wrapper_own": own["wrapper"] - inner["env"], "callback_own": own["callback"]}
+    return lambda: {"wrapper_own": own["wrapper"] - inner["env"], "callback_own": own["callback"],
+                    "training_end": inner["end"]}  # fmt: skip
 
 
 def _cpu() -> float:
@@ -219,7 +223,7 @@ def main(argv: list[str] | None = None) -> None:
         r["main_cpu_ratio_vs_plain"] = round(r["main_cpu_seconds"] / plain["main_cpu_seconds"], 3) if plain else ""
     keys = ["profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
             "main_cpu_ratio_vs_plain", "sessions", "labels", "rollouts_rewarded_at_end", *PARTS, *OWN]  # fmt: skip
-    name = f"overhead_{args.ppo}"
+    name = f"overhead_{args.ppo}" + (f"_{args.timesteps}" if args.timesteps != 40_960 else "")
     with open(os.path.join(args.out, name + ".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, keys, extrasaction="ignore")
         w.writeheader()
@@ -235,8 +239,8 @@ def main(argv: list[str] | None = None) -> None:
                 "agent thread CPU (s) | process CPU (s) | agent thread CPU × plain | sessions | "
                 "rollouts rewarded at their end | agent waited for sessions (s) | eval (s) | reward training (s) | "
                 "VAE + synthesis (s) | loop's own time (s) | wrapper's own (s) | callback's own (s) | "
-                "wall / (wall − loop's own) |\n"
-                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
+                "of which at the training's end (s) | wall / (wall − loop's own) |\n"
+                "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n")  # fmt: skip
         for r in rows:
             columns = ("profile", "worker", "config", "seconds", "runs", "steps_per_second", "ratio_vs_plain", *CPU,
                        "main_cpu_ratio_vs_plain", "sessions", "rollouts_rewarded_at_end", *PARTS, *OWN)  # fmt: skip

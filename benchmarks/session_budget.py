@@ -52,12 +52,21 @@ LOGGED = ("train_seconds", "deferred_seconds", "vae_steps", "vae_heldout_error",
 
 
 class ShadowCallback(PreferenceCallback):
-    """The SEQUEL loop, plus shadow learners of other budgets that get the same answers every session."""
+    """The SEQUEL loop, plus shadow learners of other budgets that get the same answers every session.
 
-    def __init__(self, shadows: dict[str, dict[str, Any]], eval_pairs: int, rows: list[dict[str, Any]],
-                 driver: str, **kwargs: Any) -> None:  # fmt: skip
-        super().__init__(**kwargs)
-        self.shadow_settings = shadows
+    :param settings: the flat settings of every learner (the callback's keyword arguments but the budgets)
+    :param driver: the name of the budget whose learner drives the agent (a key of ``budgets``)
+    :param budgets: the settings of each budget, by name; every other one gets a shadow learner
+    :param eval_pairs: fresh pairs every learner is judged on at the start of each session
+    :param rows: where each session's row goes
+    """
+
+    def __init__(self, settings: dict[str, Any], driver: str, budgets: dict[str, dict[str, Any]], eval_pairs: int,
+                 rows: list[dict[str, Any]], **kwargs: Any) -> None:  # fmt: skip
+        super().__init__(**settings, **budgets[driver], **kwargs)
+        flat = {k: v for k, v in settings.items() if k != "teacher"}
+        self.shadow_configs = {name: PreferenceConfig.from_flat(**flat, **budget)
+                               for name, budget in budgets.items() if name != driver}  # fmt: skip
         self.driver_name = driver
         self.eval_pairs = eval_pairs
         self.rows = rows
@@ -97,9 +106,7 @@ class ShadowCallback(PreferenceCallback):
         driver, session = self.learner, self._session
         assert session is not None and session.answers is not None
         if not self.shadows:
-            for name, settings in self.shadow_settings.items():
-                flat = {k: v for k, v in self.settings.items() if k != "teacher"}
-                config = PreferenceConfig.from_flat(**flat, **settings)
+            for name, config in self.shadow_configs.items():
                 shadow = PreferenceLearner(config, obs_dim=driver.obs_dim, act_dim=driver.act_dim)
                 shadow.buffer, shadow.dataset = driver.buffer, driver.dataset  # shared: the same D_σ and D_l
                 shadow.true_reward = driver.true_reward
@@ -124,9 +131,7 @@ def run(env_id: str, seed: int, timesteps: int, eval_pairs: int, folder: str) ->
     rows: list[dict[str, Any]] = []
     env = VecNormalize(PreferenceRewardWrapper(make_vec_env(env_id, n_envs=8, seed=seed)))
     settings = dict(teacher="oracle", augmentation="sequel", seed=seed, background_training=False, true_reward="auto")
-    callback = ShadowCallback({n: BUDGETS[n] for n in names if n != driver}, eval_pairs, rows, driver, verbose=0,
-                              save_path=folder, **settings, **BUDGETS[driver])  # fmt: skip
-    callback.settings = settings  # type: ignore[attr-defined]
+    callback = ShadowCallback(settings, driver, BUDGETS, eval_pairs, rows, verbose=0, save_path=folder)
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=256, seed=seed, verbose=0,
                 learning_rate=lambda progress: 3e-4 * progress)  # fmt: skip
     model.learn(timesteps, callback=callback)

@@ -5,6 +5,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
 
@@ -551,3 +552,33 @@ def test_after_budget_reads_each_run_before_its_budget_ran_out_and_at_its_end_be
     with pytest.raises(SystemExit):
         after_budget.main([str(tmp_path / "archive"), "--env", "X", "--window", "0"])
     assert "--window must be a positive number of steps, got 0" in capsys.readouterr().err
+
+
+def test_session_budget_s_shadow_of_the_driver_s_own_budget_is_the_driver_to_the_last_bit():
+    """benchmarks/session_budget.py pairs learners inside one run: a shadow with the driver's own settings gets the
+    same answers, fits the same VAE, synthesizes the same pairs and trains the same reward, so its accuracy on the
+    fresh pairs equals the driver's at every session; one with another budget differs."""
+    from session_budget import ShadowCallback
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_sequel import PreferenceRewardWrapper
+
+    settings = dict(teacher="oracle", augmentation="sequel", seed=0, background_training=False, segment_length=10,
+                    queries_per_session=20, max_feedback=60, feedback_freq=256, min_segments=10, hidden_sizes=[16],
+                    vae_epochs=2, vae_max_error=1e9, eval_queries=30)  # fmt: skip
+    budgets = {"driver": {"vae_max_steps": 8}, "twin": {"vae_max_steps": 8}, "other": {"vae_max_steps": 1}}
+    rows: list[dict] = []
+    env = PreferenceRewardWrapper(make_vec_env("Pendulum-v1", n_envs=2, seed=0))
+    callback = ShadowCallback(settings, "driver", budgets, 200, rows, verbose=0, save_path=None)
+    PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0).learn(768, callback=callback)
+    judged = [r for r in rows if "driver_accuracy" in r]
+    assert len(rows) == 3 and len(judged) == 2
+    assert [r["twin_accuracy"] for r in judged] == [r["driver_accuracy"] for r in judged]
+    assert [r["twin_synthesized_pairs"] for r in rows] == [r["driver_synthesized_pairs"] for r in rows]
+    assert all(r["twin_vae_steps"] == r["driver_vae_steps"] > r["other_vae_steps"] for r in rows[1:])
+    assert sum(r["driver_synthesized_pairs"] for r in rows) > 0
+    shadow = callback.shadows["twin"]
+    assert shadow.dataset is callback.learner.dataset and shadow.buffer is callback.learner.buffer
+    for a, b in zip(shadow.reward_model.ensemble.parameters(), callback.learner.reward_model.ensemble.parameters()):
+        assert torch.equal(a, b)
