@@ -23,8 +23,12 @@ from sb3_sequel.segments import SegmentRecorder
 from sb3_sequel.spaces import SpaceFlattener
 from sb3_sequel.utils import atomic_write_bytes, check_bool, safe_torch_load
 
-#: rows of one batched forward of a kept rollout (its activations are members × rows × hidden floats)
-CHUNK_ROWS = 65_536
+#: rows of one numpy forward of a kept rollout's published reward: OpenBLAS stays on one thread (on two cores, one
+#: of them busy with the session's training in the background, its threaded matrix products waited for that core: a
+#: 2,048-row rollout of ppo_fast.yml took ~48 ms in one call inside a run, ~5 ms in chunks of 64 rows alone) and the
+#: (members, rows, hidden) activations stay in the cache. The model's torch forward (no snapshot yet) takes 65,536.
+CHUNK_ROWS = 64
+TORCH_CHUNK_ROWS = 65_536
 
 
 class EnvWorkerDiedError(RuntimeError):
@@ -262,8 +266,9 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         obs = pending.obs[rows].reshape(n, -1)
         actions = pending.actions[rows].reshape(n, -1)
         rewards = np.empty(n, np.float32)
-        for start in range(0, n, CHUNK_ROWS):  # the ensemble's activations are (members, rows, hidden)
-            chunk = slice(start, start + CHUNK_ROWS)
+        step = CHUNK_ROWS if self.reward_snapshot is not None else TORCH_CHUNK_ROWS
+        for start in range(0, n, step):  # the ensemble's activations are (members, rows, hidden)
+            chunk = slice(start, start + step)
             rewards[chunk] = self._learned_reward(obs[chunk], actions[chunk])
         pending.rewards[rows] = rewards.reshape(-1, self.num_envs)
         pending.computed = pending.steps
