@@ -136,7 +136,7 @@ class PreferenceCallback(BaseCallback):
         vae_beta: float = 0.1,
         vae_epochs: int = 50,
         vae_max_steps: int = 300,
-        vae_stop_error: float | None = 0.1,
+        vae_stop_error: float | None = None,
         vae_max_error: float = 0.5,
         eval_queries: int = 1000,
         holdout_fraction: float = 0.0,

@@ -362,9 +362,10 @@ class VAEConfig:
         reaches ~0.2 within ~1,000 steps (``benchmarks/vae_quality.py``)
     :param vae_stop_error: a session's fit stops early once the VAE's error on the held-out segments of D_σ (every
         ``VAE_HELDOUT``-th one, never trained on; checked every ``SegmentVAE.CHECK_EVERY`` = 25 steps) is at most
-        this (None: always the whole budget). Once the VAE knows the env, a fine-tune on a D_σ that grew by a few
-        percent is down there within its first 25 steps, so the later sessions cost a tenth of the budget; the early
-        ones, far above it, use all of it
+        this (None, the default: always the whole budget). At 0.1 the VAE's fine-tunes on Hopper and HalfCheetah
+        took 25-94 steps instead of 300 from the third session on, with the same reward accuracy on fresh queries
+        (−0.03 points) but synthesized labels that agree less often with the true return on Hopper (0.88 against
+        0.93: the VAE stopped at a held-out error of 0.08, not 0.03); ``benchmarks/session_budget.py``, README
     :param vae_max_error: synthesize only while the VAE's reconstruction error on D_σ (MSE in normalized units,
         decoding the encoder mean; 1 is what predicting the mean segment gets) is at most this: a decoder that
         cannot reproduce segments yet would turn labeled queries into noise carrying confident labels
@@ -374,7 +375,7 @@ class VAEConfig:
     vae_beta: float = 0.1
     vae_epochs: int = 50
     vae_max_steps: int = 300
-    vae_stop_error: float | None = 0.1
+    vae_stop_error: float | None = None
     vae_max_error: float = 0.5
 
     def __post_init__(self) -> None:
