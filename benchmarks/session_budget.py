@@ -176,6 +176,15 @@ def summary(rows: list[dict[str, Any]], command: str) -> str:
             cells.append(f"{train:.2f} / {vae:.2f} / {mean([r[f'{n}_vae_steps'] for r in part]):.0f}")
         seeds = len({r["seed"] for r in part})
         lines.append(f"| {env_id} | {len(judged)} ({seeds} seeds) | " + " | ".join(cells) + " |")
+    lines += ["", "From the third session on (the VAE fine-tuned at least twice): the VAE's held-out error, its steps, and "
+              "how often the synthesized pairs' labels agree with the true return (`true_reward`), per session.", "",
+              "| env | sessions | " + " | ".join(f"{n}: held-out error / VAE steps / label agreement" for n in names)
+              + " |", "|---|---|" + "---|" * len(names)]  # fmt: skip
+    for env_id in sorted({r["env"] for r in rows}):
+        later = [r for r in rows if r["env"] == env_id and int(r["session"]) >= 3]
+        cells = [f"{mean([r[f'{n}_vae_heldout_error'] for r in later]):.3f} / {mean([r[f'{n}_vae_steps'] for r in later]):.0f}"
+                 f" / {mean([r[f'{n}_synthesized_label_agreement'] for r in later]):.3f}" for n in names]  # fmt: skip
+        lines.append(f"| {env_id} | {len(later)} | " + " | ".join(cells) + " |")
     lines.append("")
     for b in names[1:]:
         d, low, high = bootstrap(rows, "before", b)
