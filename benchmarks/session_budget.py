@@ -15,7 +15,8 @@ Budgets (the rest is the library's defaults):
 
 - ``before``: every fit the whole budget (``vae_stop_error=None``) and ≤ 50 reward steps (the cpu profile);
 - ``vae_stop``: the VAE's fine-tune stops at a held-out error of 0.1 (``vae_stop_error=0.1``);
-- ``vae_stop_reward25``: that, and ≤ 25 reward steps per session (``max_reward_steps=25``).
+- ``vae_stop_reward25``: that, and ≤ 25 reward steps per session (``max_reward_steps=25``);
+- ``vae_stop05``: the VAE's fine-tune stops at a held-out error of 0.05 (``--budgets before vae_stop05``).
 
     python benchmarks/session_budget.py --envs Hopper-v5 Walker2d-v5 HalfCheetah-v5 --seeds 0 1 --timesteps 120000
 """
@@ -45,7 +46,10 @@ BUDGETS: dict[str, dict[str, Any]] = {
     "before": {"vae_stop_error": None},
     "vae_stop": {"vae_stop_error": 0.1},
     "vae_stop_reward25": {"vae_stop_error": 0.1, "max_reward_steps": 25},
+    "vae_stop05": {"vae_stop_error": 0.05},
 }
+#: the budgets a run compares unless told (``--budgets``)
+DEFAULT_BUDGETS = ("before", "vae_stop", "vae_stop_reward25")
 #: what each learner's session logs, per session
 LOGGED = ("train_seconds", "deferred_seconds", "vae_steps", "vae_heldout_error", "reward_steps", "synthesized_pairs",
           "synthesized_label_agreement")  # fmt: skip
@@ -125,13 +129,14 @@ class ShadowCallback(PreferenceCallback):
                 row[f"{name}_{key}"] = out.get(key, float("nan"))
 
 
-def run(env_id: str, seed: int, timesteps: int, eval_pairs: int, folder: str) -> list[dict[str, Any]]:
-    names = list(BUDGETS)
+def run(env_id: str, seed: int, timesteps: int, eval_pairs: int, folder: str,
+        names: tuple[str, ...] = DEFAULT_BUDGETS) -> list[dict[str, Any]]:  # fmt: skip
     driver = names[seed % len(names)]
     rows: list[dict[str, Any]] = []
     env = VecNormalize(PreferenceRewardWrapper(make_vec_env(env_id, n_envs=8, seed=seed)))
     settings = dict(teacher="oracle", augmentation="sequel", seed=seed, background_training=False, true_reward="auto")
-    callback = ShadowCallback(settings, driver, BUDGETS, eval_pairs, rows, verbose=0, save_path=folder)
+    budgets = {n: BUDGETS[n] for n in names}
+    callback = ShadowCallback(settings, driver, budgets, eval_pairs, rows, verbose=0, save_path=folder)
     model = PPO("MlpPolicy", env, n_steps=256, batch_size=256, seed=seed, verbose=0,
                 learning_rate=lambda progress: 3e-4 * progress)  # fmt: skip
     model.learn(timesteps, callback=callback)
@@ -155,8 +160,7 @@ def bootstrap(rows: list[dict[str, Any]], a: str, b: str, n: int = 10_000, seed:
     return float(np.mean(np.concatenate(groups))), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def summary(rows: list[dict[str, Any]], command: str) -> str:
-    names = list(BUDGETS)
+def summary(rows: list[dict[str, Any]], command: str, names: tuple[str, ...] = DEFAULT_BUDGETS) -> str:
     lines = [f"Command: `{command}`", "", "Accuracy on fresh uniformly drawn pairs (ties left out), every budget on the "
              "same pairs; seconds per session (one thread) of the reward training and of the VAE fit + synthesis.",
              "", "| env | sessions judged | " + " | ".join(f"{n} accuracy" for n in names) + " | "
@@ -169,7 +173,7 @@ def summary(rows: list[dict[str, Any]], command: str) -> str:
 
     for env_id in sorted({r["env"] for r in rows}):
         part = [r for r in rows if r["env"] == env_id]
-        judged = [r for r in part if r.get("before_accuracy") not in (None, "")]
+        judged = [r for r in part if r.get(f"{names[0]}_accuracy") not in (None, "")]
         cells = [f"{mean([r[f'{n}_accuracy'] for r in judged]):.3f}" for n in names]
         for n in names:
             train, vae = (mean([r[f"{n}_{k}"] for r in part]) for k in ("train_seconds", "deferred_seconds"))
@@ -187,8 +191,8 @@ def summary(rows: list[dict[str, Any]], command: str) -> str:
         lines.append(f"| {env_id} | {len(later)} | " + " | ".join(cells) + " |")
     lines.append("")
     for b in names[1:]:
-        d, low, high = bootstrap(rows, "before", b)
-        lines.append(f"- {b} − before: mean paired difference {d:+.4f}, 95% bootstrap interval over runs "
+        d, low, high = bootstrap(rows, names[0], b)
+        lines.append(f"- {b} − {names[0]}: mean paired difference {d:+.4f}, 95% bootstrap interval over runs "
                      f"[{low:+.4f}, {high:+.4f}]")  # fmt: skip
     return "\n".join(lines) + "\n"
 
@@ -199,6 +203,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--timesteps", type=int, default=120_000)
     parser.add_argument("--eval-queries", type=int, default=1000)
+    parser.add_argument(
+        "--budgets",
+        nargs="+",
+        default=list(DEFAULT_BUDGETS),
+        choices=list(BUDGETS),
+        help="the budgets compared, the first the reference of the paired differences",
+    )
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "session_budget"))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -206,10 +217,12 @@ def main(argv: list[str] | None = None) -> None:
     command = "python benchmarks/session_budget.py " + " ".join(argv if argv is not None else sys.argv[1:])
     all_rows: list[dict[str, Any]] = []
     keys = ["env", "seed", "driver", "session", "timesteps", "fresh_segments"]
-    keys += [f"{n}_accuracy" for n in BUDGETS] + [f"{n}_{k}" for n in BUDGETS for k in LOGGED]
+    names = tuple(args.budgets)
+    keys += [f"{n}_accuracy" for n in names] + [f"{n}_{k}" for n in names for k in LOGGED]
     for seed in args.seeds:  # seeds outer: a partial result covers every env
         for env_id in args.envs:
-            rows = run(env_id, seed, args.timesteps, args.eval_queries, os.path.join(args.out, "runs", f"{env_id}-{seed}"))
+            folder = os.path.join(args.out, "runs", f"{env_id}-{seed}")
+            rows = run(env_id, seed, args.timesteps, args.eval_queries, folder, names)
             all_rows += rows
             print({k: rows[-1].get(k) for k in keys}, flush=True)
             with open(os.path.join(args.out, "session_budget.csv"), "w", newline="") as f:
@@ -217,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
                 w.writeheader()
                 w.writerows(all_rows)
             with open(os.path.join(args.out, "session_budget.md"), "w") as f:
-                f.write(summary(all_rows, command.strip()))
+                f.write(summary(all_rows, command.strip(), names))
 
 
 if __name__ == "__main__":

@@ -243,3 +243,37 @@ def test_a_reward_model_takes_over_a_state_in_place_and_refuses_another_config()
     assert b.snapshot is paid and np.array_equal(b.snapshot.predict(obs, act), paid.predict(obs, act))
     with pytest.raises(ValueError, match="the state is of a reward model with config"):
         a.assign(RewardModel(3, 1, hidden_sizes=(16,), seed=0).state())
+
+
+@pytest.mark.parametrize("worker", [pytest.param("process", marks=linux_only), "thread"])
+def test_a_session_s_fresh_pairs_are_judged_by_the_worker_not_on_the_agent_s_thread(worker, monkeypatch):
+    """From the second session on, ``eval_accuracy`` is computed where the reward training runs (the agent only draws
+    the pairs): in the worker process (whose calls this process never sees) or on the worker thread; the number is
+    the accuracy of the reward model before the session's training on those pairs."""
+    import threading
+
+    from sb3_sequel.learner import PreferenceLearner
+
+    where, drawn, real_accuracy, real_draw = [], [], RewardModel.accuracy, PreferenceLearner.eval_queries
+
+    def accuracy(self, *args, **kwargs):
+        out = real_accuracy(self, *args, **kwargs)
+        where.append((os.getpid(), threading.current_thread() is threading.main_thread(), out))
+        return out
+
+    def draw(self, *args, **kwargs):  # the pairs, and the accuracy of the model that is about to train on them
+        pairs = real_draw(self, *args, **kwargs)
+        drawn.append(real_accuracy(self.reward_model, *pairs))
+        return pairs
+
+    monkeypatch.setattr(RewardModel, "accuracy", accuracy)
+    monkeypatch.setattr(PreferenceLearner, "eval_queries", draw)
+    cb, _ = learn(worker, "none")
+    judged = [h["eval_accuracy"] for h in cb.history[1:]]
+    assert len(cb.history) == 3 and len(judged) == 2 and "eval_accuracy" not in cb.history[0]
+    assert judged == drawn  # the model before the session's training, on the pairs the agent drew
+    if worker == "process":
+        assert where == []  # judged in the forked worker only
+    else:
+        assert [(pid, main) for pid, main, _ in where] == [(os.getpid(), False)] * 2
+        assert [a for _, _, a in where] == judged
