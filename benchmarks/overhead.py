@@ -17,7 +17,7 @@ Configurations, all PPO (seed 0, one torch thread) on Hopper-v5 for the same tim
 paper's schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with the reward ensemble of
 ``--profile``: ``default`` (the library's defaults: ``reward_profile="auto"``, i.e. ``cpu`` on a CPU), ``cpu``
 (3 × 3×64, batch 64, ≤ 50 steps: hyperparams/*.yml and the benchmark suites) or ``surf`` (SURF's 3 × 3×256,
-batch 128, ≤ 100 steps per session). Every configuration runs
+batch 128, ≤ 100 steps per session); ``vae_stop`` is ``default`` with ``vae_stop_error=0.1``. Every configuration runs
 ``--repeats`` times, interleaved (plain, loop_none, ..., plain, loop_none, ...), and the table reports the median
 wall time and its ratio to plain PPO's median, the CPU seconds of the agent's thread (the work the loop adds where
 PPO runs; the reward training's thread is not in it) and of the whole process, and the ratio of the former to
@@ -58,6 +58,8 @@ PROFILES = {
     "cpu": {"hidden_sizes": (64, 64, 64), "reward_batch_size": 64, "max_reward_steps": 50},
     "surf": {"reward_profile": "surf"},
     "default": {},
+    # the defaults, with SEQUEL's VAE fine-tune stopped at a held-out error of 0.1 (an option, off by default)
+    "vae_stop": {"vae_stop_error": 0.1},
 }
 #: PPO settings: SB3's defaults, or hyperparams/ppo_fast.yml's
 PPO_SETTINGS = {
