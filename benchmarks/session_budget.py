@@ -47,6 +47,9 @@ BUDGETS: dict[str, dict[str, Any]] = {
     "vae_stop": {"vae_stop_error": 0.1},
     "vae_stop_reward25": {"vae_stop_error": 0.1, "max_reward_steps": 25},
     "vae_stop05": {"vae_stop_error": 0.05},
+    "vae100": {"vae_max_steps": 100},
+    "mu2": {"mu": 2},
+    "mu2_vae100": {"mu": 2, "vae_max_steps": 100},
 }
 #: the budgets a run compares unless told (``--budgets``)
 DEFAULT_BUDGETS = ("before", "vae_stop", "vae_stop_reward25")
