@@ -17,7 +17,8 @@ Configurations, all PPO (seed 0, one torch thread) on Hopper-v5 for the same tim
 paper's schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with the reward ensemble of
 ``--profile``: ``default`` (the library's defaults: ``reward_profile="auto"``, i.e. ``cpu`` on a CPU), ``cpu``
 (3 × 3×64, batch 64, ≤ 50 steps: hyperparams/*.yml and the benchmark suites) or ``surf`` (SURF's 3 × 3×256,
-batch 128, ≤ 100 steps per session); ``vae_stop`` is ``default`` with ``vae_stop_error=0.1``. Every configuration runs
+batch 128, ≤ 100 steps per session); ``vae_stop`` is ``default`` with ``vae_stop_error=0.1``, ``vae100`` is ``default``
+with ``vae_max_steps=100``, ``lean`` that and ``mu=2``, ``vae100_lag`` that and ``background_lag=15000``. Every configuration runs
 ``--repeats`` times, interleaved (plain, loop_none, ..., plain, loop_none, ...), and the table reports the median
 wall time and its ratio to plain PPO's median, the CPU seconds of the agent's thread (the work the loop adds where
 PPO runs; the reward training's thread is not in it) and of the whole process, and the ratio of the former to
@@ -60,6 +61,11 @@ PROFILES = {
     "default": {},
     # the defaults, with SEQUEL's VAE fine-tune stopped at a held-out error of 0.1 (an option, off by default)
     "vae_stop": {"vae_stop_error": 0.1},
+    # the defaults with 100 VAE steps a session (not 300); that and half the synthesized pairs per reward step (mu 2);
+    # that and the switch to a session's reward 15,000 steps after it (not 10,000)
+    "vae100": {"vae_max_steps": 100},
+    "lean": {"mu": 2, "vae_max_steps": 100},
+    "vae100_lag": {"vae_max_steps": 100, "background_lag": 15_000},
 }
 #: PPO settings: SB3's defaults, or hyperparams/ppo_fast.yml's
 PPO_SETTINGS = {
