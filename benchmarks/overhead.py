@@ -13,20 +13,20 @@ Configurations, all PPO (seed 0, one torch thread) on Hopper-v5 for the same tim
   (:mod:`sb3_sequel.rollout_reward`): what computing the rewards at the rollout's end saves, in the same run.
 
 ``--ppo sb3`` is SB3's PPO defaults (one env, n_steps 2048, batch 64, 10 epochs), ``--ppo fast`` the settings of
-``hyperparams/ppo_fast.yml`` (8 envs × 256 steps, batch 256, lin_3e-4, VecNormalize). The callback keeps the
-paper's schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with the reward ensemble of
-``--profile``: ``default`` (the library's defaults: ``reward_profile="auto"``, i.e. ``cpu`` on a CPU), ``cpu``
-(3 × 3×64, batch 64, ≤ 50 steps: hyperparams/*.yml and the benchmark suites) or ``surf`` (SURF's 3 × 3×256,
-batch 128, ≤ 100 steps per session); ``vae_stop`` is ``default`` with ``vae_stop_error=0.1``, ``vae100`` is ``default``
-with ``vae_max_steps=100``, ``lean`` that and ``mu=2``, ``vae100_lag`` that and ``background_lag=15000``. Every configuration runs
-``--repeats`` times, interleaved (plain, loop_none, ..., plain, loop_none, ...), and the table reports the median
-wall time and its ratio to plain PPO's median, the CPU seconds of the agent's thread (the work the loop adds where
-PPO runs; the reward training's thread is not in it) and of the whole process, and the ratio of the former to
-plain PPO's, with the loop's own accounting summed over its sessions: time the
-agent waited for a session (``session``), evaluation on fresh queries (``eval``: where the reward training runs,
-before it), reward training (``train``: in the background from the second session on) and the VAE fit and synthesis
-after it (``deferred``), and the callback's time in its training-end hook (the last session's join and the saves).
-The files are ``overhead_<ppo>.{md,csv}`` (``overhead_<ppo>_<timesteps>`` for other timesteps than 40,960).
+``hyperparams/ppo_fast.yml`` (8 envs × 256 steps, batch 256, lin_3e-4, VecNormalize). The callback keeps the paper's
+schedule (50 queries every 20,000 steps, 1,000 evaluation queries) with the reward ensemble of ``--profile``:
+``default`` (the library's defaults: ``reward_profile="auto"``, i.e. ``cpu`` on a CPU), ``cpu`` (3 × 3×64, batch 64,
+≤ 50 steps: hyperparams/*.yml and the benchmark suites) or ``surf`` (SURF's 3 × 3×256, batch 128, ≤ 100 steps per
+session); ``vae_stop`` is ``default`` with ``vae_stop_error=0.1``, ``vae100`` ``default`` with ``vae_max_steps=100``,
+``lean`` that and ``mu=2``, ``vae100_lag`` that and ``background_lag=15000``. Every configuration runs ``--repeats``
+times, interleaved (plain, loop_none, ..., plain, loop_none, ...), and the table reports the median wall time and its
+ratio to plain PPO's median, the CPU seconds of the agent's thread (the work the loop adds where PPO runs; the reward
+training's thread is not in it) and of the whole process, and the ratio of the former to plain PPO's, with the loop's
+own accounting summed over its sessions: time the agent waited for a session (``session``), evaluation on fresh
+queries (``eval``: where the reward training runs, before it), reward training (``train``: in the background from the
+second session on) and the VAE fit and synthesis after it (``deferred``), and the callback's time in its training-end
+hook (the last session's join and the saves). The files are ``overhead_<ppo>.{md,csv}``
+(``overhead_<ppo>_<timesteps>`` for other timesteps than 40,960).
 
 ``--worker`` runs the loops once per background worker (``background_worker``: ``process``, the default on Linux,
 or ``thread``). The process's CPU seconds count the worker processes' too (reaped at each join).
