@@ -582,3 +582,35 @@ def test_session_budget_s_shadow_of_the_driver_s_own_budget_is_the_driver_to_the
     assert shadow.dataset is callback.learner.dataset and shadow.buffer is callback.learner.buffer
     for a, b in zip(shadow.reward_model.ensemble.parameters(), callback.learner.reward_model.ensemble.parameters()):
         assert torch.equal(a, b)
+
+
+def test_every_session_budget_and_overhead_profile_is_a_valid_setting_of_a_run():
+    """The budgets of benchmarks/session_budget.py and the profiles of benchmarks/overhead.py are flat settings of a
+    run: each builds a PreferenceConfig that holds the values it names (a misspelled key or a bad value is refused)."""
+    from overhead import PROFILES
+    from session_budget import BUDGETS
+
+    from sb3_sequel.config import PreferenceConfig
+
+    assert {"vae100", "lean", "vae100_lag"} <= set(PROFILES) and {"vae100", "mu2", "mu2_vae100"} <= set(BUDGETS)
+    for settings in [*PROFILES.values(), *BUDGETS.values()]:
+        config = PreferenceConfig.from_flat(augmentation="sequel", **settings)
+        for name, value in settings.items():
+            assert config.get(name) == (tuple(value) if isinstance(value, list) else value), name
+    assert PreferenceConfig.from_flat(**PROFILES["lean"]).get("mu") == 2
+    with pytest.raises((TypeError, ValueError)):
+        PreferenceConfig.from_flat(vae_max_step=100)
+
+
+def test_contention_times_plain_ppo_beside_each_load_and_writes_every_run(tmp_path):
+    """benchmarks/contention.py runs plain fast PPO alone and beside a busy process, and writes one line per run."""
+    import contention
+
+    contention.main(["--timesteps", "256", "--repeats", "1", "--loads", "none", "python", "--out", str(tmp_path)])
+    lines = (tmp_path / "contention.txt").read_text().splitlines()
+    assert len(lines) == 3 and "256 timesteps" in lines[0]
+    assert "other core: none" in lines[1] and "other core: python" in lines[2]
+    for line in lines[1:]:
+        wall = float(line.split("PPO wall")[1].split("s,")[0])
+        cpu = float(line.split("thread CPU")[1].split("s")[0])
+        assert 0 < cpu <= wall + 0.5
