@@ -358,12 +358,13 @@ class VAEConfig:
     :param vae_beta: β of the VAE loss (Eq. 5)
     :param vae_epochs: VAE fine-tuning epochs over D_σ per session
     :param vae_max_steps: cap on VAE gradient steps per session (3× epochs and steps for the first fit); with the
-        defaults a session's fit takes ~5 s on one CPU core (HalfCheetah, 50-step segments) and the held-out error
-        reaches ~0.2 within ~1,000 steps (``benchmarks/vae_quality.py``). At 100 the reward's accuracy on fresh
-        queries stayed where it was (−0.06 points [−0.18, +0.05], Hopper, Walker2d, HalfCheetah, two seeds) and a
-        fast-PPO SEQUEL run took 1.77× plain PPO's time instead of 2.31×, but the synthesized labels agreed less often
-        with the true return on Hopper (0.87 against 0.90) and HalfCheetah (``benchmarks/session_budget.py``, README
-        "What the preference loop costs"): the measured choice for a CPU-only run, not the default
+        defaults a session's fit and synthesis take ~10-12 s on one CPU core (Hopper, Walker2d, HalfCheetah, 50-step
+        segments; ``benchmarks/session_budget.py``) and the held-out error reaches ~0.2 within ~1,000 steps
+        (``benchmarks/vae_quality.py``). At 100 the reward's accuracy on fresh queries stayed where it was (−0.06
+        points [−0.18, +0.05], Hopper, Walker2d, HalfCheetah, two seeds) and a fast-PPO SEQUEL run took 1.77× plain
+        PPO's time instead of 2.31×, but the synthesized labels agreed less often with the true return on Hopper (0.87
+        against 0.90) and HalfCheetah (``benchmarks/session_budget.py``, README "What the preference loop costs"): the
+        measured choice for a CPU-only run, not the default
     :param vae_stop_error: a session's fit stops early once the VAE's error on the held-out segments of D_σ (every
         ``VAE_HELDOUT``-th one, never trained on; checked every ``SegmentVAE.CHECK_EVERY`` = 25 steps) is at most
         this (None, the default: always the whole budget). At 0.1 the VAE's fine-tunes on Hopper and HalfCheetah
