@@ -4,7 +4,7 @@
 
 Layout of ``RUN/checkpoint/`` (``RUN`` is the callback's ``save_path``)::
 
-    manifest.json            {"format": "sb3_sequel.checkpoint", "version": 1, "generation": G, "files": {...}, ...}
+    manifest.json            {"format": "sb3_sequel.checkpoint", "version": 2, "generation": G, "files": {...}, ...}
     state-G.pt               run state: settings, progress, and each learner component's state() (RNGs, teacher
                              config, reward model + optimizer, D_σ, D_u); see PreferenceLearner.state
     vae-G.pt                 segment VAE (+ optimizer), when SEQUEL is on
@@ -17,6 +17,9 @@ SHA-256 of each file and the previous generation G-1 under ``"previous"``; only 
 and before) deleted. A process killed at any moment leaves a manifest that names a complete generation, and a
 generation damaged later (a truncated or changed file) is detected by its checksums: :func:`read_manifest` then
 falls back to G-1 and says so.
+In ``state-G.pt`` every numpy array of 64 KiB or more (D_σ's segments) is stored as a tensor, ``{"__ndarray__":
+tensor}``, which ``torch.save`` writes as raw bytes (an array it pickles, ~15× slower: ~0.3 s for a 33 MB buffer on
+the agent's thread every session); :func:`read_state` gives arrays back. Version 1 (arrays pickled) is still read.
 D_l itself lives in ``RUN/preferences.npz/json`` (and the held-out answers of ``holdout_fraction`` in
 ``RUN/holdout.npz/json``) and is written as soon as answers arrive (before training), so it can be newer than the
 checkpoint; on resume the newer answers are kept and counted against the budget.
@@ -35,12 +38,44 @@ import zipfile
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from sb3_sequel.utils import atomic_write_bytes, atomic_write_json, safe_torch_load
 
 FORMAT_NAME = "sb3_sequel.checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: the versions :func:`read_manifest` reads (1: the state's arrays pickled as numpy arrays)
+READABLE_VERSIONS = (1, 2)
+#: the key of an array stored as a tensor in a state file, and the smallest array stored so
+ARRAY_KEY = "__ndarray__"
+PACK_BYTES = 1 << 16
+#: the numpy dtypes a tensor holds exactly
+_PACKABLE = {np.dtype(t) for t in (np.bool_, np.uint8, np.int8, np.int16, np.int32, np.int64, np.float16, np.float32,
+                                   np.float64)}  # fmt: skip
+
+
+def pack_arrays(value: Any) -> Any:
+    """``value`` with every large numpy array of a plain dict, list or tuple replaced by ``{ARRAY_KEY: tensor}`` (the
+    same memory, not a copy where the array is contiguous): what a state file stores (see the module docstring)."""
+    if type(value) is dict:
+        return {k: pack_arrays(v) for k, v in value.items()}
+    if type(value) in (list, tuple):
+        return type(value)(pack_arrays(v) for v in value)
+    if isinstance(value, np.ndarray) and value.nbytes >= PACK_BYTES and value.dtype in _PACKABLE:
+        return {ARRAY_KEY: torch.from_numpy(np.ascontiguousarray(value))}
+    return value
+
+
+def unpack_arrays(value: Any) -> Any:
+    """The inverse of :func:`pack_arrays`: each ``{ARRAY_KEY: tensor}`` back to its numpy array."""
+    if type(value) is dict:
+        if len(value) == 1 and ARRAY_KEY in value and isinstance(value[ARRAY_KEY], torch.Tensor):
+            return value[ARRAY_KEY].numpy()
+        return {k: unpack_arrays(v) for k, v in value.items()}
+    if type(value) in (list, tuple):
+        return type(value)(unpack_arrays(v) for v in value)
+    return value
 
 
 def _atomic_via_tmp(path: str, writer: Any) -> None:
@@ -101,7 +136,7 @@ def write_checkpoint(
         os.unlink(stale)
     files: dict[str, str] = {}
     buf = io.BytesIO()
-    torch.save(state, buf)
+    torch.save(pack_arrays(state), buf)
     files["state"] = f"state-{generation:06d}.pt"
     atomic_write_bytes(os.path.join(folder, files["state"]), buf.getvalue())
     if vae is not None:
@@ -170,8 +205,10 @@ def read_manifest(folder: str, missing_ok: bool = False, verify: bool = True) ->
             manifest = json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path} is corrupted: {exc}") from exc
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME or manifest.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{path} is not an sb3-sequel checkpoint of version {FORMAT_VERSION}")
+    readable = isinstance(manifest, dict) and manifest.get("format") == FORMAT_NAME
+    if not readable or manifest.get("version") not in READABLE_VERSIONS:
+        versions = " or ".join(map(str, READABLE_VERSIONS))
+        raise ValueError(f"{path} is not an sb3-sequel checkpoint of version {versions}")
     problem = _generation_problem(folder, manifest, verify)
     if problem is None:
         return manifest
@@ -179,7 +216,7 @@ def read_manifest(folder: str, missing_ok: bool = False, verify: bool = True) ->
     if isinstance(previous, dict) and _generation_problem(folder, previous, verify) is None:
         reason = f"generation {manifest.get('generation')} of {folder} is damaged ({problem}); using generation " \
                  f"{previous['generation']}"  # fmt: skip
-        return {"format": FORMAT_NAME, "version": FORMAT_VERSION, **previous, "previous": None, "fallback": reason}
+        return {"format": FORMAT_NAME, "version": manifest["version"], **previous, "previous": None, "fallback": reason}
     raise ValueError(f"checkpoint {path}: {problem}")
 
 
@@ -199,7 +236,7 @@ def read_state(folder: str, manifest: dict[str, Any] | None = None) -> dict[str,
     """The callback state of the usable generation, loaded without running code (see :func:`safe_torch_load`)."""
     path = checkpoint_file(folder, "state", manifest)
     assert path is not None
-    state = safe_torch_load(path, "checkpoint state")
+    state = unpack_arrays(safe_torch_load(path, "checkpoint state"))
     missing = [
         k for k in ("config", "progress", "rng", "reward_model", "buffer") if not isinstance(state, dict) or k not in state
     ]

@@ -254,6 +254,63 @@ def test_generations_keep_the_newest_and_the_previous_and_delete_the_rest(tmp_pa
     assert "vae-000001.pt" not in os.listdir(folder) and "state-000002.pt" not in os.listdir(folder)
 
 
+def test_large_arrays_are_stored_as_tensors_and_read_back_as_the_same_arrays(tmp_path):
+    """write_checkpoint stores the numpy arrays of 64 KiB or more of the state as tensors (torch.save writes their
+    bytes as they are) and read_state gives back arrays equal in values, dtype and shape; small arrays, arrays of
+    other dtypes and containers other than dicts, lists and tuples are pickled as before."""
+    import torch
+
+    from sb3_sequel.checkpoint import ARRAY_KEY, PACK_BYTES, read_state, write_checkpoint
+    from sb3_sequel.utils import safe_torch_load
+
+    rng = np.random.default_rng(0)
+    big = rng.normal(size=(64, 50, 11)).astype(np.float32)
+    mask = rng.random((PACK_BYTES,)) < 0.5
+    strided = rng.integers(0, 9, size=(PACK_BYTES // 4, 2)).astype(np.int64)[:, 1]  # not contiguous
+    small = np.arange(10, dtype=np.float64)
+    state = {**_state(), "buffer": {"obs": big, "mask": mask, "serial": strided, "nested": [small, (big, 3)]}}
+    folder = str(tmp_path / "ck")
+    write_checkpoint(folder, state)
+    raw = safe_torch_load(os.path.join(folder, "state-000000.pt"), "state")["buffer"]
+    assert isinstance(raw["obs"][ARRAY_KEY], torch.Tensor) and isinstance(raw["mask"][ARRAY_KEY], torch.Tensor)
+    assert isinstance(raw["serial"][ARRAY_KEY], torch.Tensor) and isinstance(raw["nested"][0], np.ndarray)
+    assert isinstance(raw["nested"][1], tuple) and isinstance(raw["nested"][1][0][ARRAY_KEY], torch.Tensor)
+    back = read_state(folder)["buffer"]
+    for got, want in [(back["obs"], big), (back["mask"], mask), (back["serial"], strided), (back["nested"][0], small),
+                      (back["nested"][1][0], big)]:  # fmt: skip
+        assert type(got) is np.ndarray and got.dtype == want.dtype and got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+    assert back["nested"][1][1] == 3 and type(back["nested"][1]) is tuple
+    back["obs"][0, 0, 0] = 7.0  # writable, as an unpickled array is
+    assert big[0, 0, 0] != 7.0
+
+
+def test_a_version_1_checkpoint_with_pickled_arrays_is_still_read_and_an_unknown_version_is_refused(tmp_path, monkeypatch):
+    import json
+
+    from sb3_sequel import checkpoint
+
+    folder = str(tmp_path / "ck")
+    big = np.arange(20_000, dtype=np.float64)
+    with monkeypatch.context() as m:  # what version 1 wrote: the arrays pickled
+        m.setattr(checkpoint, "pack_arrays", lambda value: value)
+        m.setattr(checkpoint, "FORMAT_VERSION", 1)
+        checkpoint.write_checkpoint(folder, {**_state(), "buffer": {"obs": big}})
+    assert read_manifest(folder)["version"] == 1
+    np.testing.assert_array_equal(checkpoint.read_state(folder)["buffer"]["obs"], np.arange(20_000))
+    checkpoint.write_checkpoint(folder, {**_state(1), "buffer": {"obs": big}})  # the next generation: version 2
+    manifest = read_manifest(folder)
+    assert (manifest["version"], manifest["previous"]["generation"]) == (2, 0)
+    np.testing.assert_array_equal(checkpoint.read_state(folder)["buffer"]["obs"], big)
+    path = os.path.join(folder, "manifest.json")
+    with open(path) as f:
+        newer = {**json.load(f), "version": 3}
+    with open(path, "w") as f:
+        json.dump(newer, f)
+    with pytest.raises(ValueError, match="is not an sb3-sequel checkpoint of version 1 or 2"):
+        read_manifest(folder)
+
+
 def test_a_damaged_newest_generation_falls_back_and_names_the_file_and_the_problem(tmp_path):
     from sb3_sequel.checkpoint import read_state, write_checkpoint
 
