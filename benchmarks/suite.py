@@ -20,6 +20,11 @@ Tiers (the same script, sized for the machine):
   pref / SURF / SEQUEL × 5 seeds, 1e6 steps, a session every 20k steps with 50 queries (1,000 labels; Reacher 500),
   ``hyperparams/ppo_fast.yml``; whole seeds first. Too long for one sitting: run it in chunks (a killed run resumes)
   or on a cluster (``--executor slurm``).
+- ``screen``: the learning-quality screening: the full tier's pref command at 3e5 steps on the cells below 0.8 of the
+  true reward (Walker2d, Swimmer, Reacher), once per variant of ``SCREEN_VARIANTS`` (``base``: today's defaults), seeds
+  0-2; whole variants first; archived in ``benchmarks/results/screen/archive``.
+- ``metaworld``: the paper's four Meta-World tasks with PPO (``hyperparams/ppo_fast.yml``'s entries) × true / pref /
+  SURF / SEQUEL × 5 seeds, 1e6 steps; whole seeds first; archived in ``benchmarks/results/metaworld/archive``.
 - ``ablation``: Hopper-v5, 3 seeds, quick-tier budget: SEQUEL with temporal cropping, SEQUEL with τ = 0.8 and
   0.95, δ = 0.05, and SURF with τ = 0.9 (against the quick tier's τ = 0.99 runs).
 - ``socialnav``: the paper's Table I protocol on SocialNav-v0: PPO pre-trained on the default reward for 5e5 steps
@@ -60,13 +65,24 @@ from collections.abc import Callable
 from typing import Any
 
 METHODS = ("true", "pref", "surf", "sequel")
-TIERS = ("first", "quick", "vae", "sequel", "agreement", "full", "ablation", "socialnav")
+TIERS = ("first", "quick", "vae", "sequel", "agreement", "full", "ablation", "socialnav", "screen", "metaworld")
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MUJOCO = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 #: envs of the ``vae`` tier (the SEQUEL issue's targets, then the others reported)
 VAE_ENVS = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "SocialNav-v0", "Swimmer-v5", "Reacher-v5", "MetaWorld-reach-v3")
 #: envs of the ``full`` tier: the paper's locomotion tasks
 FULL_ENVS = (*MUJOCO, "Swimmer-v5", "Reacher-v5")
+#: envs of the ``screen`` tier: the full tier's cells below 0.8 of the true reward
+SCREEN_ENVS = ("Walker2d-v5", "Swimmer-v5", "Reacher-v5")
+#: the ``screen`` tier's variants: ``--pref`` settings added to the full tier's pref command (``base``: today's
+#: defaults), in the order they run; each one is one remedy of the learning-quality screening
+SCREEN_VARIANTS: dict[str, list[str]] = {
+    "base": [],
+    "scaling": ["reward_input_scaling:True"],
+    "lag0": ["background_lag:0"],
+}
+#: envs of the ``metaworld`` tier: the paper's four Meta-World tasks (``sb3_sequel.zoo.METAWORLD_TASKS``)
+METAWORLD_ENVS = ("MetaWorld-door-close-v3", "MetaWorld-drawer-close-v3", "MetaWorld-window-close-v3", "MetaWorld-reach-v3")
 #: envs of the ``first`` tier: the README's first command, and the two locomotion tasks it was chosen against
 FIRST_ENVS = ("InvertedPendulum-v5", "Hopper-v5", "HalfCheetah-v5")
 
@@ -148,6 +164,26 @@ def tier_runs(tier: str, envs: list[str] | None = None) -> list[dict[str, Any]]:
                 for method in METHODS:
                     pref, extra = ([], conf) if method == "true" else (schedule, [*conf, *budget])
                     runs.append(dict(env=env, method=method, seed=seed, n=1_000_000, pref=pref, extra=extra, tag=method))
+    elif tier == "screen":
+        # the learning-quality screening: the full tier's pref command at 3e5 steps (15 sessions) on the cells that
+        # stay below 0.8 of the true reward, one run per variant (SCREEN_VARIANTS), seeds 0-2, paired on seeds
+        conf = ["--conf-file", os.path.join(ROOT, "hyperparams", "ppo_fast.yml")]
+        schedule = ["feedback_freq:20000", "queries_per_session:50", "true_reward:auto"]
+        for variant, settings in SCREEN_VARIANTS.items():
+            for seed in range(3):
+                for env in envs or SCREEN_ENVS:
+                    budget = ["--max-feedback", "500" if env == "Reacher-v5" else "1000"]
+                    runs.append(dict(env=env, method="pref", seed=seed, n=300_000, pref=[*schedule, *settings],
+                                     extra=[*conf, *budget], tag=f"pref_{variant}"))  # fmt: skip
+    elif tier == "metaworld":
+        # the paper's Meta-World tasks with PPO (hyperparams/ppo_fast.yml's entries), 1e6 steps, 5 seeds, whole seeds
+        # first; the preference arms' schedule and budget are the YAML entry's (a session every 20k steps)
+        conf = ["--conf-file", os.path.join(ROOT, "hyperparams", "ppo_fast.yml")]
+        for seed in range(5):
+            for env in envs or METAWORLD_ENVS:
+                for method in METHODS:
+                    pref = [] if method == "true" else ["true_reward:auto"]
+                    runs.append(dict(env=env, method=method, seed=seed, n=1_000_000, pref=pref, extra=conf, tag=method))
     elif tier == "ablation":
         variants = {
             "sequel_crop": ("sequel", ["temporal_crop:True"]),
@@ -258,6 +294,12 @@ def killed_run_dir(folder: str) -> str | None:
 
 #: the full tier's archive (committed: a fresh clone reports and skips the runs of earlier sittings)
 DEFAULT_ARCHIVE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "full", "archive")
+#: the archive of each tier that keeps one by default (``--archive`` overrides it)
+TIER_ARCHIVES = {
+    "full": DEFAULT_ARCHIVE,
+    "screen": os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "screen", "archive"),
+    "metaworld": os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "metaworld", "archive"),
+}
 
 
 def checkpoint_timesteps(run_dir: str) -> int:
@@ -415,7 +457,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dry-run", action="store_true", help="print the commands and stop")
     parser.add_argument("--archive", default=None,
                         help="keep what the reports need of each finished run here, and skip the runs found here "
-                             "(default: benchmarks/results/full/archive for the full tier, none for the others; "
+                             "(default: benchmarks/results/<tier>/archive for the full, screen and metaworld tiers, "
+                             "none for the others; "
                              "'none': no archive)")  # fmt: skip
     parser.add_argument("--executor", default="local", choices=EXECUTORS, help="where the runs execute (see EXECUTORS)")
     parser.add_argument("--slurm-partition", default=None, help="--executor slurm: the partition")
@@ -424,14 +467,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--slurm-mem-gb", type=int, default=8, help="--executor slurm: memory per run")
     args = parser.parse_args(argv)
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "runs", args.tier)
-    if args.envs and args.tier not in ("quick", "first", "vae", "sequel", "agreement", "full"):
-        parser.error("--envs applies to --tier quick, first, vae, sequel, agreement and full only")
+    with_envs = ("quick", "first", "vae", "sequel", "agreement", "full", "screen", "metaworld")
+    if args.envs and args.tier not in with_envs:
+        parser.error(f"--envs applies to --tier {', '.join(with_envs)} only")
     runs = tier_runs(args.tier, args.envs)
     if args.only:
         runs = [r for r in runs if any(s in run_name(r) for s in args.only)]
     archive = args.archive
-    if archive is None and args.tier == "full":
-        archive = DEFAULT_ARCHIVE
+    if archive is None:
+        archive = TIER_ARCHIVES.get(args.tier)
     archive = None if archive == "none" else archive
     done_in = [out] if archive is None else [out, archive]
     if archive is not None and not args.dry_run:  # runs that finished without being archived (a suite stopped early)
@@ -444,8 +488,12 @@ def main(argv: list[str] | None = None) -> int:
     # the slowest runs first, so that the last ones to finish are short
     todo.sort(key=lambda r: (r["method"] == "true", -r["n"], r["seed"]))
     # whole seeds first: an interrupted suite still compares every arm on the same seeds
-    if args.tier in ("sequel", "agreement", "full"):
+    if args.tier in ("sequel", "agreement", "full", "metaworld"):
         todo.sort(key=lambda r: r["seed"])
+    # screening: whole variants first, seed by seed, so that an interrupted screen pairs every variant it ran
+    if args.tier == "screen":
+        variants = [f"pref_{v}" for v in SCREEN_VARIANTS]
+        todo.sort(key=lambda r: (variants.index(r["tag"]), r["seed"]))
     # SocialNav: the mistake teacher's runs, then the reference, then the other teachers
     rank = {"mistake": 0, "true": 1, **{t: 2 + k for k, t in enumerate(SOCIALNAV_TEACHERS[1:])}}
     if args.tier == "socialnav":

@@ -162,3 +162,33 @@ Reacher-v5:                    # RL Zoo Reacher-v2 (tuned)
         <<: *preference
         segment_length: 25     # an episode is 50 steps; SURF's crop stores 25 + 2*5 = 35
         max_feedback: 500
+
+# ---------------------------------------------------------------------------------------------- Meta-World
+# The paper's four Meta-World tasks, with PPO as the paper runs them (MetaWorld-<task> ids are registered by
+# sb3_sequel.zoo: Meta-World/MT1 with env_name=<task>, 500 steps an episode, no termination). The fast settings'
+# 8 envs x 256 steps and minibatches of 256, with the 256x256 policy and value nets of hyperparams/ppo.yml's
+# Meta-World entries (which reached 52% success on reach-v3 in 1e5 steps with 1 env x 1024). The success flag of an
+# episode's last step goes to monitor.csv. The preference schedule is the paper's (a session every 20k steps);
+# the budget follows what PEBBLE and SURF give Meta-World (10k-20k labels with SAC), halved for these machines:
+# 100 queries a session, 5,000 labels over the first 50 sessions (the whole 1e6-step run).
+MetaWorld-door-close-v3: &metaworld
+  <<: *ppo-fast
+  n_timesteps: !!float 1e6
+  policy_kwargs: "dict(net_arch=dict(pi=[256, 256], vf=[256, 256]))"
+  monitor_kwargs: "dict(info_keywords=('success',))"
+  vec_env_wrapper: sb3_sequel.PreferenceRewardWrapper
+  callback:
+    - sb3_sequel.PreferenceCallback:
+        <<: *preference
+        feedback_freq: 20000
+        queries_per_session: 100
+        max_feedback: 5000
+
+MetaWorld-drawer-close-v3:
+  <<: *metaworld
+
+MetaWorld-window-close-v3:
+  <<: *metaworld
+
+MetaWorld-reach-v3:
+  <<: *metaworld
