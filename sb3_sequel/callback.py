@@ -19,7 +19,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, unwrap_vec_wrapper
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_sequel import rundir
+from sb3_sequel import rundir, runlock
 from sb3_sequel.checkpoint import check_resumable, resume_arguments, write_checkpoint
 from sb3_sequel.config import (
     NOT_SETTINGS,
@@ -171,6 +171,8 @@ class PreferenceCallback(BaseCallback):
         #: what the unsupervised pre-training did (``pretrain_steps``), once it ended
         self.pretraining: dict[str, float] | None = None
         self._training_ended = False
+        #: the run directory's lock while training (:mod:`sb3_sequel.runlock`): one process per run directory
+        self._run_lock: str | None = None
         #: the timestep of the last checkpoint (checkpoint_freq counts from it)
         self._checkpointed_at = 0
         #: a checkpoint waits for the next rollout start (or the training's end): see _on_rollout_start
@@ -225,6 +227,8 @@ class PreferenceCallback(BaseCallback):
             wrapper.venv,
             lambda: self.logger.get_dir() if self.logger is not None else None,
         )
+        if self.save_path is not None and self._run_lock is None:  # before anything is read, written or asked
+            self._run_lock = runlock.acquire(self.save_path, "this run")
         if self.resume_from is None and self.save_path is not None and not self._resumed:
             rundir.take_over_answer_files(self.save_path, learner.dataset, learner.holdout)  # a learn() again: its own
         if self.resume_from is not None and not self._resumed:
@@ -290,6 +294,9 @@ class PreferenceCallback(BaseCallback):
         if self._checkpoint_due:  # the agent has trained on its last rollout
             self.checkpoint()
         self.learner.teacher.close()
+        if self._run_lock is not None:
+            runlock.release(self._run_lock)
+            self._run_lock = None
 
     # -------------------------------------------------------------------------------------------------- session
     def run_session(self) -> dict[str, float]:
@@ -327,11 +334,12 @@ class PreferenceCallback(BaseCallback):
             return out
 
         stages = [
-            Stage(reward, learner.reward_result, learner.apply_reward_result),
+            Stage(reward, learner.reward_result, learner.apply_reward_result, name="the reward training"),
             Stage(
                 deferred,
                 lambda out: learner.deferred_result(session, out, synthesized_before),
                 lambda result: learner.apply_deferred_result(session, result),
+                name="the work deferred after it (SEQUEL's VAE fit and synthesis)",
             ),
         ]
         if self.wrapper is not None:  # the env pays this snapshot while the background works

@@ -501,11 +501,18 @@ def resume(args: argparse.Namespace) -> int:
         "progress": args.progress,
         "verbose": args.verbose,
     }
+    from sb3_sequel import runlock, zoo_manager
+
+    try:  # before RL Zoo writes anything: a second process on the run is refused here, at once
+        lock = runlock.acquire(plan.preference_dir or plan.run_dir, "the resume")
+    except (runlock.RunDirectoryLocked, ValueError) as exc:
+        raise CLIError(str(exc)) from None
     print(f"sb3-sequel: resuming {plan.run_dir} at {plan.done} of {plan.n_timesteps} timesteps")
     started = time.perf_counter()
-    from sb3_sequel import zoo_manager
-
-    run_dir = zoo_manager.run_experiment(stored, resume=plan)
+    try:
+        run_dir = zoo_manager.run_experiment(stored, resume=plan)
+    finally:
+        runlock.release(lock)
     _print_summary(run_dir, time.perf_counter() - started)
     _print_run(run_dir, plan.algo, plan.env, log_folder, gym_packages)
     return 0

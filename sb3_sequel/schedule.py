@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import io
 import multiprocessing
 import os
@@ -10,6 +12,7 @@ import sys
 import threading
 import time
 import traceback
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -68,11 +71,45 @@ class Stage:
         changed, as an object ``torch.save`` can write
     :param apply: (process worker) run in the agent's process with what ``export`` returned; returns what ``run``
         returned
+    :param name: what the stage does, for messages about a worker that does not answer
     """
 
     run: Callable[[], dict[str, float]]
     export: Callable[[dict[str, float]], Any] = _same
     apply: Callable[[Any], dict[str, float]] = _same
+    name: str = "the session's background work"
+
+
+#: Seconds between two looks at a worker process the agent waits for (is it alive, is it stopped?).
+POLL_SECONDS = 0.5
+#: A worker stopped (SIGSTOP, ``kill -STOP``, a debugger) this long while the agent waits for it is reported.
+STOPPED_REPORT_SECONDS = 2.0
+#: The agent reports a wait for a worker that runs but has not answered after this long, and again every as long.
+SLOW_REPORT_SECONDS = 600.0
+
+
+def process_state(pid: int) -> str | None:
+    """The one-letter state of process ``pid`` in ``/proc`` (``"T"``: stopped, ``"Z"``: a zombie; None where there is
+    no ``/proc`` or no such process)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read().decode(errors="replace")
+    except OSError:
+        return None
+    return stat.rsplit(")", 1)[-1].split()[0] if ")" in stat else None
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make the calling (forked) process get SIGKILL when the process that forked it dies (Linux ``prctl``
+    ``PR_SET_PDEATHSIG``); where that is not available, or the parent already died before it was set, exit now."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):  # no libc to call: the write to the closed pipe still fails (EPIPE)
+            pass
+    if os.getppid() != parent_pid:  # the parent died between the fork and the prctl
+        os._exit(1)
 
 
 @dataclass
@@ -141,8 +178,8 @@ class BackgroundTraining:
             receiver, sender = context.Pipe(duplex=False)
             for stream in (sys.stdout, sys.stderr):  # else the worker writes the agent's buffered output a second time
                 stream.flush()
-            process = context.Process(target=_worker_main, args=(pending.stages, sender), name="sb3-sequel-worker",
-                                      daemon=True)  # fmt: skip
+            process = context.Process(target=_worker_main, args=(pending.stages, sender, receiver, os.getpid()),
+                                      name="sb3-sequel-worker", daemon=True)  # fmt: skip
             process.start()
             sender.close()
             pending.process = (process, receiver)
@@ -225,6 +262,13 @@ class BackgroundTraining:
                     if result is None:  # stage k raised, or the worker died (pending.error)
                         break
                     pending.results.append(pending.stages[k].apply(result))
+        except KeyboardInterrupt:
+            # Ctrl-C while the agent waits: the session is given up (its answers are on disk already) and the worker
+            # ended, even a stopped one, so that the run can end at once; a later join has nothing to wait for
+            self.pending = None
+            if pending.process is not None:
+                _end_worker(*pending.process)
+            raise
         except BaseException as exc:
             pending.error = exc
         if len(pending.results) < wanted:
@@ -233,7 +277,10 @@ class BackgroundTraining:
             if pending.process is not None:
                 pending.process[1].close()
                 pending.process[0].join()
-            raise RuntimeError("reward training failed; the preference data on disk is complete") from pending.error
+            raise RuntimeError(
+                f"reward training of session {pending.session.index} failed ({_first_line(pending.error)}); "
+                "the preference data on disk is complete"
+            ) from pending.error
         return pending
 
     @staticmethod
@@ -241,6 +288,7 @@ class BackgroundTraining:
         """The next stage's export from the worker (None, with ``pending.error`` set, when it failed or died)."""
         assert pending.process is not None
         process, receiver = pending.process
+        _wait_for_worker(pending, process, receiver)
         try:
             message = receiver.recv_bytes()
         except EOFError:
@@ -255,6 +303,42 @@ class BackgroundTraining:
         return payload
 
 
+def _first_line(error: BaseException) -> str:
+    """The last line of a worker's traceback (the exception), or the error's own message: one line for the terminal."""
+    text = str(error).strip()
+    lines = [line for line in text.splitlines() if line.strip()]
+    return lines[-1].strip() if lines else type(error).__name__
+
+
+def _end_worker(process: Any, receiver: Any) -> None:
+    """Kill a worker process (stopped or not) and collect it."""
+    receiver.close()
+    if process.is_alive():
+        os.kill(process.pid, signal.SIGKILL)  # delivered to a stopped process too
+    process.join(timeout=10)
+
+
+def _wait_for_worker(pending: PendingSession, process: Any, receiver: Any) -> None:
+    """Wait until the worker has sent something (or ended), looking at it every :data:`POLL_SECONDS`: a worker that
+    is stopped, or that has not answered for :data:`SLOW_REPORT_SECONDS`, is reported (once per state) with the
+    session and the stage it is in; Ctrl-C interrupts the wait (raised to the caller)."""
+    stage = pending.stages[min(len(pending.results), len(pending.stages) - 1)]
+    started, reported_stop, reported_slow = time.monotonic(), False, 0
+    while not receiver.poll(POLL_SECONDS):
+        if not process.is_alive():
+            return  # recv then reads what it sent before it ended, or EOF
+        waited = time.monotonic() - started
+        where = f"the worker process (pid {process.pid}) of session {pending.session.index}, in {stage.name}"
+        if process_state(process.pid) == "T":
+            if not reported_stop and waited >= STOPPED_REPORT_SECONDS:
+                warnings.warn(f"{where}, is stopped (SIGSTOP?): the agent waits for it; "
+                              f"`kill -CONT {process.pid}` lets it go on, Ctrl-C ends the run", stacklevel=4)  # fmt: skip
+                reported_stop = True
+        elif waited >= SLOW_REPORT_SECONDS * (reported_slow + 1):
+            reported_slow += 1
+            warnings.warn(f"{where}, has not answered for {waited:.0f} s: the agent waits for it", stacklevel=4)
+
+
 def _thread_main(pending: PendingSession, events: list[threading.Event]) -> None:
     try:
         for stage, event in zip(pending.stages, events):
@@ -267,11 +351,18 @@ def _thread_main(pending: PendingSession, events: list[threading.Event]) -> None
             event.set()
 
 
-def _worker_main(stages: list[Stage], sender: Any) -> None:
+def _worker_main(stages: list[Stage], sender: Any, receiver: Any, parent_pid: int) -> None:
     """The worker process: run each stage and send what it changed, then leave without running the agent's exit
-    hooks (its open files, loggers and servers are the agent's)."""
+    hooks (its open files, loggers and servers are the agent's).
+
+    It dies with the agent's process: it gets SIGKILL when that process ends (:func:`die_with_parent`), and it closes
+    its copy of the pipe's reading end, so a write after the agent is gone fails instead of blocking for ever. Either
+    way the descriptors it inherited (the labeling server's socket, ``human/.lock``, the run directory's lock) are
+    released with it."""
     code = 0
     try:
+        die_with_parent(parent_pid)
+        receiver.close()
         # Ctrl-C in a terminal reaches the whole process group: the interrupt is the agent's to handle (RL Zoo then
         # ends training, which joins this session and saves it), so the worker finishes its session
         signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -89,7 +89,7 @@ def test_a_failure_in_the_worker_is_raised_at_the_join_with_its_traceback_and_th
 
         cb.learner.synthesize = broken  # the worker is a fork: it has the broken method too
 
-    with pytest.raises(RuntimeError, match="reward training failed; the preference data on disk is complete") as info:
+    with pytest.raises(RuntimeError, match=r"reward training of session \d+ failed \(.*\); the preference data on disk is complete") as info:
         learn("process", "sequel", save_path=tmp_path, before_learn=break_synthesis)
     cause = info.value.__cause__
     assert type(cause).__name__ == "WorkerError"
@@ -141,7 +141,7 @@ def test_the_reward_is_joined_first_and_the_later_stage_goes_on(worker, tmp_path
     # a failing stage after the reward: the error comes at the join, the work is dropped
     background.start(session, [Stage(dict), Stage(lambda: 1 / 0)], 0)
     background.join_reward()
-    with pytest.raises(RuntimeError, match="reward training failed") as info:
+    with pytest.raises(RuntimeError, match=r"reward training of session \d+ failed") as info:
         background.join()
     cause = info.value.__cause__  # the exception itself from the thread, its traceback from the process
     assert isinstance(cause, ZeroDivisionError) if worker == "thread" else "ZeroDivisionError" in str(cause)

@@ -294,9 +294,17 @@ def run_label(args: argparse.Namespace) -> int:
     if args.token is not None and len(args.token) < 16:
         print(f"error: --token must be at least 16 characters long, got {len(args.token)}", file=sys.stderr)
         return 2
+    from sb3_sequel import runlock
+
+    try:
+        lock = runlock.acquire(args.run_dir, "sb3-sequel label")
+    except (RuntimeError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     try:
         store = LabelStore(root, budget=_budget_of(args.run_dir))
     except RuntimeError as exc:
+        runlock.release(lock)
         print(f"error: {exc}", file=sys.stderr)
         return 1
     renderers = _SessionRenderers(args.width, args.height, args.fps, args.env_id)
@@ -332,6 +340,7 @@ def run_label(args: argparse.Namespace) -> int:
             server.stop()
         clips.stop()
         store.close()
+        runlock.release(lock)
 
 
 def answered_dataset(run_dir: str | os.PathLike) -> PreferenceDataset:

@@ -1,0 +1,167 @@
+"""Faults a run survives: a killed agent's worker ends with it, a stopped worker is reported and can be interrupted,
+and one process at a time uses a run directory. Real processes throughout."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import gymnasium as gym
+import pytest
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, runlock
+from sb3_sequel.schedule import process_state
+from sb3_sequel.teachers import ScriptedTeacher
+from sb3_sequel.web.store import LabelStore
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the process worker is forked")
+
+#: a process that holds a run directory's lock and ``human/.lock``, starts a background session whose worker runs for
+#: ever (or until told), prints the worker's pid, then waits for it
+AGENT = textwrap.dedent(
+    """
+    import sys, time
+    from sb3_sequel import runlock
+    from sb3_sequel.schedule import BackgroundTraining, Stage
+    from sb3_sequel.session import Session
+    from sb3_sequel.web.store import LabelStore
+
+    run = sys.argv[1]
+    runlock.acquire(run)
+    store = LabelStore(run + "/human")
+
+    def forever():
+        while True:
+            time.sleep(0.05)
+
+    background = BackgroundTraining("process")
+    session = Session(index=7, timestep=0, started=0.0, pool=None, n_queries=0)
+    background.start(session, [Stage(forever, name="the reward training")], 0)
+    print(background.pending.process[0].pid, flush=True)
+    try:
+        background.join()
+    except KeyboardInterrupt:
+        print("interrupted", flush=True)
+        sys.exit(130)
+    """
+)
+
+
+def _start_agent(run):
+    proc = subprocess.Popen([sys.executable, "-c", AGENT, str(run)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    worker = int(proc.stdout.readline())
+    return proc, worker
+
+
+def _gone(pid, seconds=10.0):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if process_state(pid) in (None, "Z"):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@linux_only
+def test_a_sigkilled_agent_takes_its_worker_and_the_locks_with_it(tmp_path):
+    proc, worker = _start_agent(tmp_path)
+    assert process_state(worker) not in (None, "Z", "T")  # alive
+    with pytest.raises(runlock.RunDirectoryLocked, match=f"pid {proc.pid}"):  # held while the agent runs
+        runlock.acquire(tmp_path)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert _gone(worker), "the worker outlived the agent"
+    # the run directory and human/.lock are free again: a resume and `sb3-sequel label` can start
+    key = runlock.acquire(tmp_path)
+    runlock.release(key)
+    LabelStore(tmp_path / "human").close()
+
+
+@linux_only
+def test_a_stopped_worker_is_reported_and_ctrl_c_ends_the_run(tmp_path):
+    proc, worker = _start_agent(tmp_path)
+    try:
+        os.kill(worker, signal.SIGSTOP)
+        deadline = time.monotonic() + 20
+        while process_state(worker) != "T" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        lines = []
+        while time.monotonic() < deadline:  # the agent says so on stderr, naming the session and the stage
+            lines.append(proc.stderr.readline())
+            if "is stopped" in lines[-1]:
+                break
+        assert f"the worker process (pid {worker}) of session 7, in the reward training, is stopped" in lines[-1]
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 130  # one Ctrl-C ends it, the worker stopped or not
+        assert proc.stdout.readline().strip() == "interrupted"
+        assert _gone(worker)
+    finally:
+        proc.kill()
+        if process_state(worker) == "T":
+            os.kill(worker, signal.SIGKILL)
+
+
+HOLDER = "import sys, time; from sb3_sequel import runlock; runlock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(60)"
+
+
+def test_a_second_process_is_refused_at_once_with_the_holder_s_pid_before_any_query(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        teacher = ScriptedTeacher()
+        asked = []
+        teacher.label = lambda *a, **k: asked.append(1)  # type: ignore[method-assign]
+        env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+        model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, seed=0)
+        cb = PreferenceCallback(teacher=teacher, save_path=tmp_path, max_feedback=10, queries_per_session=10,
+                                feedback_freq=64, segment_length=10, min_segments=2, verbose=0)  # fmt: skip
+        started = time.monotonic()
+        with pytest.raises(runlock.RunDirectoryLocked, match=f"pid {holder.pid}"):
+            model.learn(256, callback=cb)
+        assert time.monotonic() - started < 10 and asked == [] and model.num_timesteps == 0
+        # sb3-sequel label on the same folder is refused too, in one line
+        (tmp_path / "human").mkdir()
+        out = subprocess.run([sys.executable, "-m", "sb3_sequel.cli", "label", str(tmp_path)], capture_output=True,
+                             text=True, timeout=60)  # fmt: skip
+        assert out.returncode == 1 and f"pid {holder.pid}" in out.stderr and "Traceback" not in out.stderr
+    finally:
+        holder.kill()
+        holder.wait()
+    key = runlock.acquire(tmp_path)  # the holder is gone: the lock is free
+    runlock.release(key)
+
+
+def test_a_lock_left_by_a_dead_process_is_taken_over_with_a_message(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (tmp_path / runlock.LOCK_NAME).write_text(f"{dead.pid}\n")
+    with pytest.warns(UserWarning, match=f"took over the lock of .* left by pid {dead.pid}, which no longer runs"):
+        key = runlock.acquire(tmp_path)
+    assert (tmp_path / runlock.LOCK_NAME).read_text() == f"{os.getpid()}\n"
+    runlock.release(key)
+
+
+def test_a_lock_file_that_is_a_symlink_is_refused(tmp_path):
+    outside = tmp_path / "outside"
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / runlock.LOCK_NAME).symlink_to(outside)  # dangling: opening it would create a file outside the run
+    with pytest.raises(ValueError, match="is a symbolic link"):
+        runlock.acquire(run)
+    assert not outside.exists()
+
+
+def test_inside_one_process_the_lock_is_shared_and_released_by_its_last_holder(tmp_path):
+    a = runlock.acquire(tmp_path)
+    b = runlock.acquire(tmp_path)
+    assert a == b and runlock.held(tmp_path)
+    runlock.release(a)
+    assert runlock.held(tmp_path)
+    runlock.release(b)
+    assert not runlock.held(tmp_path)
+    assert (tmp_path / runlock.LOCK_NAME).read_text() == ""  # an orderly end leaves no pid to take over
