@@ -165,3 +165,101 @@ def test_inside_one_process_the_lock_is_shared_and_released_by_its_last_holder(t
     runlock.release(b)
     assert not runlock.held(tmp_path)
     assert (tmp_path / runlock.LOCK_NAME).read_text() == ""  # an orderly end leaves no pid to take over
+
+
+# ------------------------------------------------------------------------------------------- the labeling server
+def _segments(n, length=4, seed=0):
+    import numpy as np
+
+    from sb3_sequel.segments import Segments
+
+    rng = np.random.default_rng(seed)
+    return Segments(rng.normal(size=(n, length, 3)).astype(np.float32), rng.normal(size=(n, length, 1)).astype(np.float32),
+                    np.zeros((n, length), np.float32), np.ones((n, length), bool))  # fmt: skip
+
+
+@pytest.fixture()
+def answering(tmp_path):
+    """A store with one 6-query session, and a client of its app (the real FastAPI app, in process)."""
+    from fastapi.testclient import TestClient
+
+    from sb3_sequel.web import create_app
+
+    store = LabelStore(tmp_path / "human")
+    session = store.create_session(_segments(6), _segments(6, seed=1), env_id="Pendulum-v1")
+    token = "t" * 24
+    client = TestClient(create_app(store, None, token), headers={"X-Token": token})  # type: ignore[arg-type]
+    yield store, session, client
+    store.close()
+
+
+def _post(client, query, choice):
+    return client.post("/api/answer", json={"session": 0, "query": query, "choice": choice})
+
+
+def test_a_full_disk_leaves_the_answer_file_exactly_as_it_was_and_nothing_unacknowledged_counts(answering, monkeypatch):
+    import errno
+
+    import sb3_sequel.web.store as store_module
+
+    store, session, client = answering
+    assert _post(client, 0, "left").status_code == 200 and _post(client, 1, "equal").status_code == 200
+    path = session.path / "answers.jsonl"
+    before = path.read_bytes()
+    real_write = os.write
+    answers_fd = store._writers[0]
+
+    def full_disk(fd, data):
+        if fd != answers_fd:
+            return real_write(fd, data)
+        real_write(fd, data[: len(data) // 2])  # what reached the file before the disk filled
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(store_module.os, "write", full_disk)
+    with pytest.warns(UserWarning, match="could not be written") as logged:
+        failed = [_post(client, q, "left") for q in (2, 3, 4)]
+    assert [r.status_code for r in failed] == [500, 500, 500]
+    assert "nothing was recorded" in failed[0].json()["detail"]
+    assert len([w for w in logged if "could not be written" in str(w.message)]) == 1  # once per kind
+    assert path.read_bytes() == before  # no partial line, nothing waiting in a buffer
+    monkeypatch.setattr(store_module.os, "write", real_write)
+    assert _post(client, 2, "right").status_code == 200  # the disk has room again
+    store.close()
+    reread = LabelStore(session.path.parent, lock=False).sessions[0]
+    # the acknowledged "right" is query 2's answer (not the failed "left"); 3 and 4 were never answered
+    assert {q: a["choice"] for q, a in reread.answers.items()} == {0: "left", 1: "equal", 2: "right"}
+    assert reread.pending() == [3, 4, 5]
+
+
+def test_an_answer_file_that_is_a_symlink_is_never_written_through(answering, tmp_path):
+    store, session, client = answering
+    outside = tmp_path / "elsewhere.jsonl"
+    outside.write_bytes(b"")
+    path = session.path / "answers.jsonl"
+    path.unlink()
+    path.symlink_to(outside)
+    response = _post(client, 0, "left")
+    assert response.status_code == 500 and "symbolic link" in response.json()["detail"]
+    assert outside.read_bytes() == b"" and 0 not in session.answers
+
+
+def test_a_dangling_human_lock_symlink_creates_nothing_outside(tmp_path):
+    root = tmp_path / "human"
+    root.mkdir()
+    (root / ".lock").symlink_to(tmp_path / "made-outside")
+    with pytest.raises(ValueError, match="symbolic link"):
+        LabelStore(root)
+    assert not (tmp_path / "made-outside").exists()
+
+
+def test_no_error_body_repeats_a_request_value(answering):
+    _, _, client = answering
+    huge = int("7" * 4000)
+    for body in ({"session": 0, "query": huge, "choice": "left"}, {"session": huge, "query": 0, "choice": "left"},
+                 {"session": 0, "query": 6, "choice": "left"}):  # fmt: skip
+        response = client.post("/api/answer", json=body)
+        assert response.status_code == 404
+        assert "7777" not in response.text and len(response.content) < 200
+    assert _post(client, 0, "left").status_code == 200
+    again = _post(client, 0, "right")
+    assert again.status_code == 409 and "0" not in again.json()["detail"]

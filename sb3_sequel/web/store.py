@@ -12,7 +12,9 @@ Layout under ``RUN_DIR/human/`` (one folder per feedback session)::
       q0003_0.webp    clip of query 3, left segment (σ0); ``_1`` is the right one (σ1); rendered on demand
 
 An answer line is ``{"query": 3, "choice": "left", "label": 0.0, "time": <unix>, "response_seconds": 4.2}`` with
-choice/label left/0, right/1, equal/0.5 and skip/null. The first answer of a query counts; a torn last line (the
+choice/label left/0, right/1, equal/0.5 and skip/null. The first answer of a query counts: the server refuses a
+second one (409), and an answer whose write failed (a full disk) is truncated back before the failure is reported,
+so every line on disk was acknowledged and none was refused. A torn last line (the
 process was killed while writing it) is skipped by readers and ended with a newline before the next append, so at most
 the answer being written is lost. A query is *pending* while its session is not closed and it has no answer.
 
@@ -22,6 +24,7 @@ kernel even when the process is killed).
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import io
 import json
@@ -162,22 +165,49 @@ def _read_answers(path: Path) -> dict[int, dict[str, Any]]:
     return answers
 
 
-def _open_for_append(path: Path) -> io.BufferedWriter:
-    """Open ``answers.jsonl`` for appending, first ending a torn last line left by a killed process.
+def _open_for_append(path: Path) -> int:
+    """Open ``answers.jsonl`` for appending (a descriptor, no buffer: each answer is one ``write`` of its whole line),
+    first ending a torn last line left by a killed process; a symbolic link is refused (``O_NOFOLLOW``), so no answer
+    is ever appended to a file outside the run directory.
 
     The torn line is ended, not cut off: a record that is complete but lacks only its newline stays valid, and a
     fragment becomes a line of its own that readers skip.
     """
-    writer = open(path, "ab")  # noqa: SIM115 - kept open for the session's lifetime
-    if writer.tell() > 0:
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise AnswerRejected(500, "the session's answer file is a symbolic link; answers are not written through it") from None
+        raise
+    if os.fstat(fd).st_size > 0:
         with open(path, "rb") as f:
             f.seek(-1, os.SEEK_END)
             torn = f.read(1) != b"\n"
         if torn:
-            writer.write(b"\n")
-            writer.flush()
-            os.fsync(writer.fileno())
-    return writer
+            _append(fd, b"\n")
+    return fd
+
+
+def _append(fd: int, data: bytes) -> None:
+    """Append ``data`` durably (one ``write``, then ``fsync``), or leave the file exactly as it was and raise: a write
+    that fails or is cut short (a full disk) is truncated back, so no byte of it waits in a buffer to reach the disk
+    with a later answer.
+
+    :raises OSError: what the write or the fsync raised (ENOSPC for a short write)
+    """
+    size = os.fstat(fd).st_size
+    try:
+        written = os.write(fd, data)
+        if written != len(data):
+            raise OSError(errno.ENOSPC, f"only {written} of {len(data)} bytes were written")
+        os.fsync(fd)
+    except OSError:
+        try:
+            os.ftruncate(fd, size)
+            os.fsync(fd)
+        except OSError:  # the truncation of a file that only grew cannot fail for want of space; nothing else to do
+            pass
+        raise
 
 
 class LabelStore:
@@ -194,7 +224,13 @@ class LabelStore:
         self.budget = budget
         self._lock_file = None
         if lock:
-            self._lock_file = open(self.root / ".lock", "a")  # noqa: SIM115 - held until close()
+            try:  # O_NOFOLLOW: a link named .lock must not make (or lock) a file outside the run directory
+                fd = os.open(self.root / ".lock", os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            except OSError as exc:
+                if exc.errno == errno.ELOOP:
+                    raise ValueError(f"{self.root / '.lock'} is a symbolic link; remove it") from None
+                raise
+            self._lock_file = os.fdopen(fd, "a")  # held until close()
             try:
                 fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
@@ -205,7 +241,10 @@ class LabelStore:
         #: sessions that the server shows (None: every open session, for offline labeling)
         self.serving: set[int] | None = None
         self.sessions: dict[int, Session] = {}
-        self._writers: dict[int, io.BufferedWriter] = {}
+        #: answers.jsonl of each session answered in, open for appending (descriptors: no buffer shared by answers)
+        self._writers: dict[int, int] = {}
+        #: kinds of write failure already logged (each is logged once, not once per answer)
+        self._failures_logged: set[str] = set()
         self._shown_at: dict[tuple[int, int], float] = {}
         for child in sorted(self.root.iterdir()):
             m = SESSION_RE.match(child.name)
@@ -233,7 +272,7 @@ class LabelStore:
     def close(self) -> None:
         with self.cond:
             for writer in self._writers.values():
-                writer.close()
+                os.close(writer)
             self._writers.clear()
         if self._lock_file is not None:
             fcntl.flock(self._lock_file, fcntl.LOCK_UN)
@@ -304,7 +343,7 @@ class LabelStore:
             atomic_write_json(session.path / "closed.json", session.closed)
             writer = self._writers.pop(session.index, None)
             if writer is not None:
-                writer.close()
+                os.close(writer)
             self.cond.notify_all()
             return labels
 
@@ -330,23 +369,26 @@ class LabelStore:
         return session, query
 
     def answer(self, session_index: int, query: int, choice: str, source: str = "web") -> dict[str, Any]:
-        """Record an answer durably (appended, flushed and fsynced) before returning it.
+        """Record an answer durably (one write of its line, then fsync) before returning it.
+
+        No message repeats a value of the request (a query id may be thousands of digits long).
 
         :raises AnswerRejected: (nothing is written) for an unknown session or query, a closed session, a session not
-            being served, an already answered query or an unknown choice
+            being served, an already answered query or an unknown choice; with status 500 when the write failed (a
+            full disk, a write-protected folder): ``answers.jsonl`` is then exactly as it was before
         """
         if choice not in CHOICES:
-            raise AnswerRejected(422, f"choice must be one of {sorted(CHOICES)}, got {choice!r}")
+            raise AnswerRejected(422, f"choice must be one of {sorted(CHOICES)}")
         with self.cond:
             session = self.sessions.get(session_index)
             if session is not None and session.closed is not None:  # it was served: the person is told it closed
-                raise AnswerRejected(409, f"session {session_index} is closed (reason: {session.closed.get('reason')})")
+                raise AnswerRejected(409, f"this session is closed (reason: {session.closed.get('reason')})")
             if session is None or (self.serving is not None and session_index not in self.serving):
-                raise AnswerRejected(404, f"no session {session_index} is being labeled")
+                raise AnswerRejected(404, "no such session is being labeled")
             if not 0 <= query < session.n_queries:
-                raise AnswerRejected(404, f"session {session_index} has no query {query} (it has {session.n_queries})")
+                raise AnswerRejected(404, f"the session has no such query (it has {session.n_queries})")
             if query in session.answers:
-                raise AnswerRejected(409, f"query {query} of session {session_index} is already answered")
+                raise AnswerRejected(409, "this query is already answered")
             label = CHOICES[choice]
             now = time.time()
             record = {
@@ -359,12 +401,22 @@ class LabelStore:
             shown = self._shown_at.pop((session_index, query), None)
             if shown is not None:
                 record["response_seconds"] = round(now - shown, 3)
-            writer = self._writers.get(session_index)
-            if writer is None:
-                writer = self._writers[session_index] = _open_for_append(session.path / "answers.jsonl")
-            writer.write((json.dumps(record, sort_keys=True) + "\n").encode())
-            writer.flush()
-            os.fsync(writer.fileno())
+            path = session.path / "answers.jsonl"
+            try:
+                writer = self._writers.get(session_index)
+                if writer is None:
+                    writer = self._writers[session_index] = _open_for_append(path)
+                _append(writer, (json.dumps(record, sort_keys=True) + "\n").encode())
+            except OSError as exc:
+                if shown is not None:  # shown again: the response time still counts from the first showing
+                    self._shown_at[(session_index, query)] = shown
+                kind = errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+                if kind not in self._failures_logged:
+                    self._failures_logged.add(kind)
+                    warnings.warn(f"{path}: an answer could not be written ({exc.strerror or exc}); nothing of it "
+                                  "was kept (further failures of this kind are not logged)", stacklevel=2)  # fmt: skip
+                raise AnswerRejected(500, f"the answer could not be saved ({exc.strerror or kind}); nothing was "
+                                          "recorded: answer again once the problem is fixed") from None  # fmt: skip
             session.answers[query] = record
             self.cond.notify_all()
             return record
