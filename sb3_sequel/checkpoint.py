@@ -203,7 +203,7 @@ def read_manifest(folder: str, missing_ok: bool = False, verify: bool = True) ->
     try:
         with open(path) as f:
             manifest = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:  # RecursionError: nested too deeply
         raise ValueError(f"{path} is corrupted: {exc}") from exc
     readable = isinstance(manifest, dict) and manifest.get("format") == FORMAT_NAME
     if not readable or manifest.get("version") not in READABLE_VERSIONS:
@@ -354,7 +354,7 @@ def read_run(run_dir: str | os.PathLike, device: Any = "cpu") -> RunData:
         try:
             with open(progress_path) as f:
                 progress = json.load(f)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:  # RecursionError: nested too deeply
             raise ValueError(f"{progress_path} is not valid JSON (truncated or corrupted): {exc}") from None
         if not isinstance(progress, dict) or not isinstance(progress.get("labels_used", 0), int):
             raise ValueError(f"{progress_path} is not an sb3-sequel progress file")

@@ -72,7 +72,7 @@ from typing import Any
 import numpy as np
 
 from sb3_sequel.segments import Segments, pad_last_axis
-from sb3_sequel.utils import atomic_write_bytes, atomic_write_json, check_choice, check_int, check_range
+from sb3_sequel.utils import atomic_write_bytes, atomic_write_json, check_choice, check_int, check_range, checked_npz
 from sb3_sequel.version import __version__
 
 FORMAT_NAME = "sb3_sequel.preferences"
@@ -90,6 +90,10 @@ QUERY_ARRAYS = {
     "teacher_ids": np.int64,
 }
 EXPORT_FORMATS = ("csv", "jsonl")
+#: the members a dataset's ``.npz`` may hold (render states are optional); any other is refused on load
+DATASET_MEMBERS = frozenset(
+    [f"{s}{k}" for s in ("seg0_", "seg1_") for k in (*SEGMENT_ARRAYS, "states")] + list(QUERY_ARRAYS)
+)
 
 
 def dataset_base(path: str | os.PathLike) -> str:
@@ -457,10 +461,9 @@ class PreferenceDataset:
         meta = _read_metadata(base)
         if not os.path.exists(base + ".npz"):
             raise FileNotFoundError(f"{base}.json exists but its arrays {base}.npz are missing")
-        try:
-            with np.load(base + ".npz", allow_pickle=False) as data:
-                arrays = {k: data[k] for k in data.files}
-        except Exception as exc:  # zipfile, zlib and numpy raise many types for damaged archives
+        try:  # members checked first: no unknown array, none larger than its header says
+            arrays = checked_npz(base + ".npz", DATASET_MEMBERS)
+        except ValueError as exc:
             raise ValueError(f"{base}.npz is not a readable preference array file (truncated or corrupted): {exc}") from exc
         meta = _newer_arrays(base, arrays, meta)
         ds = cls(meta["segment_length"], meta["obs_dim"], meta["act_dim"], meta["spaces"], meta["crop_window"])
@@ -585,8 +588,8 @@ def _read_metadata(base: str) -> dict[str, Any]:
             meta = json.loads(f.read().decode("utf-8"))
     except FileNotFoundError:
         raise FileNotFoundError(f"no preference dataset at {base} ({name} does not exist)") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{name} is not valid JSON (truncated or corrupted): {exc}") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:  # RecursionError: nested too deeply
+        raise ValueError(f"{name} is not valid JSON (truncated or corrupted): {exc or 'nested too deeply'}") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
         found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise ValueError(f"{name} is not an sb3-sequel preference dataset (format={found!r}, expected {FORMAT_NAME!r})")

@@ -351,7 +351,7 @@ def run_dataset(args: argparse.Namespace) -> int:
                 for key, value in info.items():
                     print(f"{key}: {value}")
         elif args.action == "merge":
-            bases = [os.path.abspath(dataset_base(p)) for p in args.datasets]
+            bases = [_dataset_identity(p) for p in args.datasets]  # a link to a dataset is that dataset
             twice = sorted({p for p, b in zip(args.datasets, bases) if bases.count(b) > 1})
             if twice:  # its answers would be counted twice, and a later split could put copies on both sides
                 raise ValueError(f"merge names a dataset more than once: {', '.join(twice)}")
@@ -360,7 +360,7 @@ def run_dataset(args: argparse.Namespace) -> int:
             print(f"wrote {len(merged)} queries from {len(args.datasets)} datasets to {args.out}")
         elif args.action == "split":
             named = {"DATASET": args.dataset, "--train": args.train, "--heldout": args.heldout}
-            bases = [os.path.abspath(dataset_base(p)) for p in named.values()]
+            bases = [_dataset_identity(p) for p in named.values()]
             if len(set(bases)) < 3:  # writing one part over the input or the other part loses answers
                 raise ValueError(f"split needs three different paths, got {named}")
             train, held = PreferenceDataset.load(args.dataset).split(args.holdout, args.seed)
@@ -376,6 +376,17 @@ def run_dataset(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:
         return _error("dataset", exc)
     return 0
+
+
+def _dataset_identity(path: str) -> Any:
+    """What tells two dataset paths apart: the device and inode of the ``.npz`` (so a symbolic or hard link names
+    the dataset it points to, as ``os.path.samefile`` says), else the absolute path of a dataset not written yet."""
+    base = dataset_base(path)
+    try:
+        info = os.stat(base + ".npz")
+    except OSError:
+        return os.path.abspath(base)
+    return (info.st_dev, info.st_ino)
 
 
 def dataset_main(argv: list[str] | None = None) -> int:

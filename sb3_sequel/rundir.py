@@ -106,6 +106,24 @@ def take_over_answer_files(folder: str, dataset: PreferenceDataset, holdout: Pre
             ) from None
 
 
+def check_answer_sessions(answers: list[PreferenceDataset | None], max_feedback: int) -> None:
+    """Refuse stored answers whose session index no run with a budget of ``max_feedback`` labels can have written:
+    every session asks at least one query (a flipped bit in the file would otherwise make a resume count to 2^40).
+
+    :raises ValueError: naming the file (``preferences`` or ``holdout``) and the index
+    """
+    for name, data in zip(("preferences", "holdout"), answers):
+        if data is None or not len(data):
+            continue
+        sessions = data.arrays()["sessions"]
+        low, high = int(sessions.min()), int(sessions.max())
+        if low < 0 or high >= max_feedback:
+            raise ValueError(
+                f"{name}.npz names session {low if low < 0 else high}, outside 0..{max_feedback - 1} (a budget of "
+                f"{max_feedback} labels): the file is damaged"
+            )
+
+
 def resumed_position(
     progress: dict[str, Any],
     on_disk: dict[str, Any] | None,
@@ -138,6 +156,7 @@ def resumed_position(
         return position
     sessions = np.concatenate([a["sessions"] for a in parts])
     timesteps = np.concatenate([a["timesteps"] for a in parts])
+    check_answer_sessions(answers, schedule.max_feedback)
     for session in range(position["sessions"], int(sessions.max()) + 1):
         position["labels_used"] += min(schedule.queries_per_session, schedule.max_feedback - position["labels_used"])
         position["sessions"] = session + 1

@@ -194,3 +194,44 @@ def safe_torch_load(path: str | os.PathLike, what: str, map_location: Any = "cpu
         ) from None
     except Exception as exc:  # torch raises many types for truncated zips
         raise ValueError(f"{path} is not a readable sb3-sequel {what} (truncated or corrupted file): {exc}") from None
+
+
+def checked_npz(path: str | os.PathLike, allowed: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` file, read only after its members were checked: each one is a ``.npy`` whose
+    uncompressed size is exactly what its header says (so a deflated member cannot expand beyond its declared shape),
+    none holds Python objects, and, with ``allowed``, no member has another name. A file that fails a check is a
+    ValueError naming the file and the member; nothing of it is read into memory first.
+    """
+    import zipfile
+
+    path = os.fspath(path)
+    names = None if allowed is None else set(allowed)
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ValueError(f"{path} is not a readable .npz archive (truncated or corrupted: {exc})") from None
+    with archive:
+        for info in archive.infolist():
+            key = info.filename[:-4] if info.filename.endswith(".npy") else None
+            if key is None or (names is not None and key not in names):
+                known = "" if names is None else f" (known: {', '.join(sorted(names))})"
+                raise ValueError(f"{path}: unknown member {info.filename[:80]!r}{known}; refusing to read the file")
+            try:
+                with archive.open(info) as f:
+                    version = np.lib.format.read_magic(f)
+                    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                    shape, _, dtype = read_header(f)
+                    header = f.tell()
+            except Exception as exc:  # a damaged header: zipfile, zlib and numpy raise many types
+                raise ValueError(f"{path}: member {info.filename!r} is not a .npy array (truncated or corrupted: {exc})") from None
+            if dtype.hasobject:
+                raise ValueError(f"{path}: member {info.filename!r} holds Python objects; refusing to read it")
+            expected = header + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            if info.file_size != expected:
+                raise ValueError(f"{path}: member {info.filename!r} holds {info.file_size} bytes where its header "
+                                 f"({dtype}, shape {shape}) says {expected}; refusing to read it")  # fmt: skip
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except Exception as exc:  # zipfile, zlib and numpy raise many types for damaged archives
+        raise ValueError(f"{path} is not a readable .npz archive (truncated or corrupted): {exc}") from exc

@@ -32,7 +32,7 @@ import yaml
 from sb3_sequel.augment import registry
 from sb3_sequel.callback import PreferenceCallback
 from sb3_sequel.checkpoint import checkpoint_file, read_manifest, read_run
-from sb3_sequel.config import check_settings
+from sb3_sequel.config import ScheduleConfig, check_settings
 from sb3_sequel.entries import (  # noqa: F401  (public names of this module before the split)
     PREFERENCE_KEY,
     PreferenceConfigError,
@@ -48,6 +48,7 @@ from sb3_sequel.entries import (  # noqa: F401  (public names of this module bef
     with_preference_settings,
 )
 from sb3_sequel.run_checkpoint import RunCheckpoint
+from sb3_sequel.rundir import check_answer_sessions
 from sb3_sequel.runinfo import (  # noqa: F401  (public names of this module before the split)
     RUN_INFO_FILE,
     agent_timesteps,
@@ -200,8 +201,14 @@ def plan_resume(run_dir: str | os.PathLike) -> ResumePlan:
             f"after each {every}"
         )
     try:  # every file the callback will restore, read and checked before RL Zoo writes anything
-        manifest = read_run(state_dir).manifest if settings is not None else read_manifest(checkpoint)
-    except (OSError, ValueError) as exc:
+        if settings is not None:
+            data = read_run(state_dir)
+            budget = settings.get("max_feedback", ScheduleConfig.max_feedback)
+            check_answer_sessions([data.dataset, data.holdout], int(budget))
+            manifest = data.manifest
+        else:
+            manifest = read_manifest(checkpoint)
+    except (OSError, ValueError, TypeError) as exc:
         raise ResumeError(f"cannot resume {run_dir}: {exc}") from None
     assert manifest is not None  # the callback says so when it falls back to the previous generation
     agent = checkpoint_file(checkpoint, "agent", manifest)

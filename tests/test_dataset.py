@@ -1,6 +1,7 @@
 """The preference dataset: its on-disk format (v1), merge / split / export, and what happens to bad files."""
 
 import csv
+import io
 import json
 import os
 import re
@@ -662,3 +663,42 @@ def test_answers_with_render_states_of_two_widths_concatenate_save_and_load(tmp_
     again = PreferenceDataset.load(tmp_path / "prefs")  # before: "'seg0_states' holds NaN or infinite values"
     np.testing.assert_array_equal(again.labels, [1.0, 0.0])
     assert len(PreferenceDataset.load(tmp_path / "prefs", drop_invalid=True)) == 2  # before: 0
+
+
+@pytest.mark.parametrize("link", ["symlink", "hardlink"])
+def test_merge_refuses_a_link_to_a_dataset_it_already_names(tmp_path, link, capsys):
+    from sb3_sequel.offline import dataset_main
+
+    make_dataset(6).save(tmp_path / "a")
+    for suffix in (".npz", ".json"):
+        make = os.symlink if link == "symlink" else os.link
+        make(tmp_path / f"a{suffix}", tmp_path / f"c{suffix}")
+    code = dataset_main(["merge", str(tmp_path / "out"), str(tmp_path / "a"), str(tmp_path / "c")])
+    assert code != 0 and "names a dataset more than once" in capsys.readouterr().err
+    assert not (tmp_path / "out.npz").exists()
+
+
+def test_an_npz_member_larger_than_its_header_says_or_unknown_is_refused_before_it_is_read(tmp_path):
+    import zipfile
+
+    make_dataset(4).save(tmp_path / "prefs")
+    npz = tmp_path / "prefs.npz"
+    with zipfile.ZipFile(npz, "a", compression=zipfile.ZIP_DEFLATED) as archive:  # 64 MB of zeros, ~64 kB deflated
+        archive.writestr("padding.npy", b"\0" * (64 << 20))
+    with pytest.raises(ValueError, match="unknown member 'padding.npy'"):
+        PreferenceDataset.load(tmp_path / "prefs")
+    make_dataset(4).save(tmp_path / "lying", overwrite=True)
+    lying = tmp_path / "lying.npz"
+    with np.load(lying) as data:
+        arrays = {k: data[k] for k in data.files}
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, arrays["labels"])
+    with zipfile.ZipFile(lying, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for key, value in arrays.items():
+            if key != "labels":
+                inner = io.BytesIO()
+                np.lib.format.write_array(inner, value)
+                archive.writestr(key + ".npy", inner.getvalue())
+        archive.writestr("labels.npy", buf.getvalue() + b"\0" * (8 << 20))  # more bytes than (4,) float32
+    with pytest.raises(ValueError, match=r"member 'labels.npy' holds \d+ bytes where its header .* says \d+"):
+        PreferenceDataset.load(tmp_path / "lying")

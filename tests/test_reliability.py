@@ -249,6 +249,25 @@ def _nan_in_obs(run):
     np.savez(base, **arrays)
 
 
+def _npz_edit(name, change):
+    def apply(run):
+        path = run / "preference" / name
+        with np.load(path) as data:
+            arrays = {k: data[k] for k in data.files}
+        change(arrays)
+        np.savez(path, **arrays)
+
+    return apply
+
+
+def _flip_session(arrays):
+    arrays["sessions"][-1] ^= 1 << 40  # one bit of one answer's session index
+
+
+def _deep_json(path):
+    path.write_text("[" * 100_000 + "]" * 100_000)
+
+
 def _manifest(change):
     return lambda run: _edit_json(run / "preference" / "checkpoint" / "manifest.json", change)
 
@@ -290,6 +309,15 @@ CASES = {
     "progress.json truncated": (lambda run: _truncate(run / "preference/progress.json"), "progress.json is not valid JSON"),
     "progress.json wrong types": (lambda run: _edit_json(run / "preference/progress.json", lambda m: [m]),
                                   "progress.json is not an sb3-sequel progress file"),
+    "preferences session index bit flipped": (_npz_edit("preferences.npz", _flip_session), "outside 0..39"),
+    "holdout session index bit flipped": (_npz_edit("holdout.npz", _flip_session), "outside 0..39"),
+    "preferences.npz extra member": (_npz_edit("preferences.npz", lambda a: a.update(extra=np.zeros(10))),
+                                     "unknown member 'extra.npy'"),
+    "progress.json nested deeply": (lambda run: _deep_json(run / "preference/progress.json"), "progress.json is not valid JSON"),
+    "manifest nested deeply": (lambda run: _deep_json(run / "preference/checkpoint/manifest.json"),
+                               "manifest.json is corrupted"),
+    "preferences.json nested deeply": (lambda run: _deep_json(run / "preference/preferences.json"),
+                                       "preferences.json is not valid JSON"),
     "config.yml truncated": (lambda run: (run / "Pendulum-v1/config.yml").write_text("!!python/object:os.system\n: ["),
                              "cannot read the settings saved in"),
 }  # fmt: skip

@@ -41,12 +41,14 @@ from typing import Any
 import numpy as np
 
 from sb3_sequel.segments import Segments
-from sb3_sequel.utils import atomic_write_bytes, atomic_write_json
+from sb3_sequel.utils import atomic_write_bytes, atomic_write_json, checked_npz
 
 FORMAT_NAME = "sb3_sequel.human_session"
 FORMAT_VERSION = 1
 #: The answers a person can give, and the label each one becomes (NaN: skipped, the query is dropped).
 CHOICES: dict[str, float] = {"left": 0.0, "right": 1.0, "equal": 0.5, "skip": math.nan}
+#: the members of a session's ``queries.npz`` (render states are optional); any other is refused
+QUERY_MEMBERS = frozenset(f"{s}{k}" for s in ("seg0_", "seg1_") for k in ("obs", "actions", "rewards", "mask", "states"))
 SESSION_RE = re.compile(r"^session_(\d{4,})$")
 CLIP_RE = re.compile(r"^q(\d{4,})_([01])\.(webp|gif)$")
 
@@ -87,8 +89,7 @@ class Session:
     def segments(self) -> tuple[Segments, Segments]:
         """(σ0, σ1) of all queries, read from ``queries.npz`` once."""
         if self._segments is None:
-            with np.load(self.path / "queries.npz") as data:
-                arrays = {k: data[k] for k in data.files}
+            arrays = checked_npz(self.path / "queries.npz", QUERY_MEMBERS)
             left, right = (
                 Segments(
                     arrays[p + "obs"],
@@ -152,7 +153,7 @@ def _read_answers(path: Path) -> dict[int, dict[str, Any]]:
         torn = number == len(lines)  # no newline after it: the write was cut
         try:
             record = json.loads(line)
-        except (json.JSONDecodeError, UnicodeDecodeError):
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             if not torn:
                 warnings.warn(f"{path}:{number}: skipped a line that is not JSON", stacklevel=2)
             continue
@@ -256,7 +257,7 @@ class LabelStore:
     def _load_session(self, index: int, path: Path) -> Session | None:
         try:
             meta = json.loads((path / "meta.json").read_text())
-        except (OSError, json.JSONDecodeError):
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             return None
         if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
             return None
@@ -265,7 +266,7 @@ class LabelStore:
         if (path / "closed.json").exists():
             try:
                 closed = json.loads((path / "closed.json").read_text())
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
                 closed = {"reason": "unknown"}
         return Session(index, path, meta, answers, closed)
 
