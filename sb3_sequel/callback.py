@@ -303,6 +303,10 @@ class PreferenceCallback(BaseCallback):
         """One feedback session (see the class docstring); returns the numbers it logged (so far, when its reward
         training runs in the background)."""
         learner = self.learner
+        if self.save_path is not None and not os.path.exists(os.path.join(self.save_path, "checkpoint", "manifest.json")):
+            # the first question is asked only once a resume has a checkpoint to start from: answers given before a
+            # kill, a worker's death or a full disk are then never stranded (the resume counts and trains on them)
+            self.checkpoint()
         session = learner.open_session(self.num_timesteps)
         learner.query(session)
         self.schedule.advance(self.config.schedule, self.num_timesteps)

@@ -9,6 +9,7 @@ import textwrap
 import time
 
 import gymnasium as gym
+import numpy as np
 import pytest
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -263,3 +264,41 @@ def test_no_error_body_repeats_a_request_value(answering):
     assert _post(client, 0, "left").status_code == 200
     again = _post(client, 0, "right")
     assert again.status_code == 409 and "0" not in again.json()["detail"]
+
+
+KILLED_IN_FIRST_SESSION = textwrap.dedent(
+    """
+    import os, runpy, signal, sys
+
+    def killed_after_the_answers(self, session):  # the first session's answers are on disk, nothing trained yet
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    import sb3_sequel.learner as learner_module
+    learner_module.PreferenceLearner.augment = killed_after_the_answers
+    sys.argv = [sys.argv[1], *sys.argv[2:]]
+    runpy.run_path(sys.argv[0], run_name="__main__")
+    """
+)
+
+
+def test_answers_given_before_the_first_session_s_checkpoint_are_not_stranded(tmp_path):
+    import json
+
+    from sb3_sequel import PreferenceDataset
+
+    script = os.path.join(os.path.dirname(__file__), "scripts", "train_pendulum.py")
+    run = str(tmp_path / "run")
+    killed = subprocess.run([sys.executable, "-c", KILLED_IN_FIRST_SESSION, script, run, "2048"], capture_output=True,
+                            text=True, timeout=300)  # fmt: skip
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
+    asked = PreferenceDataset.load(os.path.join(run, "preferences")).arrays()
+    assert len(asked["labels"]) == 15  # the first session's 20 answers (a quarter held out) reached the disk
+    # a checkpoint was written before the first question: the resume starts from it and keeps those answers
+    out = subprocess.run([sys.executable, script, run, "2048", "--resume"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    with open(os.path.join(run, "progress.json")) as f:
+        progress = json.load(f)
+    assert progress["recoveries"][0]["recovered_sessions"] == 1
+    after = PreferenceDataset.load(os.path.join(run, "preferences")).arrays()
+    np.testing.assert_array_equal(after["labels"][:15], asked["labels"])
+    np.testing.assert_array_equal(after["seg0_obs"][:15], asked["seg0_obs"])
