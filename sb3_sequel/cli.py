@@ -651,6 +651,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "--" in argv:
         cut = argv.index("--")
         argv, passthrough = argv[:cut], argv[cut + 1 :]
+    args = None
     try:
         args = build_parser(argv).parse_args(argv)
         args.passthrough = passthrough
@@ -660,6 +661,62 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CLIError as exc:
         print(f"sb3-sequel: error: {exc}", file=sys.stderr)
         return 2
+    except (OSError, RuntimeError, RecursionError) as exc:
+        line = fault_line(exc)
+        if line is None:
+            raise
+        log = _write_traceback(exc, getattr(args, "log_folder", None) or getattr(args, "resume", None))
+        print(f"sb3-sequel: error: {line} (the traceback is in {log})", file=sys.stderr)
+        return 1
+
+
+def fault_line(exc: BaseException) -> str | None:
+    """One line for a fault of the machine rather than of the user's settings: a full disk, a write-protected
+    folder, a failed background worker, a file nested too deeply; None for any other error (its traceback is shown).
+    The cause chain is searched, so an OSError that surfaced as another exception is still named with its file."""
+    import errno
+
+    seen: set[int] = set()
+    chain: list[BaseException] = []
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        seen.add(id(current))
+        chain.append(current)
+        current = current.__cause__ or current.__context__
+    for error in chain:
+        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS):
+            where = f" ({error.filename})" if error.filename else ""
+            hint = {errno.ENOSPC: "the disk is full", errno.EDQUOT: "the disk quota is used up"}.get(
+                error.errno or 0, "the folder is write-protected"
+            )
+            return f"{error.strerror or error}{where}: {hint}; the answers written before it are on disk"
+    for error in chain:
+        if isinstance(error, RuntimeError) and "the preference data on disk is complete" in str(error):
+            return str(error).splitlines()[0]  # the background worker's failure, named by its session
+        if isinstance(error, RecursionError):
+            return f"a file nested too deeply to read ({error})"
+    return None
+
+
+def _write_traceback(exc: BaseException, folder: str | None) -> str:
+    """Write ``exc``'s traceback (the background worker's with it) to ``<folder>/sb3-sequel-error-<time>.log``, or to
+    the temporary folder where that cannot be written; returns the path."""
+    import tempfile
+    import traceback
+
+    text = "".join(traceback.format_exception(exc))
+    name = f"sb3-sequel-error-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}.log"
+    for where in (folder, tempfile.gettempdir()):
+        if not where or not os.path.isdir(where):
+            continue
+        path = os.path.join(where, name)
+        try:
+            with open(path, "w") as f:
+                f.write(text)
+            return path
+        except OSError:
+            continue
+    return "(nowhere: no folder could be written)"
 
 
 if __name__ == "__main__":

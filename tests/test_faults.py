@@ -302,3 +302,76 @@ def test_answers_given_before_the_first_session_s_checkpoint_are_not_stranded(tm
     after = PreferenceDataset.load(os.path.join(run, "preferences")).arrays()
     np.testing.assert_array_equal(after["labels"][:15], asked["labels"])
     np.testing.assert_array_equal(after["seg0_obs"][:15], asked["seg0_obs"])
+
+
+CLI_RUN = ["train", "--env", "Pendulum-v1", "--method", "sequel", "-n", "12288", "--no-progress", "--eval-freq", "-1",
+           "--max-feedback", "40", "--pref", "hidden_sizes:[16]", "eval_queries:20", "max_reward_steps:5",
+           "vae_max_steps:5", "vae_epochs:1", "feedback_freq:512", "queries_per_session:20", "min_segments:4"]  # fmt: skip
+
+
+def _fail_second_session(monkeypatch):
+    import sb3_sequel.learner as learner_module
+
+    real = learner_module.PreferenceLearner.train_session
+
+    def train_session(self, session, *args, **kwargs):
+        if session.index >= 1:  # the second session trains in the background worker
+            raise FloatingPointError("planted failure in the reward training")
+        return real(self, session, *args, **kwargs)
+
+    monkeypatch.setattr(learner_module.PreferenceLearner, "train_session", train_session)
+
+
+def _disk_full(monkeypatch):
+    import errno
+
+    import sb3_sequel.rundir as rundir_module
+
+    calls = []
+
+    def write_progress(folder, progress):
+        calls.append(1)
+        if len(calls) > 1:
+            raise OSError(errno.ENOSPC, "No space left on device", os.path.join(folder, "progress.json"))
+
+    monkeypatch.setattr(rundir_module, "write_progress", write_progress)
+
+
+def _write_protected(monkeypatch):
+    import errno
+
+    import sb3_sequel.checkpoint as checkpoint_module
+
+    def write_checkpoint(folder, *args, **kwargs):
+        raise PermissionError(errno.EACCES, "Permission denied", os.path.join(folder, "manifest.json"))
+
+    monkeypatch.setattr(checkpoint_module, "write_checkpoint", write_checkpoint)
+    import sb3_sequel.callback as callback_module
+
+    monkeypatch.setattr(callback_module, "write_checkpoint", write_checkpoint)
+
+
+@pytest.mark.parametrize(
+    "fault, expected",
+    [
+        (_fail_second_session, "reward training of session 1 failed (FloatingPointError: planted failure in the reward training)"),
+        (_disk_full, "No space left on device (" ),
+        (_write_protected, "Permission denied ("),
+    ],
+    ids=["worker", "disk-full", "write-protected"],
+)
+def test_machine_faults_are_one_line_naming_the_file_or_session_and_the_traceback_goes_to_a_log(
+    fault, expected, tmp_path, monkeypatch, capsys
+):
+    from sb3_sequel import cli
+
+    fault(monkeypatch)
+    code = cli.main([*CLI_RUN, "-f", str(tmp_path / "logs")])
+    err = capsys.readouterr().err
+    assert code == 1, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("sb3-sequel: error: ") and expected in last and "Traceback" not in err
+    if expected.startswith(("No space", "Permission")):
+        assert str(tmp_path / "logs") in last  # the file is named
+    log = last.rsplit("the traceback is in ", 1)[1].rstrip(")")
+    assert os.path.isfile(log) and "Traceback" in open(log).read()
