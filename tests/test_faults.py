@@ -375,3 +375,78 @@ def test_machine_faults_are_one_line_naming_the_file_or_session_and_the_tracebac
         assert str(tmp_path / "logs") in last  # the file is named
     log = last.rsplit("the traceback is in ", 1)[1].rstrip(")")
     assert os.path.isfile(log) and "Traceback" in open(log).read()
+
+
+def _served(tmp_path, **limits):
+    from sb3_sequel.web import LabelServer, create_app
+
+    store = LabelStore(tmp_path / "human")
+    store.create_session(_segments(200), _segments(200, seed=1), env_id="Pendulum-v1")
+    token = "s" * 24
+    server = LabelServer(create_app(store, None, token), token, **limits)  # type: ignore[arg-type]
+    server.start()
+    return store, server, token
+
+
+def _answer(port, token, query, conn=None):
+    import http.client
+    import json
+
+    c = conn or http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    body = json.dumps({"session": 0, "query": query, "choice": "left"})
+    c.request("POST", "/api/answer", body=body, headers={"X-Token": token, "Content-Type": "application/json"})
+    response = c.getresponse()
+    response.read()
+    if conn is None:
+        c.close()
+    return response.status
+
+
+def test_slow_and_unauthenticated_clients_are_shed_and_a_labeler_is_served(tmp_path):
+    import http.client
+    import socket
+
+    store, server, token = _served(tmp_path, max_connections=8, request_seconds=1.0)
+    slow = []
+    try:
+        labeler = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
+        assert _answer(server.port, token, 0, labeler) == 200  # a keep-alive labeler, trusted from now on
+        for _ in range(30):  # slowloris: headers begun, never finished
+            s = socket.create_connection(("127.0.0.1", server.port))
+            s.sendall(b"GET /api/query HTTP/1.1\r\nHost: x\r\nX-Wait: ")
+            slow.append(s)
+        time.sleep(0.3)
+        assert len(server.guard.open) <= 8 and server.guard.shed >= 10
+        # the labeler's connection was never shed, and a new one (fresh connection per answer) gets through too
+        assert [_answer(server.port, token, q, labeler) for q in (1, 2)] == [200, 200]
+        assert _answer(server.port, token, 3) == 200
+        time.sleep(1.5)  # past request_seconds: every slow connection is closed by the server
+        for s in slow:
+            s.settimeout(5)
+            try:
+                assert s.recv(1) == b""
+            except ConnectionResetError:
+                pass
+        assert sorted(store.sessions[0].answers) == [0, 1, 2, 3]
+    finally:
+        for s in slow:
+            s.close()
+        server.stop()
+        store.close()
+
+
+def test_a_storm_of_one_error_is_logged_once():
+    import logging
+
+    from sb3_sequel.web.app import OncePerKind
+
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append  # type: ignore[method-assign]
+    logger = logging.getLogger("sb3-sequel-test-storm")
+    logger.addHandler(handler)
+    logger.addFilter(OncePerKind())
+    for k in range(1000):
+        logger.error("socket.accept() out of system resource: %s", k)
+    logger.error("another kind")
+    assert [r.getMessage() for r in records] == ["socket.accept() out of system resource: 0", "another kind"]

@@ -6,10 +6,12 @@ The HTTP API is documented in :mod:`sb3_sequel.web`.
 from __future__ import annotations
 
 import ipaddress
+import logging
 import secrets
 import socket
 import threading
 import time
+from collections import OrderedDict
 from importlib import resources
 from typing import Any, Literal
 
@@ -25,6 +27,13 @@ MEDIA_TYPES = {"webp": "image/webp", "gif": "image/gif"}
 #: Largest request body accepted (an answer is ~50 bytes); larger ones get 413 without being read.
 MAX_BODY_BYTES = 16 * 1024
 _NO_STORE = {"Cache-Control": "no-store"}
+#: Open connections the server keeps at most; past it, a new connection closes the oldest one that never presented
+#: the access token (or itself, when every open one did), so slow or unauthenticated clients cannot take the file
+#: descriptors from a person labeling.
+MAX_CONNECTIONS = 64
+#: Seconds a client has to send a whole request (headers and body), from the connection's start or, on a keep-alive
+#: connection, from the request's first bytes; a client slower than that (slowloris) is disconnected.
+REQUEST_SECONDS = 10.0
 
 
 class AnswerIn(BaseModel):
@@ -75,6 +84,9 @@ def create_app(store: LabelStore, clips: ClipWorker, token: str, task: str | Non
     async def check_token(request: Request, call_next: Any) -> Response:
         if not secrets.compare_digest(_token_of(request).encode(), expected):
             return JSONResponse({"detail": "missing or wrong access token"}, status_code=401, headers=_NO_STORE)
+        guard = getattr(request.app.state, "connection_guard", None)
+        if guard is not None and request.client is not None:  # this connection is a labeler's: never shed
+            guard.trust((request.client.host, request.client.port))
         if request.method == "POST":
             length = request.headers.get("content-length")
             if length is None:
@@ -135,7 +147,7 @@ def create_app(store: LabelStore, clips: ClipWorker, token: str, task: str | Non
                 "session": s.index,
                 "n_queries": s.n_queries,
                 "answered": len(s.answers),
-                "pending": len(s.pending()),
+                "pending": s.pending_count(),
                 "closed": None if s.closed is None else s.closed.get("reason"),
                 "task": session_task(s.meta),
                 "env_id": s.meta.get("env_id"),
@@ -181,16 +193,149 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+class ConnectionGuard:
+    """The open connections of a :class:`LabelServer`, oldest first, and which of them presented the access token.
+
+    :param limit: the most connections kept open (:data:`MAX_CONNECTIONS`)
+    """
+
+    def __init__(self, limit: int = MAX_CONNECTIONS) -> None:
+        self.limit = limit
+        self.open: OrderedDict[Any, Any] = OrderedDict()  # peer address → protocol
+        self.trusted: set[Any] = set()
+        self.shed = 0
+
+    def admit(self, peer: Any, protocol: Any) -> None:
+        """Keep ``protocol``'s new connection: while more than ``limit`` are open, close the oldest one that sent part
+        of a request and not the rest (a slow client shows itself so); a connection that sent nothing yet is closed
+        only past twice the limit (the oldest such one, else the new one). One that presented the token, or whose
+        whole request is being answered, is never closed."""
+        self.open[peer] = protocol
+        self.shed_slow()
+        while len(self.open) > 2 * self.limit:
+            silent = [p for p, proto in self.open.items() if p not in self.trusted and p != peer and proto.waiting]
+            victim = (silent or [peer])[0]
+            self.shed += 1
+            self.close(victim)
+            if victim == peer:
+                break
+
+    def shed_slow(self) -> None:
+        """Close the oldest connections caught in the middle of a request while more than ``limit`` are open."""
+        while len(self.open) > self.limit:
+            victim = next((p for p, proto in self.open.items() if proto.partial and p not in self.trusted), None)
+            if victim is None:
+                return
+            self.shed += 1
+            self.close(victim)
+
+    def close(self, peer: Any) -> None:
+        protocol = self.open.pop(peer, None)
+        self.trusted.discard(peer)
+        if protocol is not None and not protocol.transport.is_closing():
+            protocol.transport.close()
+
+    def trust(self, peer: Any) -> None:
+        if peer in self.open:
+            self.trusted.add(peer)
+
+    def forget(self, peer: Any) -> None:
+        self.open.pop(peer, None)
+        self.trusted.discard(peer)
+
+
+def _guarded_protocol(guard: ConnectionGuard, request_seconds: float) -> type:
+    """uvicorn's h11 protocol with a deadline for each whole request and the connection cap of ``guard``."""
+    import h11
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class GuardedH11Protocol(H11Protocol):
+        _deadline: Any = None
+        _peer: Any = None
+        #: a request is awaited (not yet whole): the connection may be shed
+        waiting = True
+        #: part of that request's headers arrived, not all of them
+        partial = False
+
+        def connection_made(self, transport: Any) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            self._peer = transport.get_extra_info("peername")
+            self._arm()
+            guard.admit(self._peer, self)
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            if self.conn.their_state in (h11.DONE, h11.MUST_CLOSE, h11.CLOSED):
+                self.waiting = self.partial = False
+                if self._deadline is not None:
+                    self._deadline.cancel()  # the whole request is in: the app answers it
+                    self._deadline = None
+            elif self.waiting:
+                # caught in the headers (a body that follows its headers is a request on its way, as http.client and
+                # browsers send them: the deadline still bounds it)
+                self.partial = self.conn.their_state is h11.IDLE
+                if self._deadline is None:  # a keep-alive connection's next request began: it has as long
+                    self._arm()
+                guard.shed_slow()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            # the next request is awaited; idle, uvicorn's keep-alive timeout closes the connection, and once the
+            # request's first bytes come, it has request_seconds to come whole (data_received)
+            self.waiting, self.partial = True, False
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+            guard.forget(self._peer)
+            super().connection_lost(exc)
+
+        def _arm(self) -> None:
+            if self._deadline is not None:
+                self._deadline.cancel()
+            self._deadline = self.loop.call_later(request_seconds, self._too_slow)
+
+        def _too_slow(self) -> None:
+            self._deadline = None
+            if not self.transport.is_closing():
+                guard.close(self._peer)
+
+    return GuardedH11Protocol
+
+
+class OncePerKind(logging.Filter):
+    """Let through the first record of each kind (logger and message template), so that a storm of one error (a
+    client flood, "Too many open files") is one line in the log, not one per event."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: set[tuple[str, str]] = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        kind = (record.name, str(record.msg)[:200])
+        if kind in self.seen:
+            return False
+        self.seen.add(kind)
+        return True
+
+
 class LabelServer:
     """Runs an app with uvicorn on a background thread, on a socket bound before start (so port 0 picks a free port).
+
+    It sheds what would starve a person labeling: at most ``max_connections`` open connections (past it, the oldest
+    one that never presented the token is closed), and a client gets ``request_seconds`` to send each whole request.
+    Errors are logged once per kind.
 
     :param app: the ASGI app
     :param token: the access token, put into :attr:`url`
     :param host: the address to bind; loopback (127.0.0.1) by default, anything else is reachable by other machines
     :param port: the TCP port, 0 for any free one
+    :param max_connections: connections kept open at most (:data:`MAX_CONNECTIONS`)
+    :param request_seconds: seconds a client has to send a whole request (:data:`REQUEST_SECONDS`)
     """
 
-    def __init__(self, app: FastAPI, token: str, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(self, app: FastAPI, token: str, host: str = "127.0.0.1", port: int = 0,
+                 max_connections: int = MAX_CONNECTIONS, request_seconds: float = REQUEST_SECONDS) -> None:  # fmt: skip
         import uvicorn
 
         if not 0 <= port <= 65535:
@@ -206,8 +351,18 @@ class LabelServer:
         self.sock.listen(128)  # connections made before uvicorn runs wait in the backlog instead of being refused
         self.host = host
         self.port = int(self.sock.getsockname()[1])
-        config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", timeout_graceful_shutdown=2)
+        if max_connections < 1 or request_seconds <= 0:
+            raise ValueError(
+                f"max_connections must be >= 1 and request_seconds > 0, got {max_connections} and {request_seconds}"
+            )
+        self.guard = ConnectionGuard(max_connections)
+        app.state.connection_guard = self.guard
+        # backlog: connections accepted per turn of the event loop; uvicorn's 2,048 would take every descriptor a
+        # flood brings before the guard sees one (EMFILE, and asyncio then stops accepting for a second)
+        config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", timeout_graceful_shutdown=2,
+                                http=_guarded_protocol(self.guard, request_seconds), backlog=16)  # fmt: skip
         self.server = uvicorn.Server(config)
+        self._log_filter = OncePerKind()
         self._thread: threading.Thread | None = None
 
     @property
@@ -216,6 +371,8 @@ class LabelServer:
         return f"http://{shown}:{self.port}/?token={self.token}"
 
     def start(self, timeout: float = 30.0) -> None:
+        for name in ("asyncio", "uvicorn.error"):
+            logging.getLogger(name).addFilter(self._log_filter)
         self._thread = threading.Thread(
             target=self.server.run, kwargs={"sockets": [self.sock]}, name="sb3-sequel-web", daemon=True
         )
@@ -236,6 +393,8 @@ class LabelServer:
             self._thread.join(timeout=10)
             self._thread = None
         self.sock.close()
+        for name in ("asyncio", "uvicorn.error"):
+            logging.getLogger(name).removeFilter(self._log_filter)
 
 
 def new_token() -> str:

@@ -72,6 +72,7 @@ class Session:
     answers: dict[int, dict[str, Any]] = field(default_factory=dict)
     closed: dict[str, Any] | None = None
     _segments: tuple[Segments, Segments] | None = None
+    _first_pending: int = 0
 
     @property
     def name(self) -> str:
@@ -85,6 +86,21 @@ class Session:
         if self.closed is not None:
             return []
         return [q for q in range(self.n_queries) if q not in self.answers]
+
+    def pending_count(self) -> int:
+        """``len(self.pending())`` without listing them (the server asks it at every request)."""
+        return 0 if self.closed is not None else self.n_queries - len(self.answers)
+
+    def first_pending(self) -> int | None:
+        """The lowest query without an answer (None when there is none or the session is closed); amortized O(1):
+        answers only ever get added, so every query below the last one found stays answered."""
+        if self.closed is not None:
+            return None
+        q = self._first_pending
+        while q < self.n_queries and q in self.answers:
+            q += 1
+        self._first_pending = q
+        return q if q < self.n_queries else None
 
     def segments(self) -> tuple[Segments, Segments]:
         """(σ0, σ1) of all queries, read from ``queries.npz`` once."""
@@ -361,13 +377,15 @@ class LabelStore:
 
     def next_query(self) -> tuple[Session, int] | None:
         """The next pending query (and remember when it was shown, for the response time)."""
-        pending = self.pending()
-        if not pending:
-            return None
-        session, query = pending[0]
         with self.cond:
-            self._shown_at.setdefault((session.index, query), time.time())
-        return session, query
+            for index in sorted(self.sessions):
+                if self.serving is None or index in self.serving:
+                    session = self.sessions[index]
+                    query = session.first_pending()
+                    if query is not None:
+                        self._shown_at.setdefault((session.index, query), time.time())
+                        return session, query
+            return None
 
     def answer(self, session_index: int, query: int, choice: str, source: str = "web") -> dict[str, Any]:
         """Record an answer durably (one write of its line, then fsync) before returning it.
@@ -440,7 +458,9 @@ class LabelStore:
                 "overall_answered": sum(len(s.answers) for s in self.sessions.values()),
                 "overall_asked": sum(s.n_queries for s in self.sessions.values()),
                 "overall_budget": self.budget,
-                "pending": len(self.pending()),
+                "pending": sum(
+                    s.pending_count() for i, s in self.sessions.items() if self.serving is None or i in self.serving
+                ),
             }
             if session is not None:
                 out.update(
