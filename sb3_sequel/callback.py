@@ -290,6 +290,8 @@ class PreferenceCallback(BaseCallback):
             self.rollout_reward.abandon(self.wrapper)
         if self.background.pending is not None:
             self._join_background()
+            if self.logger is not None:  # the algorithm dumps no more: the last session's keys reach the other outputs
+                self.logger.dump(self.num_timesteps)
         self.save()
         if self._checkpoint_due:  # the agent has trained on its last rollout
             self.checkpoint()
@@ -394,14 +396,27 @@ class PreferenceCallback(BaseCallback):
         stats["session_seconds"] = (
             prepare + stats["background_wait_seconds"] if background else time.perf_counter() - session.started
         )
-        for key, value in stats.items():
-            self.logger.record(f"preference/{key}", value)
+        self._log_session(stats)
         self.history.append(dict(stats))
         self.save()
         self._checkpoint_due = True  # written at the next rollout start (_on_rollout_start)
         if self.verbose:
             print(f"[sb3-sequel] {self.learner.summary(stats)}")
         return stats
+
+    def _log_session(self, stats: dict[str, float]) -> None:
+        """Log a session's statistics: to TensorBoard at once, at the session's own timestep (a background session
+        ends rollouts after it began, the last one at the training's end, after the algorithm's last dump), and to
+        the other outputs (stdout, csv, json) at the algorithm's next dump, as every other key."""
+        from stable_baselines3.common.logger import TensorBoardOutputFormat
+
+        keys = {f"preference/{key}": value for key, value in stats.items()}
+        boards = [f for f in getattr(self.logger, "output_formats", ()) if isinstance(f, TensorBoardOutputFormat)]
+        for board in boards:
+            board.write(keys, {key: None for key in keys}, int(stats.get("timesteps", self.num_timesteps)))
+            board.writer.flush()
+        for key, value in keys.items():
+            self.logger.record(key, value, exclude="tensorboard" if boards else None)
 
     def evaluate(self, segments: Segments, n_queries: int | None = None) -> float:
         """Accuracy of the current reward model on uniformly drawn pairs of ``segments`` judged by the oracle."""
