@@ -206,6 +206,11 @@ class PreferenceCallback(BaseCallback):
                 "PreferenceCallback needs the training env to contain a PreferenceRewardWrapper (below VecNormalize), "
                 f"got {type(self.training_env).__name__}; wrap it with sb3_sequel.PreferenceRewardWrapper(env)"
             )
+        if wrapper.pay != "learned":
+            raise ValueError(
+                f"the PreferenceRewardWrapper pays pay={wrapper.pay!r} (the env's own reward, for replays); a "
+                "PreferenceCallback trains with the learned reward: build the wrapper with pay='learned'"
+            )
         self.wrapper = wrapper
         check_algorithm(self.model, self.training_env)
         try:

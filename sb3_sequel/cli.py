@@ -236,12 +236,28 @@ def _print_summary(run_dir: str, seconds: float) -> None:
         print(f"  reward accuracy: {100 * summary['final_accuracy']:.1f}% on fresh oracle-judged queries ({which})")
 
 
-def _print_run(run_dir: str, algo: str, env: str, log_folder: str, gym_packages: Sequence[str]) -> None:
-    print(f"Run directory: {run_dir}")
-    print(
-        f"  replay it: python -m rl_zoo3.enjoy --algo {algo} --env {env} -f {log_folder} "
+def headless() -> bool:
+    """Whether this machine has no display to render a replay on (no X11 or Wayland display; Windows and macOS
+    always have one)."""
+    if sys.platform in ("win32", "darwin"):
+        return False
+    return not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def replay_command(run_dir: str, algo: str, env: str, log_folder: str, gym_packages: Sequence[str]) -> str:
+    """The ``rl_zoo3.enjoy`` command that replays a run: it reports the true episode return (``sb3_sequel.zoo``
+    makes the wrapper pay the env's reward there), and on a machine without a display it does not render."""
+    command = (
+        f"python -m rl_zoo3.enjoy --algo {algo} --env {env} -f {log_folder} "
         f"--exp-id {run_dir.rsplit('_', 1)[-1]} --gym-packages {' '.join(gym_packages)}"
     )
+    return command + " --no-render" if headless() else command
+
+
+def _print_run(run_dir: str, algo: str, env: str, log_folder: str, gym_packages: Sequence[str]) -> None:
+    print(f"Run directory: {run_dir}")
+    print(f"  replay it: {replay_command(run_dir, algo, env, log_folder, gym_packages)}")
+    print("             (reports the true episode return; SB3_SEQUEL_ENJOY_REWARD=learned for the learned one)")
     print(f"  plot it:   sb3-sequel plot {log_folder}")
 
 

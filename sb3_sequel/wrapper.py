@@ -21,7 +21,7 @@ from sb3_sequel.reward_model import RewardModel, RewardSnapshot
 from sb3_sequel.rollout_reward import PendingRollout
 from sb3_sequel.segments import SegmentRecorder
 from sb3_sequel.spaces import SpaceFlattener
-from sb3_sequel.utils import atomic_write_bytes, check_bool, safe_torch_load
+from sb3_sequel.utils import atomic_write_bytes, check_bool, check_choice, safe_torch_load
 
 #: rows of one numpy forward of a kept rollout's published reward: OpenBLAS stays on one thread (on two cores, one
 #: of them busy with the session's training in the background, its threaded matrix products waited for that core: a
@@ -29,6 +29,8 @@ from sb3_sequel.utils import atomic_write_bytes, check_bool, safe_torch_load
 #: (members, rows, hidden) activations stay in the cache. The model's torch forward (no snapshot yet) takes 65,536.
 CHUNK_ROWS = 64
 TORCH_CHUNK_ROWS = 65_536
+#: what a wrapper may pay (``pay``): the learned reward, or the env's own (a replay that reports the true return)
+PAY = ("learned", "true")
 
 
 class EnvWorkerDiedError(RuntimeError):
@@ -66,7 +68,13 @@ class PreferenceRewardWrapper(VecEnvWrapper):
     :param record_render_states: record each step's physics/render state (``info["render_state"]``) so that the
         segments shown to a person can be re-rendered as clips; only for a gymnasium env or id (for a VecEnv, build
         its envs with ``wrapper_class=sb3_sequel.render.with_render_state``, or RL Zoo's ``env_wrapper``)
+    :param pay: ``"learned"`` (the learned reward, what training needs) or ``"true"`` (the env's own reward passes
+        through: a replay or an evaluation that reports the true return, as ``rl_zoo3.enjoy`` does with
+        ``--gym-packages sb3_sequel.zoo``); None: :attr:`default_pay`
     """
+
+    #: what a wrapper built with ``pay=None`` pays; ``sb3_sequel.zoo`` sets it to ``"true"`` inside ``rl_zoo3.enjoy``
+    default_pay: str = "learned"
 
     def __init__(
         self,
@@ -75,7 +83,10 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         training: bool = True,
         check_finite: bool = True,
         record_render_states: bool = False,
+        pay: str | None = None,
     ) -> None:
+        pay = type(self).default_pay if pay is None else pay
+        check_choice("pay", pay, PAY)
         for name, flag in (("training", training), ("check_finite", check_finite),
                            ("record_render_states", record_render_states)):  # fmt: skip
             check_bool(name, flag)
@@ -119,6 +130,7 @@ class PreferenceRewardWrapper(VecEnvWrapper):
                 raise ValueError(f"reward_model must be a RewardModel, a path or None, got {type(reward_model).__name__}")
             reward_model.check_compatible(self.flattener.describe())
         self.reward_model: RewardModel | None = reward_model
+        self.pay = pay
         #: the reward the env pays, once one was published (:meth:`publish`); until then, ``reward_model``'s own
         self.reward_snapshot: RewardSnapshot | None = None
         self.training = training
@@ -167,7 +179,9 @@ class PreferenceRewardWrapper(VecEnvWrapper):
         flat_obs = self.flattener.flatten_obs(obs, n)
         if self._rollout is not None and self._rollout.left:  # its learn() raised mid-rollout
             self._abandon_rollout("the rollout it kept for its end was left before its end")
-        if self._rollout is not None:  # computed at the rollout's end (end_rollout): a placeholder 0 now
+        if self.pay == "true":  # a replay: the env's own reward
+            rewards = np.asarray(true_rewards, dtype=np.float32).copy()
+        elif self._rollout is not None:  # computed at the rollout's end (end_rollout): a placeholder 0 now
             self._rollout.add(self._last_obs, self._actions, dones)
             rewards = self._zeros.copy()
         elif self.exploration is not None:  # unsupervised pre-training: the state-entropy reward of s_{t+1}

@@ -355,5 +355,39 @@ def install_if_in_rl_zoo() -> None:
         install()
 
 
+#: set to ``learned`` to have ``rl_zoo3.enjoy`` report the learned reward instead of the env's true one
+ENJOY_REWARD_VARIABLE = "SB3_SEQUEL_ENJOY_REWARD"
+
+
+def in_rl_zoo_enjoy() -> bool:
+    """Whether this process is RL Zoo's replay (``python -m rl_zoo3.enjoy`` or ``rl_zoo3 enjoy``)."""
+    main = sys.modules.get("__main__")
+    name = getattr(getattr(main, "__spec__", None), "name", "") or ""
+    argv = sys.argv or [""]
+    script = os.path.normpath(argv[0])
+    return (
+        name == "rl_zoo3.enjoy"
+        or script.endswith(os.path.join("rl_zoo3", "enjoy.py"))
+        or (os.path.basename(script) == "rl_zoo3" and len(argv) > 1 and argv[1] == "enjoy")
+    )
+
+
+def pay_true_reward_in_enjoy() -> None:
+    """Inside ``rl_zoo3.enjoy``, make every PreferenceRewardWrapper the saved config rebuilds pay the env's true
+    reward, so that its "Episode Reward" is the true return (``SB3_SEQUEL_ENJOY_REWARD=learned``: the learned one),
+    and say so once."""
+    if not in_rl_zoo_enjoy():
+        return
+    choice = os.environ.get(ENJOY_REWARD_VARIABLE, "true")
+    if choice not in ("true", "learned"):
+        raise ValueError(f"{ENJOY_REWARD_VARIABLE} must be 'true' or 'learned', got {choice!r}")
+    PreferenceRewardWrapper.default_pay = choice
+    which = "the environment's true reward" if choice == "true" else "the learned reward"
+    other = "learned" if choice == "true" else "true"
+    print(f"sb3-sequel: the episode rewards below are {which} ({ENJOY_REWARD_VARIABLE}={other} for the {other} one)",
+          file=sys.stderr, flush=True)  # fmt: skip
+
+
 register_envs()
 install_if_in_rl_zoo()
+pay_true_reward_in_enjoy()

@@ -169,7 +169,9 @@ def test_a_teacher_answering_something_else_than_labels_is_named(teacher, messag
     cb = PreferenceCallback(teacher, max_feedback=20, queries_per_session=10, save_path=tmp_path, **SMALL)
     with pytest.raises(ValueError, match=message):
         model.learn(256, callback=cb)
-    assert not os.path.exists(tmp_path / "preferences.npz")  # nothing was stored from it
+    # nothing was stored from it: the run's D_l on disk is the empty one of the checkpoint written before its first
+    # question
+    assert len(PreferenceDataset.load(tmp_path / "preferences")) == 0
 
 
 def test_a_fresh_run_refuses_a_save_path_that_holds_answers(tmp_path):

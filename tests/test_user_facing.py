@@ -37,3 +37,43 @@ def test_tensorboard_gets_every_session_at_its_own_timestep_the_last_one_too(bac
     labels = _scalars(tmp_path / "tb", "preference/labels_used")
     assert labels == [(int(h["timesteps"]), float(h["labels_used"])) for h in cb.history]
     assert [v for _, v in labels] == [20.0, 40.0, 60.0, 80.0, 100.0]
+
+
+def test_the_printed_replay_command_runs_headless_and_reports_the_true_return(tmp_path):
+    env = {**os.environ, "MUJOCO_GL": "osmesa"}
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    train = subprocess.run(
+        [sys.executable, "-m", "sb3_sequel.cli", "train", "--env", "InvertedPendulum-v5", "--method", "pref", "-n",
+         "8192", "--no-progress", "--conf-file", os.path.join(os.path.dirname(__file__), "..", "hyperparams",
+         "ppo_fast.yml"), "-f", str(tmp_path), "--pref", "feedback_freq:2048", "eval_queries:50"],
+        capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    assert train.returncode == 0, train.stderr[-3000:]
+    replay = re.search(r"replay it: (python -m rl_zoo3\.enjoy .*)", train.stdout).group(1)
+    assert replay.endswith("--no-render")  # no display here
+    argv = [sys.executable, *replay.split()[1:], "-n", "600"]
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "the episode rewards below are the environment's true reward" in out.stderr
+    # InvertedPendulum-v5 pays 1 per step but 0 for the step that ends it: the true return is the length minus one
+    pairs = re.findall(r"Episode Reward: ([-\d.]+)\s+Episode Length (\d+)", out.stdout)
+    assert pairs and all(float(r) == float(n) - 1 for r, n in pairs), out.stdout[-2000:]
+    learned = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=tmp_path,
+                             env={**env, "SB3_SEQUEL_ENJOY_REWARD": "learned"})  # fmt: skip
+    pairs = re.findall(r"Episode Reward: ([-\d.]+)\s+Episode Length (\d+)", learned.stdout)
+    assert pairs and any(float(r) != float(n) - 1 for r, n in pairs)
+
+
+def test_a_wrapper_that_pays_the_true_reward_passes_it_through_and_refuses_training(tmp_path):
+    import numpy as np
+
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), pay="true")
+    env.reset()
+    _, reward, _, info = env.step(np.zeros((1, 1), dtype=np.float32))
+    assert reward[0] == pytest.approx(info[0]["true_reward"]) and reward[0] != 0.0
+    with pytest.raises(ValueError, match="pay must be one of"):
+        PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), pay="both")
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64)
+    with pytest.raises(ValueError, match="pays pay='true'"):
+        model.learn(64, callback=PreferenceCallback(save_path=tmp_path, **SMALL))
