@@ -132,8 +132,9 @@ class Slowloris:
 
 def _row(name: str, kind: str, times: list[float]) -> dict:
     ms = np.asarray(times) * 1000
-    return {"request": name, "connection": kind, "n": len(ms), "p50_ms": round(float(np.percentile(ms, 50)), 2),
-            "p99_ms": round(float(np.percentile(ms, 99)), 2), "requests_per_s": round(len(ms) / (ms.sum() / 1000), 1)}  # fmt: skip
+    p50, p99 = (round(float(np.percentile(ms, q)), 2) for q in (50, 99))
+    return {"request": name, "connection": kind, "n": len(ms), "p50_ms": p50, "p99_ms": p99,
+            "requests_per_s": round(len(ms) / (ms.sum() / 1000), 1)}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,9 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, max(soft, args.slow + 256)), hard))
     rows, slow_connects = [], 0
     with tempfile.TemporaryDirectory() as root:
-        server = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--serve", root, "--requests",
-                                   str(args.requests), "--clients", str(args.clients), "--nofile", str(args.nofile)],
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        argv = [sys.executable, os.path.abspath(__file__), "--serve", root, "--requests", str(args.requests),
+                "--clients", str(args.clients), "--nofile", str(args.nofile)]  # fmt: skip
+        pipes = dict(stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        server = subprocess.Popen(argv, text=True, **pipes)  # type: ignore[call-overload]
         try:
             port = int(server.stdout.readline())
             queries = itertools.count()
@@ -195,8 +197,11 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["| request | connection | n | p50 ms | p99 ms | requests/s |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['request']} | {r['connection']} | {r['n']} | {r['p50_ms']} | {r['p99_ms']} | {r['requests_per_s']} |"
               for r in rows]  # fmt: skip
-    lines += ["", f"Server: open-file limit {args.nofile}; the slow clients connected {slow_connects} times (the server "
-              f"shed them); its log held {len(log_lines)} lines ({len(log)} bytes): {' / '.join(log_lines)[:300]}"]
+    lines += [
+        "",
+        f"Server: open-file limit {args.nofile}; the slow clients connected {slow_connects} times (the server "
+        f"shed them); its log held {len(log_lines)} lines ({len(log)} bytes): {' / '.join(log_lines)[:300]}",
+    ]
     write_results(args.out, "server_load", rows, "\n".join(lines))
     return 0
 

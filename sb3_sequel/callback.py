@@ -231,7 +231,10 @@ class PreferenceCallback(BaseCallback):
             self.resume_from,
             wrapper.venv,
             lambda: self.logger.get_dir() if self.logger is not None else None,
+            f"{type(self.model).__name__.lower()}-{env_id or 'env'}".replace(os.sep, "_"),
         )
+        if self.save_path is not None and self.verbose and self.save_path_arg == "auto" and self.resume_from is None:
+            print(f"[sb3-sequel] run files (reward model, answers, checkpoint): {os.path.abspath(self.save_path)}")
         if self.save_path is not None and self._run_lock is None:  # before anything is read, written or asked
             self._run_lock = runlock.acquire(self.save_path, "this run")
         if self.resume_from is None and self.save_path is not None and not self._resumed:
@@ -301,6 +304,8 @@ class PreferenceCallback(BaseCallback):
         if self._checkpoint_due:  # the agent has trained on its last rollout
             self.checkpoint()
         self.learner.teacher.close()
+        if self.save_path is not None and self.verbose:
+            print(f"[sb3-sequel] run saved in {os.path.abspath(self.save_path)}")
         if self._run_lock is not None:
             runlock.release(self._run_lock)
             self._run_lock = None
@@ -418,7 +423,7 @@ class PreferenceCallback(BaseCallback):
         keys = {f"preference/{key}": value for key, value in stats.items()}
         boards = [f for f in getattr(self.logger, "output_formats", ()) if isinstance(f, TensorBoardOutputFormat)]
         for board in boards:
-            board.write(keys, {key: None for key in keys}, int(stats.get("timesteps", self.num_timesteps)))
+            board.write(keys, {key: () for key in keys}, int(stats.get("timesteps", self.num_timesteps)))
             board.writer.flush()
         for key, value in keys.items():
             self.logger.record(key, value, exclude="tensorboard" if boards else None)

@@ -91,9 +91,7 @@ QUERY_ARRAYS = {
 }
 EXPORT_FORMATS = ("csv", "jsonl")
 #: the members a dataset's ``.npz`` may hold (render states are optional); any other is refused on load
-DATASET_MEMBERS = frozenset(
-    [f"{s}{k}" for s in ("seg0_", "seg1_") for k in (*SEGMENT_ARRAYS, "states")] + list(QUERY_ARRAYS)
-)
+DATASET_MEMBERS = frozenset([f"{s}{k}" for s in ("seg0_", "seg1_") for k in (*SEGMENT_ARRAYS, "states")] + list(QUERY_ARRAYS))
 
 
 def dataset_base(path: str | os.PathLike) -> str:

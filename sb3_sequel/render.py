@@ -77,6 +77,9 @@ def configure_headless_gl() -> str:
     else:
         backend = "osmesa"
     os.environ["MUJOCO_GL"] = backend
+    from sb3_sequel.headless import preload_triton
+
+    preload_triton()  # before MuJoCo loads Mesa (sb3_sequel.headless)
     return backend
 
 

@@ -7,13 +7,15 @@ with more answers or a later progress than this process holds is another process
 restore, and is the only copy of its labels.
 
 Where a run writes (``save_path="auto"``) is found here too: next to the Monitor files of the training env (RL Zoo's
-run directory), else in the logger's folder, else in ``./runs/preference-<time>``.
+run directory), else in the logger's folder when one was chosen (``tensorboard_log``, ``SB3_LOGDIR``), else in
+``./runs/<algo>-<env>-<time>/`` (SB3's own temporary logger folder is nowhere a user looks).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import tempfile
 import time
 import warnings
 from collections.abc import Callable
@@ -233,14 +235,26 @@ def monitor_dir(venv: Any) -> str | None:
     return None
 
 
+def sb3_temporary_dir(folder: str | None) -> bool:
+    """Whether ``folder`` is the logger folder SB3 makes up when nobody chose one (``SB3-<time>`` in the system's
+    temporary folder: no ``tensorboard_log``, no ``SB3_LOGDIR``), where nobody would look for a run's files."""
+    if not folder or os.environ.get("SB3_LOGDIR"):
+        return False
+    parent, name = os.path.split(os.path.normpath(folder))
+    return name.startswith("SB3-") and os.path.realpath(parent) == os.path.realpath(tempfile.gettempdir())
+
+
 def resolve_save_path(
-    setting: str | None, resume_from: str | None, venv: Any, logger_dir: Callable[[], str | None]
+    setting: str | None, resume_from: str | None, venv: Any, logger_dir: Callable[[], str | None], name: str = "preference"
 ) -> str | None:
     """The run directory a ``save_path`` setting names (``"auto"``: see the module docstring; None: none).
 
     :param resume_from: the run a callback continues (``"auto"`` is that run's directory)
     :param venv: the VecEnv below the PreferenceRewardWrapper, whose Monitor files may name the run directory
-    :param logger_dir: gives the SB3 logger's folder (None: no logger), asked only when the Monitor files name none
+    :param logger_dir: gives the SB3 logger's folder (None: no logger), asked only when the Monitor files name none;
+        SB3's own temporary folder does not count (:func:`sb3_temporary_dir`)
+    :param name: the run's name in ``./runs/<name>-<time>`` (e.g. ``ppo-Pendulum-v1``), where nothing else names a
+        folder
     """
     if setting is None:
         return None
@@ -248,7 +262,10 @@ def resolve_save_path(
         return os.fspath(setting)
     if resume_from is not None:
         return resume_from
-    folder = monitor_dir(venv) or logger_dir()
+    folder = monitor_dir(venv)
+    if not folder:
+        folder = logger_dir()
+        folder = None if sb3_temporary_dir(folder) else folder
     if folder:
         return os.path.join(folder, "preference")
-    return os.path.join("runs", time.strftime("preference-%Y%m%d-%H%M%S"))
+    return os.path.join("runs", f"{name}-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -10,6 +10,7 @@ process that no longer runs is taken over with a message. Inside one process the
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import os
@@ -95,10 +96,8 @@ def release(key: str) -> None:
         entry[1] -= 1
         if entry[1] <= 0:
             del _held[key]
-            try:
+            with contextlib.suppress(OSError):
                 os.ftruncate(entry[0], 0)  # a pid left in the file says its holder was killed
-            except OSError:
-                pass
             fcntl.flock(entry[0], fcntl.LOCK_UN)
             os.close(entry[0])
 

@@ -219,11 +219,12 @@ def checked_npz(path: str | os.PathLike, allowed: Iterable[str] | None = None) -
             try:
                 with archive.open(info) as f:
                     version = np.lib.format.read_magic(f)
-                    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-                    shape, _, dtype = read_header(f)
+                    fmt = np.lib.format
+                    shape, _, dtype = (fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0)(f)
                     header = f.tell()
             except Exception as exc:  # a damaged header: zipfile, zlib and numpy raise many types
-                raise ValueError(f"{path}: member {info.filename!r} is not a .npy array (truncated or corrupted: {exc})") from None
+                why = f"is not a .npy array (truncated or corrupted: {exc})"
+                raise ValueError(f"{path}: member {info.filename!r} {why}") from None
             if dtype.hasobject:
                 raise ValueError(f"{path}: member {info.filename!r} holds Python objects; refusing to read it")
             expected = header + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize

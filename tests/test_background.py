@@ -89,7 +89,8 @@ def test_a_failure_in_the_worker_is_raised_at_the_join_with_its_traceback_and_th
 
         cb.learner.synthesize = broken  # the worker is a fork: it has the broken method too
 
-    with pytest.raises(RuntimeError, match=r"reward training of session \d+ failed \(.*\); the preference data on disk is complete") as info:
+    failed = r"reward training of session \d+ failed \(.*\); the preference data on disk is complete"
+    with pytest.raises(RuntimeError, match=failed) as info:
         learn("process", "sequel", save_path=tmp_path, before_learn=break_synthesis)
     cause = info.value.__cause__
     assert type(cause).__name__ == "WorkerError"

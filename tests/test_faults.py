@@ -107,7 +107,9 @@ def test_a_stopped_worker_is_reported_and_ctrl_c_ends_the_run(tmp_path):
             os.kill(worker, signal.SIGKILL)
 
 
-HOLDER = "import sys, time; from sb3_sequel import runlock; runlock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(60)"
+HOLDER = (
+    "import sys, time; from sb3_sequel import runlock; runlock.acquire(sys.argv[1]); print('held', flush=True); time.sleep(60)"
+)
 
 
 def test_a_second_process_is_refused_at_once_with_the_holder_s_pid_before_any_query(tmp_path):
@@ -354,8 +356,8 @@ def _write_protected(monkeypatch):
 @pytest.mark.parametrize(
     "fault, expected",
     [
-        (_fail_second_session, "reward training of session 1 failed (FloatingPointError: planted failure in the reward training)"),
-        (_disk_full, "No space left on device (" ),
+        (_fail_second_session, "reward training of session 1 failed (FloatingPointError: planted failure in the reward"),
+        (_disk_full, "No space left on device ("),
         (_write_protected, "Permission denied ("),
     ],
     ids=["worker", "disk-full", "write-protected"],
@@ -374,7 +376,8 @@ def test_machine_faults_are_one_line_naming_the_file_or_session_and_the_tracebac
     if expected.startswith(("No space", "Permission")):
         assert str(tmp_path / "logs") in last  # the file is named
     log = last.rsplit("the traceback is in ", 1)[1].rstrip(")")
-    assert os.path.isfile(log) and "Traceback" in open(log).read()
+    with open(log) as f:
+        assert "Traceback" in f.read()
 
 
 def _served(tmp_path, **limits):
@@ -424,9 +427,10 @@ def test_slow_and_unauthenticated_clients_are_shed_and_a_labeler_is_served(tmp_p
         for s in slow:
             s.settimeout(5)
             try:
-                assert s.recv(1) == b""
+                closed = s.recv(1) == b""
             except ConnectionResetError:
-                pass
+                closed = True
+            assert closed
         assert sorted(store.sessions[0].answers) == [0, 1, 2, 3]
     finally:
         for s in slow:

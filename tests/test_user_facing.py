@@ -77,3 +77,42 @@ def test_a_wrapper_that_pays_the_true_reward_passes_it_through_and_refuses_train
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=64)
     with pytest.raises(ValueError, match="pays pay='true'"):
         model.learn(64, callback=PreferenceCallback(save_path=tmp_path, **SMALL))
+
+
+FAKE_TRITON = "import sys; assert 'mujoco' not in sys.modules, 'triton imported after MuJoCo'; sys.triton_first = True\n"
+
+
+@pytest.mark.parametrize("gl", ["osmesa", "egl", "glfw"])
+def test_import_sb3_sequel_imports_triton_before_mujoco_loads_mesa(gl, tmp_path):
+    # a stand-in for the CUDA build's triton that fails if MuJoCo came first (the real one segfaults then)
+    (tmp_path / "triton").mkdir()
+    (tmp_path / "triton" / "__init__.py").write_text(FAKE_TRITON)
+    code = "import sys, sb3_sequel, mujoco; print('triton' in sys.modules)"
+    env = {**os.environ, "MUJOCO_GL": gl, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == ("True" if gl in ("osmesa", "egl") else "False")
+
+
+def test_mujoco_imported_before_sb3_sequel_is_warned_about(tmp_path):
+    (tmp_path / "triton").mkdir()
+    (tmp_path / "triton" / "__init__.py").write_text(FAKE_TRITON)
+    code = "import mujoco, sb3_sequel"
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0 and "MuJoCo was imported with MUJOCO_GL=osmesa before triton" in out.stderr
+
+
+def test_a_python_run_without_save_path_goes_to_runs_and_says_where(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+    model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+    cb = PreferenceCallback(max_feedback=20, queries_per_session=20, feedback_freq=256, **{**SMALL, "verbose": 1})
+    model.learn(512, callback=cb)
+    assert os.path.dirname(cb.save_path) == "runs"
+    assert re.fullmatch(r"ppo-Pendulum-v1-\d{8}-\d{6}", os.path.basename(cb.save_path))
+    assert (tmp_path / cb.save_path / "preferences.npz").is_file() and (tmp_path / cb.save_path / "reward_model.pt").is_file()
+    out = capsys.readouterr().out
+    where = str(tmp_path / cb.save_path)
+    assert f"run files (reward model, answers, checkpoint): {where}" in out and f"run saved in {where}" in out

@@ -194,7 +194,8 @@ def _open_for_append(path: Path) -> int:
         fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
     except OSError as exc:
         if exc.errno == errno.ELOOP:
-            raise AnswerRejected(500, "the session's answer file is a symbolic link; answers are not written through it") from None
+            why = "the session's answer file is a symbolic link; answers are not written through it"
+            raise AnswerRejected(500, why) from None
         raise
     if os.fstat(fd).st_size > 0:
         with open(path, "rb") as f:
