@@ -442,10 +442,10 @@ class PreferenceCallback(BaseCallback):
         return {**self.learner.progress(), "next_session_at": self.next_session_at, "num_timesteps": self.num_timesteps,
                 "history": self.history, "recoveries": self.recoveries}  # fmt: skip
 
-    def _save_dataset(self) -> None:
+    def _save_dataset(self, empty_holdout: bool = False) -> None:
         learner = self.learner
         if self.save_path is not None and learner.dataset is not None and not self._restore_pending:
-            rundir.write_answers(self.save_path, learner.dataset, learner.holdout, self._progress())
+            rundir.write_answers(self.save_path, learner.dataset, learner.holdout, self._progress(), empty_holdout)
 
     def save(self, path: str | os.PathLike | None = None) -> str | None:
         """Write reward model, VAE, preference data and progress into the run directory (:mod:`sb3_sequel.rundir`).
@@ -471,7 +471,12 @@ class PreferenceCallback(BaseCallback):
             return None
         self._checkpointed_at, self._checkpoint_due = self.num_timesteps, False
         if not os.path.exists(os.path.join(self.save_path, "preferences.json")):
-            self._save_dataset()  # before the first session (pre-training): the empty D_l a resume reads
+            # before the first session: the empty D_l a resume reads, naming the teacher already, so that a kill
+            # between the first session's .npz and .json leaves a newer .npz the .json vouches for (loaded, not refused)
+            for data in (self.learner.dataset, self.learner.holdout):
+                if data is not None and not len(data) and not data.teachers:
+                    data.teachers.append(self.learner.teacher.name)
+            self._save_dataset(empty_holdout=True)
         progress = self._progress()
         state = {"config": self.config.to_dict(), "progress": progress, **self.learner.state()}
         extra = {key: progress[key] for key in ("labels_used", "num_timesteps", "sessions")}

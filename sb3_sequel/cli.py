@@ -417,6 +417,10 @@ def train(args: argparse.Namespace) -> int:
             print(f"sb3-sequel: queries_per_session lowered to the budget, {budget['max_feedback']}")
         items.append(f"{zoo.PREFERENCE_KEY}:{overrides!r}")
         entry[zoo.PREFERENCE_KEY] = overrides
+        n_timesteps = args.n_timesteps if args.n_timesteps is not None else entry.get("n_timesteps")
+        note = schedule_note({**budget, **overrides}, n_timesteps)
+        if note:
+            print(f"sb3-sequel: warning: {note}")
     try:  # the same checks rl_zoo3.train will make, before its slow start
         zoo.resolve_hyperparams(entry, seed=args.seed, where=where, env_id=args.env)
     except zoo.PreferenceConfigError as exc:
@@ -453,6 +457,32 @@ def train(args: argparse.Namespace) -> int:
     _print_summary(run_dir, time.perf_counter() - started)
     _print_run(run_dir, args.algo, args.env, args.log_folder, gym_packages)
     return 0
+
+
+def schedule_note(settings: dict[str, Any], n_timesteps: Any) -> str | None:
+    """A warning for a run too short for its feedback schedule (``-n`` below what the sessions need to spend the label
+    budget), naming the ``--pref feedback_freq:N`` that spends it; None when the schedule fits.
+
+    The schedule is not scaled by itself: ``feedback_freq`` is a setting of the method (the paper's 20,000), and a
+    run that silently changed it would not be the run its YAML describes.
+    """
+    try:
+        n = int(float(n_timesteps))
+        freq, per, budget = (int(settings[k]) for k in ("feedback_freq", "queries_per_session", "max_feedback"))
+    except (TypeError, ValueError, KeyError):
+        return None
+    if n <= 0 or freq <= 0 or per <= 0:
+        return None
+    sessions = 1 + max(0, (n - 1) // freq)  # the first one as soon as enough segments exist, then one every freq
+    needed = -(-budget // per)
+    if sessions >= needed:
+        return None
+    fit = max(1, n // (needed + 1))
+    return (
+        f"-n {n} leaves room for {sessions} feedback session(s) every {freq} timesteps: {min(budget, sessions * per)} "
+        f"of the {budget} labels will be asked; to spend them all, add --pref feedback_freq:{fit} ({needed} sessions "
+        f"of {per} queries)"
+    )
 
 
 #: rl_zoo3.train's options that ``train`` sets itself, each mapped to train's own option: after ``--`` they would
@@ -520,7 +550,7 @@ def resume(args: argparse.Namespace) -> int:
     from sb3_sequel import runlock, zoo_manager
 
     try:  # before RL Zoo writes anything: a second process on the run is refused here, at once
-        lock = runlock.acquire(plan.preference_dir or plan.run_dir, "the resume")
+        lock = runlock.acquire(getattr(plan, "preference_dir", None) or plan.run_dir, "the resume")
     except (runlock.RunDirectoryLocked, ValueError) as exc:
         raise CLIError(str(exc)) from None
     print(f"sb3-sequel: resuming {plan.run_dir} at {plan.done} of {plan.n_timesteps} timesteps")

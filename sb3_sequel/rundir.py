@@ -50,13 +50,18 @@ def write_progress(folder: str, progress: dict[str, Any]) -> None:
 
 
 def write_answers(
-    folder: str, dataset: PreferenceDataset, holdout: PreferenceDataset | None, progress: dict[str, Any]
+    folder: str,
+    dataset: PreferenceDataset,
+    holdout: PreferenceDataset | None,
+    progress: dict[str, Any],
+    empty_holdout: bool = False,
 ) -> list[str]:
     """Write D_l, the held-out answers and progress into ``folder``, never over a fuller version of one of them;
-    returns the names of the files kept."""
+    returns the names of the files kept. An empty held-out set is written only with ``empty_holdout`` (the files
+    written before a run's first question)."""
     kept = []
     for name, data in (("preferences", dataset), ("holdout", holdout)):
-        if data is None or (name == "holdout" and not len(data)):
+        if data is None or (name == "holdout" and not len(data) and not empty_holdout):
             continue
         base = os.path.join(folder, name)
         if stored_queries(base) > len(data):

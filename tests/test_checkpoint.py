@@ -57,7 +57,8 @@ def test_load_agent_says_when_it_falls_back_to_the_previous_generation(sac_run, 
         f.write(b"\0" * 16)  # the newest generation's agent is damaged
     agent = load_agent(copy, SAC, _base_env(), device="cpu")
     out = capsys.readouterr().out
-    assert out.startswith("sb3-sequel: generation 1 of ") and out.rstrip().endswith("using generation 0")
+    # (generation 0 was written before the first question)
+    assert out.startswith("sb3-sequel: generation 2 of ") and out.rstrip().endswith("using generation 1")
     assert agent.num_timesteps < manifest["num_timesteps"]
 
 
@@ -482,7 +483,7 @@ def test_checkpoints_go_on_after_the_budget_is_spent_every_checkpoint_freq_steps
     model.learn(1280, callback=cb)
     assert [h["timesteps"] for h in cb.history] == [256]
     expected = {None: [256, 768, 1280], 256: [256, 512, 768, 1024, 1280], 0: [256]}[freq]
-    assert written == expected
+    assert written == [256, *expected]  # the first: before the session's first question (no answer is ever stranded)
     manifest = read_manifest(str(run / "checkpoint"))
     assert manifest["num_timesteps"] == last_at and manifest["sessions"] == 1
     resumed = load_agent(run, PPO, _base_env())

@@ -470,8 +470,11 @@ def test_a_kill_at_any_rename_of_a_run_never_loses_or_silently_drops_a_completel
     # end of training, which saves once more first)
     session = [*data_write, "after reward_model.pt", *data_write]
     checkpoint = [[f"after checkpoint/{n}" for n in (f"state-{k:06d}.pt", f"agent-{k:06d}.zip", "manifest.json")]
-                  for k in (0, 1)]  # fmt: skip
-    expected = [*session, *checkpoint[0], *session, "after reward_model.pt", *data_write, *checkpoint[1]]
+                  for k in (0, 1, 2)]  # fmt: skip
+    # before the first question: the empty D_l and a checkpoint (generation 0) that a resume starts from
+    first = list(data_write)
+    expected = [*first, *checkpoint[0], *session, *checkpoint[1], *session, "after reward_model.pt", *data_write,
+                *checkpoint[2]]  # fmt: skip
     assert [label for label, _ in taken] == expected
 
     outcomes = []
@@ -513,11 +516,19 @@ def test_a_kill_at_any_rename_of_a_run_never_loses_or_silently_drops_a_completel
             _assert_holds(kept, on_disk)
             assert len(kept) >= len(done[stem]["labels"]), where
         outcomes.append(f"loaded {len(restored.dataset)}+{len(restored.holdout)}" + "".join(f" ({t} torn)" for t in torn))
-    # until the first checkpoint nothing can be resumed; from then on a copy holds every answer of the last completed
-    # saves, and those of a save killed between a dataset's npz and its json (the npz is written first)
-    first, later = ["no checkpoint"] * 23 + ["loaded 6+2"] * 2, ["loaded 12+4"] * (len(taken) - 31)
-    torn = ["loaded 12+2 (preferences torn)"] * 2 + ["loaded 12+2"] * 2 + ["loaded 12+4 (holdout torn)"] * 2
-    assert outcomes == first + torn + later
+
+    # until the checkpoint written before the first question nothing can be resumed; from then on a copy holds every
+    # answer of the last completed saves, and those of a save killed between a dataset's npz and its json (the npz
+    # is written first): in the first session too, since the empty files written with that checkpoint name the
+    # teacher (a newer npz is loaded, not refused)
+    def session(before, labeled, held):
+        return ([f"loaded {labeled}+{before} (preferences torn)"] * 2 + [f"loaded {labeled}+{before}"] * 2
+                + [f"loaded {labeled}+{held} (holdout torn)"] * 2)  # fmt: skip
+
+    first = ["no checkpoint"] * 12 + ["loaded 0+0"] * 2 + session(0, 6, 2)
+    middle = ["loaded 6+2"] * 18  # session 1's saves after its training, its checkpoint, session 2's first writes
+    later = ["loaded 12+4"] * (len(taken) - len(first) - len(middle) - 6)
+    assert outcomes == first + middle + session(2, 12, 4) + later
 
 
 def test_a_session_that_fails_in_its_augmentation_has_already_written_its_answers(tmp_path, monkeypatch):
@@ -598,8 +609,8 @@ def test_a_kill_in_the_first_save_of_held_out_answers_leaves_a_run_that_resumes_
     # holdout's .npz and its .json: the resumed run used to refuse its next save of held-out answers for good
     run, real_replace = tmp_path / "run", os.replace
 
-    def killed_at_holdout_json(src, dst):
-        if os.path.basename(dst) == "holdout.json":
+    def killed_at_holdout_json(src, dst):  # the first save that holds held-out answers, not the empty one before
+        if os.path.basename(dst) == "holdout.json" and len(_arrays(run / "holdout.npz")["labels"]):
             raise KeyboardInterrupt
         return real_replace(src, dst)
 
@@ -607,14 +618,16 @@ def test_a_kill_in_the_first_save_of_held_out_answers_leaves_a_run_that_resumes_
     with pytest.raises(KeyboardInterrupt):
         _pendulum_agent().learn(512, callback=_small_callback(str(run), pretrain_steps=256, checkpoint_freq=128))
     monkeypatch.undo()
-    assert read_manifest(str(run / "checkpoint"))["num_timesteps"] == 128 and not (run / "holdout.json").exists()
-    lone = (run / "holdout.npz").read_bytes()
+    assert read_manifest(str(run / "checkpoint"))["num_timesteps"] == 128 and _json_count(run / "holdout.json") == 0
+    lone = _arrays(run / "holdout.npz")
     venv = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
     model, callback = load_agent(run, PPO, venv, device="cpu"), PreferenceCallback.load(run)
-    with pytest.warns(UserWarning, match=r"holdout.npz had no holdout.json .* moved to .*holdout.interrupted-"):
-        model.learn(512 - model.num_timesteps, callback=callback, reset_num_timesteps=False)
-    aside = list(run.glob("holdout.interrupted-*.npz"))
-    assert len(aside) == 1 and aside[0].read_bytes() == lone  # its answers kept, not deleted
+    # the empty holdout.json written with the checkpoint before the first question vouches for the newer .npz: it is
+    # loaded, its answers kept, and the next save rewrites both halves
+    assert len(lone["labels"]) > 0
+    model.learn(512 - model.num_timesteps, callback=callback, reset_num_timesteps=False)
+    assert not list(run.glob("holdout.interrupted-*.npz"))
+    np.testing.assert_array_equal(callback.holdout.arrays()["labels"][: len(lone["labels"])], lone["labels"])
     assert callback.labels_used == 16 and len(callback.holdout) > 0
     assert _json_count(run / "holdout.json") == len(_arrays(run / "holdout.npz")["labels"]) == len(callback.holdout)
 
@@ -631,6 +644,14 @@ FAILED_WRITES = {
 }
 
 
+def _sessions_checkpointed(run):
+    """The sessions the run's last checkpoint holds (-1: none yet; 0: the one written before the first question)."""
+    try:
+        return int(json.loads((run / "checkpoint" / "manifest.json").read_text())["sessions"])
+    except FileNotFoundError:
+        return -1
+
+
 @pytest.mark.parametrize("failing", list(FAILED_WRITES))
 def test_a_data_write_that_fails_in_a_session_keeps_every_answer_on_disk_and_the_run_loads_all_of_them(
     failing, tmp_path, monkeypatch
@@ -641,7 +662,7 @@ def test_a_data_write_that_fails_in_a_session_keeps_every_answer_on_disk_and_the
 
     def replace(src, dst):
         name = os.path.relpath(dst, run)
-        if name in DATA_FILES and (run / "checkpoint" / "manifest.json").exists():  # session 2's answers
+        if name in DATA_FILES and _sessions_checkpointed(run) >= 1:  # session 2's answers
             if not before:
                 before.update({n: (run / n).read_bytes() for n in DATA_FILES})
                 earlier.update({stem: _arrays(run / f"{stem}.npz") for stem in DATA})

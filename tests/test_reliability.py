@@ -191,7 +191,8 @@ def stopped_run(tmp_path_factory):
     run = folder / "logs" / "ppo" / "Pendulum-v1_1"
     os.unlink(run / "Pendulum-v1.zip")
     manifest = read_manifest(str(run / "preference" / "checkpoint"))
-    assert manifest["generation"] == 1 and manifest["previous"]["generation"] == 0
+    # generation 0 was written before the first question, 1 and 2 after the two sessions
+    assert manifest["generation"] == 2 and manifest["previous"]["generation"] == 1
     return run
 
 
@@ -279,11 +280,11 @@ def _drop_files(m):
 
 CASES = {
     # the newest generation damaged: resume falls back to the previous one and says so
-    "state truncated": (_newest("state", _truncate), "using generation 0"),
-    "state deleted": (_newest("state", os.unlink), "using generation 0"),
-    "vae bytes flipped": (_newest("vae", _flip), "using generation 0"),
-    "agent truncated": (_newest("agent", _truncate), "using generation 0"),
-    "vecnormalize truncated": (_newest("vecnormalize", _truncate), "using generation 0"),
+    "state truncated": (_newest("state", _truncate), "using generation 1"),
+    "state deleted": (_newest("state", os.unlink), "using generation 1"),
+    "vae bytes flipped": (_newest("vae", _flip), "using generation 1"),
+    "agent truncated": (_newest("agent", _truncate), "using generation 1"),
+    "vecnormalize truncated": (_newest("vecnormalize", _truncate), "using generation 1"),
     # both generations damaged, or a file outside the checkpoint: refused, naming the file
     "state truncated twice": (_both("state", _truncate), "does not match its checksum"),
     "vae flipped twice": (_both("vae", _flip), "does not match its checksum"),

@@ -116,3 +116,15 @@ def test_a_python_run_without_save_path_goes_to_runs_and_says_where(tmp_path, mo
     out = capsys.readouterr().out
     where = str(tmp_path / cb.save_path)
     assert f"run files (reward model, answers, checkpoint): {where}" in out and f"run saved in {where}" in out
+
+
+def test_a_run_too_short_for_its_schedule_is_warned_with_the_setting_that_fits():
+    from sb3_sequel.cli import schedule_note
+
+    settings = dict(feedback_freq=20_000, queries_per_session=50, max_feedback=1000)
+    note = schedule_note(settings, 10_000)
+    assert note is not None and "1 feedback session(s)" in note and "50 of the 1000 labels" in note
+    fit = int(re.search(r"--pref feedback_freq:(\d+)", note).group(1))
+    assert schedule_note({**settings, "feedback_freq": fit}, 10_000) is None  # the suggestion spends the budget
+    assert schedule_note(settings, 1_000_000) is None  # the paper's schedule at the paper's budget fits
+    assert schedule_note(settings, "not a number") is None

@@ -74,8 +74,8 @@ def expected_schedule(n_timesteps, rollout, stored=50, max_feedback=25, per_sess
     return sessions
 
 
-def run(args, cwd, timeout=300):
-    env = {**os.environ, "MUJOCO_GL": "osmesa"}
+def run(args, cwd, timeout=300, **env_vars):
+    env = {**os.environ, "MUJOCO_GL": "osmesa", **env_vars}
     return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
@@ -302,14 +302,19 @@ def test_rl_zoo_train_writes_agent_and_preference_data_into_the_run_directory(pp
 
 def test_rl_zoo_enjoy_rebuilds_the_wrapper_with_the_saved_reward_model(ppo_run):
     tmp, _ = ppo_run
-    result = run(["-m", "rl_zoo3.enjoy", "--algo", "ppo", "--env", "Pendulum-v1", "-f", "logs", "--no-render", "-n", "410",
-                  "--num-threads", "1", "--gym-packages", "sb3_sequel.zoo"], tmp)  # fmt: skip
+    enjoy = ["-m", "rl_zoo3.enjoy", "--algo", "ppo", "--env", "Pendulum-v1", "-f", "logs", "--no-render", "-n", "410",
+             "--num-threads", "1", "--gym-packages", "sb3_sequel.zoo"]  # fmt: skip
+    result = run(enjoy, tmp, SB3_SEQUEL_ENJOY_REWARD="learned")
     assert result.returncode == 0, result.stderr[-3000:]
     returns = [float(x) for x in re.findall(r"Episode Reward: (-?[\d.]+)", result.stdout)]
     assert len(returns) == 2
     # With a learned reward in (-1, 1) per step the 200-step returns are non-zero and bounded; a wrapper without the
     # reward model would pay exactly 0 and Pendulum's own reward is far below -200.
     assert all(r != 0.0 and abs(r) <= 400 for r in returns)
+    # by default enjoy reports the true return (Pendulum's: far below -200)
+    true = run(enjoy, tmp)
+    assert true.returncode == 0 and "the episode rewards below are the environment's true reward" in true.stderr
+    assert all(float(x) < -200 for x in re.findall(r"Episode Reward: (-?[\d.]+)", true.stdout))
 
 
 def test_rl_zoo_train_sac_relabels_the_replay_buffer(tmp_path):
