@@ -36,6 +36,7 @@ from sb3_sequel.schedule import BackgroundTraining, Schedule, Stage, resolve_wor
 from sb3_sequel.segments import SegmentRecorder, Segments
 from sb3_sequel.session import Session
 from sb3_sequel.teachers import Teacher
+from sb3_sequel.utils import named_settings
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
 #: the learner's attributes that are the callback's too (``callback.dataset`` is ``callback.learner.dataset``)
@@ -100,6 +101,7 @@ class PreferenceCallback(BaseCallback):
     :param resume_from: a run directory whose checkpoint this callback continues (see :meth:`load`)
     """
 
+    @named_settings
     def __init__(
         self,
         teacher: Teacher | str | dict[str, Any] | None = None,

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import difflib
 import importlib
 import importlib.util
@@ -110,6 +111,16 @@ def our_conf_file(algo: str) -> str | None:
         if path.is_file():
             return str(path)
     return None
+
+
+def check_algo(algo: str) -> None:
+    """Refuse an ``--algo`` RL Zoo does not know, naming the closest one and the known ones."""
+    from rl_zoo3.utils import ALGOS
+
+    if algo not in ALGOS:
+        close = difflib.get_close_matches(algo, list(ALGOS), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise CLIError(f"unknown algorithm --algo {algo!r}{hint}; RL Zoo knows {', '.join(sorted(ALGOS))}")
 
 
 def default_conf_file(algo: str) -> str:
@@ -220,7 +231,9 @@ def _print_summary(run_dir: str, seconds: float) -> None:
     minutes, secs = divmod(int(round(seconds)), 60)
     print(f"sb3-sequel: finished in {minutes} min {secs:02d} s")
     if summary["labels_used"] is not None:
-        print(f"  labels used:     {summary['labels_used']} of {summary['max_feedback']}, in {summary['sessions']} sessions")
+        sessions = summary["sessions"]
+        print(f"  labels used:     {summary['labels_used']} of {summary['max_feedback']}, in {sessions} "
+              f"session{'' if sessions == 1 else 's'}")  # fmt: skip
     if summary["final_return"] is not None:
         n, window = summary["final_episodes"], min(20, summary["episodes"])
         print(
@@ -342,10 +355,8 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
 @command("train", help="train an agent from preferences (or the true reward) with RL Zoo", arguments=_train_arguments)
 def train(args: argparse.Namespace) -> int:
     """Resolve method, teacher and budget into RL Zoo ``--hyperparams`` and run ``rl_zoo3.train``."""
-    from sb3_sequel import zoo
-    from sb3_sequel.config import PreferenceConfig
-    from sb3_sequel.run_checkpoint import DEFAULT_CHECKPOINT_FREQ, RunCheckpoint
-
+    if importlib.util.find_spec("rl_zoo3") is None:
+        raise CLIError("train runs RL Zoo, and rl_zoo3 is not installed: pip install 'sb3-sequel[zoo]'")
     if args.resume is not None:
         return resume(args)
     if args.env is None:
@@ -353,15 +364,42 @@ def train(args: argparse.Namespace) -> int:
     for name, default in RUN_SETTINGS.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
+    check_algo(args.algo)
     gym_packages = _gym_packages(args.env, args.gym_packages or ())
+    written_dir = os.path.join(args.log_folder, "hyperparams")
+    existed = set(os.listdir(written_dir)) if os.path.isdir(written_dir) else None
     conf_file, entry = _resolve_entry(args)
+    written = os.path.dirname(os.path.abspath(conf_file)) == os.path.abspath(written_dir) and (
+        existed is None or os.path.basename(conf_file) not in existed
+    )
+    try:
+        return _train_entry(args, conf_file, entry, gym_packages, written)
+    except CLIError:
+        if written:  # a file this command wrote for a run that never started: not left behind
+            with contextlib.suppress(OSError):
+                os.unlink(conf_file)
+                if existed is None:
+                    os.rmdir(written_dir)
+        raise
+
+
+def _train_entry(
+    args: argparse.Namespace, conf_file: str, entry: dict[str, Any], gym_packages: list[str], written: bool
+) -> int:
+    """The part of ``train`` after its entry was found: check the settings and run RL Zoo."""
+    from sb3_sequel import zoo
+    from sb3_sequel.config import PreferenceConfig
+    from sb3_sequel.run_checkpoint import DEFAULT_CHECKPOINT_FREQ, RunCheckpoint
+
     for item in args.hyperparams or ():
         if item.partition(":")[0] in ("callback", "vec_env_wrapper", zoo.PREFERENCE_KEY):
             raise CLIError(
                 f"--hyperparams {item.partition(':')[0]} is set by --method; change preference settings with --pref"
             )
     pref = parse_pairs(args.pref, "--pref")
-    where = f"{conf_file} [{args.env}]: "
+    # an entry this command wrote (RL Zoo's tuned one with our settings) is named by its env, not by a file the user
+    # never wrote
+    where = f"[{args.env}]: " if written else f"{conf_file} [{args.env}]: "
     items = list(args.hyperparams or ())
     if args.checkpoint_freq is not None and args.checkpoint_freq < 0:
         raise CLIError(f"--checkpoint-freq must be a number of timesteps (0 or more), got {args.checkpoint_freq}")

@@ -587,11 +587,15 @@ class PreferenceLearner:
 
     def summary(self, stats: dict[str, float]) -> str:
         """One line about a closed session (its statistics), for the console."""
-        nan = float("nan")
+
+        def number(key: str) -> str:  # n/a where it is not defined (no held-out pairs yet, nothing trained)
+            value = stats.get(key, float("nan"))
+            return "n/a" if value != value else f"{value:.3f}"
+
         return (
             f"session {self.n_sessions} at {int(stats['timesteps'])} steps: "
-            f"{self.labels_used}/{self.config.schedule.max_feedback} labels, loss {stats.get('loss', nan):.3f}, "
-            f"train acc {stats.get('train_accuracy', nan):.3f}, eval acc {stats.get('eval_accuracy', nan):.3f}, "
+            f"{self.labels_used}/{self.config.schedule.max_feedback} labels, loss {number('loss')}, "
+            f"train acc {number('train_accuracy')}, eval acc {number('eval_accuracy')}, "
             f"{stats.get('session_seconds', 0.0):.1f}s"
         )
 

@@ -236,3 +236,26 @@ def checked_npz(path: str | os.PathLike, allowed: Iterable[str] | None = None) -
             return {k: data[k] for k in data.files}
     except Exception as exc:  # zipfile, zlib and numpy raise many types for damaged archives
         raise ValueError(f"{path} is not a readable .npz archive (truncated or corrupted): {exc}") from exc
+
+
+def named_settings(init: Any) -> Any:
+    """Decorate an ``__init__`` so that a misspelled keyword argument is a TypeError that names it and the setting
+    meant ("did you mean 'tau'?"), as the CLI and the YAML checks say, instead of Python's bare message."""
+    import difflib
+    import functools
+    import inspect
+
+    parameters = inspect.signature(init).parameters
+    names = [name for name in parameters if name != "self"]
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+
+    @functools.wraps(init)
+    def checked(self: Any, *args: Any, **kwargs: Any) -> Any:
+        unknown = [key for key in kwargs if key not in parameters]
+        if unknown and not takes_any:
+            close = difflib.get_close_matches(unknown[0], names, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise TypeError(f"{type(self).__name__} has no setting {unknown[0]!r}{hint}")
+        return init(self, *args, **kwargs)
+
+    return checked

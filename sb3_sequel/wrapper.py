@@ -21,7 +21,7 @@ from sb3_sequel.reward_model import RewardModel, RewardSnapshot
 from sb3_sequel.rollout_reward import PendingRollout
 from sb3_sequel.segments import SegmentRecorder
 from sb3_sequel.spaces import SpaceFlattener
-from sb3_sequel.utils import atomic_write_bytes, check_bool, check_choice, safe_torch_load
+from sb3_sequel.utils import atomic_write_bytes, check_bool, check_choice, named_settings, safe_torch_load
 
 #: rows of one numpy forward of a kept rollout's published reward: OpenBLAS stays on one thread (on two cores, one
 #: of them busy with the session's training in the background, its threaded matrix products waited for that core: a
@@ -76,6 +76,7 @@ class PreferenceRewardWrapper(VecEnvWrapper):
     #: what a wrapper built with ``pay=None`` pays; ``sb3_sequel.zoo`` sets it to ``"true"`` inside ``rl_zoo3.enjoy``
     default_pay: str = "learned"
 
+    @named_settings
     def __init__(
         self,
         venv: VecEnv | gym.Env | str,

@@ -128,3 +128,45 @@ def test_a_run_too_short_for_its_schedule_is_warned_with_the_setting_that_fits()
     assert schedule_note({**settings, "feedback_freq": fit}, 10_000) is None  # the suggestion spends the budget
     assert schedule_note(settings, 1_000_000) is None  # the paper's schedule at the paper's budget fits
     assert schedule_note(settings, "not a number") is None
+
+
+def test_rough_edges_a_typo_an_undefined_accuracy_an_unknown_algorithm_one_session(capsys):
+    from sb3_sequel import cli
+
+    with pytest.raises(TypeError, match=r"PreferenceCallback has no setting 'tua' \(did you mean 'tau'\?\)"):
+        PreferenceCallback(tua=0.9)
+    with pytest.raises(
+        TypeError, match=r"PreferenceRewardWrapper has no setting 'reward_modle' \(did you mean 'reward_model'\?\)"
+    ):
+        PreferenceRewardWrapper("Pendulum-v1", reward_modle=None)
+    # a session line with no held-out pairs yet says n/a, not nan
+    from sb3_sequel.learner import PreferenceLearner
+    from sb3_sequel.config import PreferenceConfig
+
+    line = PreferenceLearner(PreferenceConfig.from_flat()).summary({"timesteps": 2048.0, "loss": 0.5})
+    assert "eval acc n/a" in line and "train acc n/a" in line and "loss 0.500" in line
+    assert cli.main(["train", "--env", "Pendulum-v1", "--algo", "dqnn"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown algorithm --algo 'dqnn' (did you mean 'dqn'?)" in err and "Traceback" not in err
+
+
+def test_a_failed_validation_leaves_no_stray_entry_and_names_the_env_not_a_file_never_written(tmp_path, capsys):
+    from sb3_sequel import cli
+
+    code = cli.main(["train", "--env", "Pendulum-v1", "--method", "pref", "-f", str(tmp_path / "logs"),
+                     "--pref", "feedback_frq:1000"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "did you mean 'feedback_freq'" in err
+    assert "ppo-Pendulum-v1.yml" not in err.strip().splitlines()[-1]
+    assert not (tmp_path / "logs" / "hyperparams").exists()
+
+
+def test_train_without_rl_zoo_names_the_missing_extra(monkeypatch, capsys):
+    import importlib.util
+
+    from sb3_sequel import cli
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rl_zoo3" else real(name, *a))
+    assert cli.main(["train", "--env", "Pendulum-v1"]) == 2
+    assert "rl_zoo3 is not installed: pip install 'sb3-sequel[zoo]'" in capsys.readouterr().err
