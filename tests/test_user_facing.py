@@ -140,8 +140,8 @@ def test_rough_edges_a_typo_an_undefined_accuracy_an_unknown_algorithm_one_sessi
     ):
         PreferenceRewardWrapper("Pendulum-v1", reward_modle=None)
     # a session line with no held-out pairs yet says n/a, not nan
-    from sb3_sequel.learner import PreferenceLearner
     from sb3_sequel.config import PreferenceConfig
+    from sb3_sequel.learner import PreferenceLearner
 
     line = PreferenceLearner(PreferenceConfig.from_flat()).summary({"timesteps": 2048.0, "loss": 0.5})
     assert "eval acc n/a" in line and "train acc n/a" in line and "loss 0.500" in line
