@@ -26,9 +26,9 @@ import sys
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import yaml
 
+from sb3_sequel import envs
 from sb3_sequel.augment import registry
 from sb3_sequel.callback import PreferenceCallback
 from sb3_sequel.checkpoint import checkpoint_file, read_manifest, read_run
@@ -47,6 +47,7 @@ from sb3_sequel.entries import (  # noqa: F401  (public names of this module bef
     with_callback_settings,
     with_preference_settings,
 )
+from sb3_sequel.envs import METAWORLD_TASKS, make_metaworld, metaworld_id  # noqa: F401  (public names of this module)
 from sb3_sequel.run_checkpoint import RunCheckpoint
 from sb3_sequel.rundir import check_answer_sessions
 from sb3_sequel.runinfo import (  # noqa: F401  (public names of this module before the split)
@@ -61,8 +62,6 @@ from sb3_sequel.runinfo import (  # noqa: F401  (public names of this module bef
 from sb3_sequel.utils import atomic_write_json
 from sb3_sequel.wrapper import PreferenceRewardWrapper
 
-#: The Meta-World tasks of the paper, registered as ``MetaWorld-<task>`` (see :func:`register_envs`).
-METAWORLD_TASKS = ("door-close-v3", "drawer-close-v3", "window-close-v3", "reach-v3")
 #: Method names used by the CLI, ``run_info.json`` and the plots, by the callback's ``augmentation`` (derived from the
 #: augmentation registry).
 METHOD_OF_AUGMENTATION = registry.METHOD_OF_AUGMENTATION
@@ -81,31 +80,9 @@ class ResumeError(ValueError):
 
 
 # ------------------------------------------------------------------------------------------------ environments
-def metaworld_id(task: str) -> str:
-    """The gymnasium id under which a Meta-World task is registered, e.g. ``MetaWorld-door-close-v3``."""
-    return f"MetaWorld-{task}"
-
-
-def make_metaworld(env_name: str, **kwargs: Any) -> gym.Env:
-    """One Meta-World MT1 task, through gymnasium's ``Meta-World/MT1`` (500 steps per episode)."""
-    import metaworld  # noqa: F401  (registers Meta-World/MT1)
-
-    return gym.make("Meta-World/MT1", env_name=env_name, **kwargs)
-
-
 def register_envs() -> None:
-    """Register the Meta-World aliases; RL Zoo names runs and YAML entries by env id, and ``Meta-World/MT1`` with
-    ``env_kwargs`` would give all four tasks the same name. Calling it again does nothing."""
-    for task in METAWORLD_TASKS:
-        env_id = metaworld_id(task)
-        if env_id not in gym.registry:
-            gym.register(
-                id=env_id,
-                entry_point="sb3_sequel.zoo:make_metaworld",
-                kwargs={"env_name": task},
-                max_episode_steps=500,
-                disable_env_checker=True,  # the inner gym.make already checks
-            )
+    """Register the Meta-World aliases (and SocialNav-v0): :func:`sb3_sequel.envs.register_envs`."""
+    envs.register_envs()
 
 
 # ---------------------------------------------------------------------------------------------------- resume

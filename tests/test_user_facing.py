@@ -170,3 +170,17 @@ def test_train_without_rl_zoo_names_the_missing_extra(monkeypatch, capsys):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "rl_zoo3" else real(name, *a))
     assert cli.main(["train", "--env", "Pendulum-v1"]) == 2
     assert "rl_zoo3 is not installed: pip install 'sb3-sequel[zoo]'" in capsys.readouterr().err
+
+
+def test_the_command_line_help_does_not_wait_for_torch():
+    # --help runs with the package's import alone: torch, SB3 and RL Zoo are imported by the commands that use them
+    code = (
+        "import sys, sb3_sequel.cli; print(sorted(m for m in ('torch', 'stable_baselines3', 'rl_zoo3') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stderr[-2000:]
+    import sb3_sequel
+
+    assert sb3_sequel.PreferenceCallback.__module__ == "sb3_sequel.callback"  # the public names still resolve
+    with pytest.raises(AttributeError, match="has no attribute 'PreferenceCallbak'"):
+        sb3_sequel.PreferenceCallbak  # noqa: B018
