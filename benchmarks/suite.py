@@ -80,6 +80,8 @@ SCREEN_VARIANTS: dict[str, list[str]] = {
     "base": [],
     "scaling": ["reward_input_scaling:True"],
     "lag0": ["background_lag:0"],
+    "norm": ["reward_normalization:True"],
+    "budget": ["reward_target_accuracy:1.0", "max_reward_steps:400"],
 }
 #: envs of the ``metaworld`` tier: the paper's four Meta-World tasks (``sb3_sequel.zoo.METAWORLD_TASKS``)
 METAWORLD_ENVS = ("MetaWorld-door-close-v3", "MetaWorld-drawer-close-v3", "MetaWorld-window-close-v3", "MetaWorld-reach-v3")

@@ -134,6 +134,8 @@ class PreferenceCallback(BaseCallback):
         reward_epochs: float = 50.0,
         max_reward_steps: int | None = None,
         reward_input_scaling: bool = False,
+        reward_target_accuracy: float = 0.97,
+        reward_normalization: bool = False,
         vae_latent_dim: int = 32,
         vae_beta: float = 0.1,
         vae_epochs: int = 50,

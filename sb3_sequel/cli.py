@@ -123,6 +123,30 @@ def check_algo(algo: str) -> None:
         raise CLIError(f"unknown algorithm --algo {algo!r}{hint}; RL Zoo knows {', '.join(sorted(ALGOS))}")
 
 
+#: entry keys RL Zoo takes for itself, not passed to the algorithm's constructor
+ZOO_ENTRY_KEYS = ("n_timesteps", "n_envs", "normalize", "normalize_kwargs", "env_wrapper", "vec_env_wrapper", "callback",
+                  "frame_stack", "monitor_kwargs", "env_kwargs", "noise_type", "noise_std", "policy")  # fmt: skip
+
+
+def check_algo_setting(algo: str, key: str) -> None:
+    """Refuse a ``--hyperparams`` key that neither RL Zoo nor the algorithm takes (RL Zoo would stop with the
+    algorithm's raw TypeError after its slow start), naming the closest one."""
+    import inspect
+
+    from rl_zoo3.utils import ALGOS
+
+    if algo not in ALGOS or key in ZOO_ENTRY_KEYS:
+        return
+    cls = ALGOS[algo]
+    parameters = inspect.signature(cls.__init__).parameters
+    if key in parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values()):
+        return
+    names = [n for n in parameters if n not in ("self", "env")] + list(ZOO_ENTRY_KEYS)
+    close = difflib.get_close_matches(key, names, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise CLIError(f"--hyperparams {key}: {cls.__name__} has no such setting{hint}")
+
+
 def default_conf_file(algo: str) -> str:
     """sb3-sequel's ``hyperparams/<algo>.yml``; a CLIError when it ships none for ``algo``."""
     path = our_conf_file(algo)
@@ -396,6 +420,7 @@ def _train_entry(
             raise CLIError(
                 f"--hyperparams {item.partition(':')[0]} is set by --method; change preference settings with --pref"
             )
+        check_algo_setting(args.algo, item.partition(":")[0])
     pref = parse_pairs(args.pref, "--pref")
     # an entry this command wrote (RL Zoo's tuned one with our settings) is named by its env, not by a file the user
     # never wrote

@@ -290,7 +290,7 @@ class RewardConfig:
     :param reward_lr: Adam learning rate of the reward model
     :param reward_batch_size: labeled pairs per reward gradient step (None: the profile's)
     :param reward_epochs: passes over D_l per session (SURF/PEBBLE: 50), stopped early once the training accuracy
-        reaches 97%
+        reaches ``reward_target_accuracy``
     :param max_reward_steps: cap on reward gradient steps per session: it bounds the wall-clock cost of a session
         (one step of a 3 × 3×256 ensemble on 128 pairs of 50 steps takes ~0.5 s on one CPU core, ~5× that with μ = 4
         unlabeled pairs per labeled one); None: the profile's
@@ -299,6 +299,13 @@ class RewardConfig:
         which keeps the reward the env pays unchanged at that moment). Off by default (SURF and B-Pref feed raw
         observations, and the benchmark tables were measured so); observations whose entries differ in scale by
         orders of magnitude need it (Reacher-v5, see the README)
+    :param reward_target_accuracy: a session's reward training stops early once its accuracy on the labeled batch
+        reaches this (in (0.5, 1]); 1.0 trains the whole budget (``reward_epochs`` up to ``max_reward_steps``) unless
+        every label is fitted, as SURF and PEBBLE train theirs
+    :param reward_normalization: after each session's training, scale the reward the env pays so that its standard
+        deviation over the real steps of the most recent segments of D_σ (the policy's latest behaviour) is 1, as
+        Christiano et al. (2017) normalize r̂ after each update; the centring of the paid reward stays as it is
+        (:mod:`sb3_sequel.reward_model`). Off by default: each session's reward arrives at its own scale
     """
 
     n_members: int = 3
@@ -309,10 +316,15 @@ class RewardConfig:
     reward_epochs: float = 50.0
     max_reward_steps: int | None = None
     reward_input_scaling: bool = False
+    reward_target_accuracy: float = 0.97
+    reward_normalization: bool = False
 
     def __post_init__(self) -> None:
         check_range("n_members", self.n_members, 1, None, integer=True)
         check_bool("reward_input_scaling", self.reward_input_scaling)
+        check_bool("reward_normalization", self.reward_normalization)
+        check_range("reward_target_accuracy", self.reward_target_accuracy, 0.5, 1.0, low_inclusive=False, finite=True)
+        _set(self, "reward_target_accuracy", float(self.reward_target_accuracy))
         check_choice("reward_profile", self.reward_profile, ["auto", *REWARD_PROFILES])
         check_range("reward_lr", self.reward_lr, 0.0, None, low_inclusive=False, finite=True)
         check_range("reward_epochs", self.reward_epochs, 0.0, None, low_inclusive=False, finite=True)

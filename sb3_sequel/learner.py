@@ -462,7 +462,8 @@ class PreferenceLearner:
         l, w = self.segment_length, self.margin
         if epochs is None:
             epochs_cap = (config.reward.reward_epochs, config.reward_sizes.max_reward_steps)
-            trainer = RewardTrainer(model, l, w, *epochs_cap, mu=mu, lambda_u=lambda_u)
+            target = config.reward.reward_target_accuracy
+            trainer = RewardTrainer(model, l, w, *epochs_cap, mu=mu, lambda_u=lambda_u, target_accuracy=target)
         else:
             batch = model.batch_size if sources else min(model.batch_size, len(labeled))
             steps = max(1, math.ceil(epochs * len(labeled) / batch))
@@ -470,6 +471,15 @@ class PreferenceLearner:
                 model, l, w, epochs, max_steps=steps, min_steps=steps, target_accuracy=1.0, mu=mu, lambda_u=lambda_u
             )
         return trainer.train(labeled, list(sources), self.crop())
+
+    def normalize_reward(self, session: Session) -> dict[str, float]:
+        """Scale the paid reward to a standard deviation of 1 over the real steps of the session's pool, D_σ's most
+        recent segments as the session opened (``reward_normalization``; the pool is the session's own copy, so a
+        worker thread and a worker process see the same rows); returns ``reward_std_unscaled`` and ``reward_scale``."""
+        model = self._models()[0]
+        real = session.pool.mask.astype(bool)
+        std, scale = model.normalize_scale(session.pool.obs[real], session.pool.actions[real])
+        return {"reward_std_unscaled": std, "reward_scale": scale}
 
     def train_session(self, session: Session, deferred: bool = True) -> dict[str, float]:
         """The accuracy of the reward model before the session on its fresh pairs (``eval_accuracy``, drawn by
@@ -484,6 +494,8 @@ class PreferenceLearner:
             session.eval_queries = None
         start = time.perf_counter()
         out.update(self.train(session.sources, labeled=session.labeled))
+        if self.config.reward.reward_normalization:
+            out.update(self.normalize_reward(session))
         out["train_seconds"] = time.perf_counter() - start
         if deferred:
             out.update(self.run_deferred(session))

@@ -175,15 +175,17 @@ class RewardSnapshot:
     :param layers: (weight (M, in, out), bias (M, 1, out)) of every layer
     :param offset: (M,) what each member's reward is paid from (:meth:`RewardEnsemble.paid_offset`)
     :param version: the ensemble's ``n_updates`` when the snapshot was taken
+    :param scale: what the centred reward is multiplied by (``reward_normalization``; 1: as the ensemble gives it)
     """
 
     layers: tuple[tuple[np.ndarray, np.ndarray], ...]
     offset: np.ndarray
     version: int
+    scale: float = 1.0
 
     @classmethod
-    def of(cls, ensemble: RewardEnsemble, version: int) -> RewardSnapshot:
-        """A snapshot of ``ensemble``'s current weights."""
+    def of(cls, ensemble: RewardEnsemble, version: int, paid_scale: float = 1.0) -> RewardSnapshot:
+        """A snapshot of ``ensemble``'s current weights, paying its centred reward times ``paid_scale``."""
         with torch.no_grad():
             weights = [layer.weight for layer in ensemble.layers]
             biases = [layer.bias for layer in ensemble.layers]
@@ -194,7 +196,7 @@ class RewardSnapshot:
             layers = tuple((_frozen(w), _frozen(b)) for w, b in zip(weights, biases))
             offset = ensemble.paid_offset().cpu().numpy().astype(np.float32)
         offset.setflags(write=False)
-        return cls(layers, offset, version)
+        return cls(layers, offset, version, float(paid_scale))
 
     def member_rewards(self, x: np.ndarray) -> np.ndarray:
         """(M, B) rewards minus the paid offset of every member for (B, obs_dim + act_dim) rows."""
@@ -204,7 +206,10 @@ class RewardSnapshot:
             h = h @ w + b  # (B, in) @ (M, in, out) broadcasts to (M, B, out)
             if i < last:
                 h = np.maximum(h, 0.01 * h)
-        return np.tanh(h[..., 0]) - self.offset[:, None]
+        out = np.tanh(h[..., 0]) - self.offset[:, None]
+        if self.scale != 1.0:
+            out *= np.float32(self.scale)
+        return out
 
     def predict(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Ensemble-mean reward minus the paid offset for a batch of flat (obs, action) rows: (B,) float32."""
@@ -293,6 +298,8 @@ class RewardModel:
         self.optimizer = torch.optim.Adam(self.ensemble.parameters(), lr=lr)
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.n_updates = 0
+        #: what the paid (centred) reward is multiplied by (``reward_normalization``: :meth:`normalize_scale`)
+        self.paid_scale = 1.0
         #: the last published weights (:meth:`publish`); an env pays these while the model trains
         self.snapshot = self.publish()
 
@@ -304,8 +311,18 @@ class RewardModel:
     def publish(self) -> RewardSnapshot:
         """Take a :class:`RewardSnapshot` of the current weights as :attr:`snapshot` (a new object: whoever holds the
         previous one keeps paying it) and return it."""
-        self.snapshot = RewardSnapshot.of(self.ensemble, self.n_updates)
+        self.snapshot = RewardSnapshot.of(self.ensemble, self.n_updates, self.paid_scale)
         return self.snapshot
+
+    def normalize_scale(self, obs: np.ndarray, actions: np.ndarray) -> tuple[float, float]:
+        """Set :attr:`paid_scale` so that the paid reward's standard deviation over the rows (flat obs, action) is 1
+        (Christiano et al. normalize r̂ after each update); returns (the deviation before, the new scale). Rows
+        whose reward does not vary (a deviation below 1e-6) leave the scale as it was."""
+        unscaled = RewardSnapshot.of(self.ensemble, self.n_updates).predict(obs, actions)
+        std = float(np.std(unscaled)) if len(unscaled) else 0.0
+        if std > 1e-6:
+            self.paid_scale = float(min(max(1.0 / std, 1e-3), 1e3))
+        return std, self.paid_scale
 
     def predict_reward(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Ensemble-mean reward minus the paid offset of the current weights (published first when they changed
@@ -467,6 +484,7 @@ class RewardModel:
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
             "n_updates": self.n_updates,
+            **({"paid_scale": self.paid_scale} if self.paid_scale != 1.0 else {}),  # written when it was changed
         }
 
     def save(self, path: str | os.PathLike) -> None:
@@ -504,6 +522,7 @@ class RewardModel:
         self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self.generator.set_state(state["generator"])
         self.n_updates = int(state["n_updates"])
+        self.paid_scale = float(state.get("paid_scale", 1.0))
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> RewardModel:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import io
 import importlib
 import inspect
 import os
@@ -109,7 +110,12 @@ class SequelExperimentManager(ExperimentManager):
 
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
         if self.resume is None:
-            return super().read_hyperparameters()
+            if self.verbose > 0:
+                return super().read_hyperparameters()
+            with contextlib.redirect_stdout(io.StringIO()):  # RL Zoo's 40-line dump of every hyperparameter
+                hyperparams, saved = super().read_hyperparameters()
+            print(hyperparameter_line(saved, f"{self.params_path}/config.yml"))
+            return hyperparams, saved
         print(f"Loading hyperparameters from: {self.resume.config_file}")
         hyperparams = copy.deepcopy(self.resume.hyperparams)
         if "env_kwargs" in hyperparams and self.env_kwargs and self._eval_env_kwargs_args is None:
@@ -208,6 +214,16 @@ class SequelExperimentManager(ExperimentManager):
         if convert and algo_params:
             algo_params = hyperparams_opt.HYPERPARAMS_CONVERTER[self.algo](algo_params)
         return {**algo_params, PREFERENCE_KEY: preference} if preference else algo_params
+
+
+#: the hyperparameters the one-line summary names (the rest are in the run's config.yml)
+SUMMARY_KEYS = ("n_timesteps", "policy", "n_envs", "n_steps", "batch_size", "learning_rate", "gamma", "normalize")
+
+
+def hyperparameter_line(saved: dict[str, Any], where: str) -> str:
+    """One line for the hyperparameters of a run at verbosity 0 (RL Zoo prints all of them at any verbosity)."""
+    shown = ", ".join(f"{key}={saved[key]}" for key in SUMMARY_KEYS if key in saved)
+    return f"sb3-sequel: hyperparameters: {shown}; all {len(saved)} in {where} (--verbose 1 prints them)"
 
 
 def continue_evaluations(callback: EvalCallback, path: str, done: int) -> int:

@@ -288,3 +288,58 @@ def test_a_session_s_vae_fit_stops_once_its_held_out_error_reaches_vae_stop_erro
     assert done[None]["vae_steps"] == 3 * 60  # the first fit: three times the budget
     assert done[10.0]["vae_steps"] == SegmentVAE.CHECK_EVERY == 25
     assert done[10.0]["vae_heldout_error"] <= 10.0 and done[None]["vae_heldout_error"] < done[10.0]["vae_heldout_error"]
+
+
+def test_reward_normalization_scales_the_paid_reward_to_unit_deviation_on_the_session_pool_and_survives_a_state():
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_sequel import PreferenceCallback, PreferenceRewardWrapper, RewardModel
+
+    def learn(**extra):
+        env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+        model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+        cb = PreferenceCallback(max_feedback=40, queries_per_session=20, feedback_freq=512, segment_length=20,
+                                hidden_sizes=[16], min_segments=5, max_reward_steps=5, eval_queries=20, save_path=None,
+                                background_training=False, verbose=0, **extra)  # fmt: skip
+        model.learn(1024, callback=cb)
+        return cb
+
+    plain, normalized = learn(), learn(reward_normalization=True)
+    assert "reward_scale" not in plain.history[-1] and plain.learner.reward_model.paid_scale == 1.0
+    stats = normalized.history[-1]
+    model = normalized.learner.reward_model
+    assert stats["reward_scale"] == model.paid_scale == model.snapshot.scale != 1.0
+    assert stats["reward_scale"] == pytest.approx(1.0 / stats["reward_std_unscaled"])
+    # the weights are trained alike (the scale changes what the env pays, not what the model learns)
+    pool = normalized.learner.recent_segments()
+    real = pool.mask.astype(bool)
+    paid = model.snapshot.predict(pool.obs[real], pool.actions[real])
+    unscaled = RewardModel.from_state({**model.state(), "paid_scale": 1.0}).predict_reward(pool.obs[real], pool.actions[real])
+    np.testing.assert_allclose(paid, unscaled * np.float32(model.paid_scale), rtol=1e-5, atol=1e-6)
+    # a saved model pays the same scale; a model never normalized saves no scale (its files are as before)
+    assert RewardModel.from_state(model.state()).snapshot.scale == model.paid_scale
+    assert "paid_scale" not in plain.learner.reward_model.state()
+
+
+def test_reward_target_accuracy_one_trains_the_whole_budget():
+    from sb3_sequel.config import PreferenceConfig
+
+    def steps(**extra):
+        env = PreferenceRewardWrapper(DummyVecEnv([lambda: gym.make("Pendulum-v1")]))
+        model = PPO("MlpPolicy", env, n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[16]))
+        cb = PreferenceCallback(teacher="mistake", max_feedback=20, queries_per_session=20, segment_length=20,
+                                hidden_sizes=[16], min_segments=5, max_reward_steps=200, reward_epochs=400,
+                                eval_queries=20, save_path=None, verbose=0, **extra)  # fmt: skip
+        model.learn(256, callback=cb)
+        return cb.history[0]["reward_steps"]
+
+    # a mistaken teacher's labels (10% flipped): 80% is met well within the budget (400 epochs of 20 labels in
+    # batches of 64: 125 steps), 100% is not
+    early, whole = steps(reward_target_accuracy=0.8, reward_lr=3e-3), steps(reward_target_accuracy=1.0, reward_lr=3e-3)
+    assert early < 125 and whole == 125
+    with pytest.raises(ValueError, match="reward_target_accuracy"):
+        PreferenceConfig.from_flat(reward_target_accuracy=0.4)
+    with pytest.raises(ValueError, match="reward_target_accuracy"):
+        PreferenceConfig.from_flat(reward_target_accuracy=1.5)

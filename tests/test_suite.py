@@ -59,6 +59,34 @@ def test_the_full_tier_is_the_paper_budget_on_five_envs_with_whole_seeds_first()
     assert "ppo_fast.yml" in cmd
 
 
+def test_the_screen_tier_pairs_every_remedy_with_today_s_defaults_on_the_failing_cells():
+    runs = suite.tier_runs("screen")
+    assert len(runs) == len(suite.SCREEN_VARIANTS) * 3 * 3
+    assert {r["env"] for r in runs} == set(suite.SCREEN_ENVS) and {r["n"] for r in runs} == {300_000}
+    base = {(r["env"], r["seed"]): r for r in runs if r["tag"] == "pref_base"}
+    for r in runs:  # each variant is the base command plus its own settings, nothing else
+        assert r["pref"] == base[r["env"], r["seed"]]["pref"] + suite.SCREEN_VARIANTS[r["tag"].removeprefix("pref_")]
+        assert r["extra"] == base[r["env"], r["seed"]]["extra"]
+    # every variant's settings are valid preference settings (a misspelled key would only fail in the run)
+    from sb3_sequel.cli import parse_pairs
+    from sb3_sequel.config import PreferenceConfig
+
+    for settings in suite.SCREEN_VARIANTS.values():
+        PreferenceConfig.from_flat(**parse_pairs(settings, "--pref"))
+
+
+def test_the_metaworld_tier_runs_the_paper_s_four_tasks_with_ppo_and_their_yaml_entries():
+    from sb3_sequel.cli import _load_entry
+
+    runs = suite.tier_runs("metaworld")
+    assert len(runs) == 4 * 4 * 5 and {r["n"] for r in runs} == {1_000_000}
+    assert [r["seed"] for r in runs] == sorted(r["seed"] for r in runs)  # whole seeds first
+    conf = os.path.join(suite.ROOT, "hyperparams", "ppo_fast.yml")
+    for env in suite.METAWORLD_ENVS:
+        entry, key = _load_entry(conf, env)
+        assert key == env and entry["n_timesteps"] == 1e6 and "success" in entry["monitor_kwargs"]
+
+
 def test_runs_dispatched_to_submitit_s_local_executor_finish_and_record_their_status(tmp_path, capsys):
     pytest.importorskip("submitit")
     runs = [dict(env="Pendulum-v1", method="true", seed=s, n=256, pref=[], extra=[], tag="true") for s in (0, 1)]

@@ -184,3 +184,24 @@ def test_the_command_line_help_does_not_wait_for_torch():
     assert sb3_sequel.PreferenceCallback.__module__ == "sb3_sequel.callback"  # the public names still resolve
     with pytest.raises(AttributeError, match="has no attribute 'PreferenceCallbak'"):
         sb3_sequel.PreferenceCallbak  # noqa: B018
+
+
+def test_verbosity_0_prints_one_hyperparameter_line_not_rl_zoo_s_dump(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "sb3_sequel.cli", "train", "--env", "Pendulum-v1", "--method", "pref", "-n", "2048",
+         "--no-progress", "-f", str(tmp_path), "--pref", "feedback_freq:1024", "eval_queries:20"],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "MUJOCO_GL": "osmesa"},
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "Default hyperparameters for environment" not in out.stdout
+    (line,) = [x for x in out.stdout.splitlines() if x.startswith("sb3-sequel: hyperparameters: n_timesteps=")]
+    assert "config.yml (--verbose 1 prints them)" in line and "n_envs=" in line
+
+
+def test_an_algorithm_setting_rl_zoo_would_crash_on_is_one_line(tmp_path, capsys):
+    from sb3_sequel import cli
+
+    code = cli.main(["train", "--env", "Pendulum-v1", "-f", str(tmp_path), "--hyperparams", "n_step:512"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--hyperparams n_step: PPO has no such setting (did you mean 'n_steps'?)" in err
+    assert "Traceback" not in err
