@@ -31,9 +31,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import io
 import importlib
 import inspect
+import io
 import os
 import sys
 import threading
