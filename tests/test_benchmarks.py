@@ -614,3 +614,23 @@ def test_contention_times_plain_ppo_beside_each_load_and_writes_every_run(tmp_pa
         wall = float(line.split("PPO wall")[1].split("s,")[0])
         cpu = float(line.split("thread CPU")[1].split("s")[0])
         assert 0 < cpu <= wall + 0.5
+
+
+def test_the_screen_report_normalizes_by_the_reference_at_the_same_timesteps_and_pairs_each_remedy_with_base(
+    tmp_path, monkeypatch
+):
+    import screen
+
+    monkeypatch.setattr(screen, "random_return", lambda env: -1000.0)
+    reference, runs = str(tmp_path / "full"), str(tmp_path / "screen")
+    for seed in (0, 1):  # the reference: -1000 until 3,000 steps (the screen's length), then far better
+        _fake_suite_run(reference, "true", seed, [-1000.0] * 10 + [0.0] * 20 + [500.0] * 20)
+    for seed, base, gain in ((0, -500.0, 250.0), (1, -250.0, 250.0), (2, -500.0, 0.0)):
+        _fake_suite_run(runs, "pref_base", seed, [base] * 30)
+        if seed < 2:  # the remedy ran on seeds 0 and 1 only
+            _fake_suite_run(runs, "pref_norm", seed, [base + gain] * 30)
+    assert screen.main([runs, "--reference", reference, "--timesteps", "3000", "--out", str(tmp_path / "out")]) == 0
+    rows = (tmp_path / "out" / "screen.md").read_text().splitlines()
+    # reference at 3,000 steps: 0.0 (not 500, its end); base 0.5, 0.75, 0.5 → IQM 0.58; norm 0.75, 1.0 (+0.25 on both shared seeds)
+    assert any(r.startswith("| Pendulum-v1 | pref_base | 3 | 0.58 ") for r in rows), rows
+    assert any(r.startswith("| Pendulum-v1 | pref_norm | 2 | 0.88 ") and "+0.25 [+0.25, +0.25] (2 seeds)" in r for r in rows)

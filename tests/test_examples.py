@@ -70,3 +70,13 @@ def test_reuse_reward_model_asks_no_labels(ppo_run, tmp_path, monkeypatch):
     _, rewards, _, infos = env.step_wait()
     np.testing.assert_allclose(rewards, saved.predict_reward(obs, actions), rtol=1e-5, atol=1e-6)
     assert all("true_reward" in info for info in infos)
+
+
+def test_sac_pendulum_runs_both_arms_and_writes_its_table(tmp_path):
+    module = load("sac_pendulum")
+    assert module.main(["--seeds", "0", "--timesteps", "600", "--out", str(tmp_path)]) == 0
+    rows = (tmp_path / "sac_pendulum.csv").read_text().splitlines()
+    assert rows[0] == "seed,arm,timesteps,final_true_return" and [r.split(",")[1] for r in rows[1:]] == ["true", "pref"]
+    # Pendulum's true return of 200 steps is negative; a learned reward's return would not be below -2 * 200
+    assert all(float(r.split(",")[3]) < -200 for r in rows[1:])
+    assert (tmp_path / "runs" / "pref_seed0" / "preferences.npz").is_file()  # the pref arm asked its 600-step share
