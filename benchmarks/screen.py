@@ -87,8 +87,11 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(
             f"| {env} | {variant} | {len(values)} | {row['normalized_iqm']:.2f} [{low:.2f}, {high:.2f}] | {diff_text} |"
         )
-    lines += ["", "References (true-reward PPO of the full tier at the same timesteps, mean of its seeds; random policy): "
-              + ", ".join(f"{env} {ref:.1f} ({n} seeds) / {rnd:.1f}" for env, (ref, n, rnd) in sorted(reference.items()))]  # fmt: skip
+    references = ", ".join(f"{env} {ref:.1f} ({n} seeds) / {rnd:.1f}" for env, (ref, n, rnd) in sorted(reference.items()))
+    lines += [
+        "",
+        f"References (the full tier's true-reward PPO at the same timesteps, seed mean; random policy): {references}",
+    ]
     write_results(args.out, "screen", rows, "\n".join(lines))
     return 0
 

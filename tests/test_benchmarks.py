@@ -631,6 +631,7 @@ def test_the_screen_report_normalizes_by_the_reference_at_the_same_timesteps_and
             _fake_suite_run(runs, "pref_norm", seed, [base + gain] * 30)
     assert screen.main([runs, "--reference", reference, "--timesteps", "3000", "--out", str(tmp_path / "out")]) == 0
     rows = (tmp_path / "out" / "screen.md").read_text().splitlines()
-    # reference at 3,000 steps: 0.0 (not 500, its end); base 0.5, 0.75, 0.5 → IQM 0.58; norm 0.75, 1.0 (+0.25 on both shared seeds)
+    # reference at 3,000 steps: 0.0 (not 500, its end); base 0.5, 0.75, 0.5 → IQM 0.58; norm 0.75, 1.0 (+0.25 on both
+    # shared seeds)
     assert any(r.startswith("| Pendulum-v1 | pref_base | 3 | 0.58 ") for r in rows), rows
     assert any(r.startswith("| Pendulum-v1 | pref_norm | 2 | 0.88 ") and "+0.25 [+0.25, +0.25] (2 seeds)" in r for r in rows)
