@@ -122,7 +122,7 @@ def test_a_new_subcommand_is_a_few_lines():
         (["--env", "Hopper-v5", "--method", "true", "--teacher", "noisy"], "need a preference method"),
         (["--env", "Hopper-v5", "--hyperparams", "callback:None"], "--hyperparams callback is set by --method"),
         (["--env", "CartPole-v1", "--conf-file", str(ROOT / "hyperparams" / "ppo.yml")], "has no entry for CartPole-v1"),
-        (["--env", "Hopper-v5", "--algo", "nosuch"], "neither sb3-sequel nor RL Zoo has hyperparameters for --algo nosuch"),
+        (["--env", "Hopper-v5", "--algo", "nosuch"], "unknown algorithm --algo 'nosuch'"),
         (["--env", "Hopper-v5", "--gym-packages", "no_such_module"], "--gym-packages no_such_module cannot be imported"),
         (["--env", "Hopper-v5", "-i", "missing.zip"], "--trained-agent must be an existing agent .zip file"),
     ],
