@@ -9,10 +9,10 @@
 # For the true-reward reference run, drop `vec_env_wrapper` and `callback` (`sb3-sequel train --method true`).
 #
 # Where the numbers come from:
-# - PPO: RL Zoo's tuned v4 settings (rl_zoo3 2.9.2 hyperparams/ppo.yml, REFERENCE §3); v5 has none of its own and
+# - PPO: RL Zoo's tuned v4 settings (rl_zoo3 2.9.2 hyperparams/ppo.yml); v5 has none of its own and
 #   the v5 tasks have the same dynamics and observations. Untuned tasks use SB3's PPO defaults, said so below.
 # - Preference loop: the paper (feedback session every 20k timesteps, τ/δ/λ/μ, disagreement selection, 1,000
-#   accuracy queries per session); segment length 50 and the 3 x 3x256 ensemble from SURF/B-Pref (REFERENCE §2).
+#   accuracy queries per session); segment length 50 and the 3 x 3x256 ensemble from SURF/B-Pref (their public code).
 # - Budgets (max_feedback): ~700 labels for MuJoCo in Christiano et al. 2017 and ~1,400 for B-Pref's PrefPPO, so
 #   1,000 for the locomotion tasks; 10,000 for Meta-World (PEBBLE/SURF: 10k-20k); 500 for the easier or shorter
 #   tasks. With 50 queries a session the locomotion budget is spent after 20 sessions (~400k steps), when the
@@ -141,7 +141,7 @@ Swimmer-v5:                    # RL Zoo Swimmer-v4 (tuned)
         <<: *preference
         max_feedback: 500      # forward speed is an easy reward to infer
 
-# The paper's Reacher is DeepMind Control's; that needs an older dm-control than mujoco 3.3 allows (REFERENCE §5),
+# The paper's Reacher is DeepMind Control's; that needs an older dm-control than mujoco 3.3 allows (metaworld pins mujoco 3.3.0),
 # so gymnasium's Reacher-v5 (50-step episodes) stands in.
 Reacher-v5:                    # RL Zoo Reacher-v2 (tuned)
   normalize: true
