@@ -10,7 +10,8 @@ Absorbing steps (padding after an episode terminated, see :mod:`sb3_sequel.segme
 ``r̂_abs`` per member. The wrapper pays ``r̂(s, a) − r̂_abs``: the Bradley-Terry model is unchanged by this shift
 (both segments have the same length), and the absorbing state is then worth exactly 0, which is what a policy
 receives after its episode ends. Dying early is therefore neither rewarded nor punished by the sign of the
-reward, only by what the labels said about segments that end in a fall (the seals library and Christiano et al. 2017 remove termination for the same reason).
+reward, only by what the labels said about segments that end in a fall (the seals library and Christiano et al.
+(2017) remove termination signals for the same reason).
 
 An env whose episodes never terminate (HalfCheetah, Swimmer, Reacher: only time limits) gives no absorbing step, so
 ``r̂_abs`` is never trained and the offset of ``r̂`` is whatever the Bradley-Terry training left (it does not see it).
