@@ -11,8 +11,9 @@
 
 In cases 2 and 3 the preference part is added: :class:`~sb3_sequel.PreferenceRewardWrapper` first under
 ``vec_env_wrapper`` (so that it sees the raw observations: RL Zoo stacks gym.make, Monitor, ``env_wrapper``, the
-VecEnv, ``vec_env_wrapper``, VecNormalize) and :class:`~sb3_sequel.PreferenceCallback` last under ``callback``, with the shared ``x-preference`` block of our YAML. Segments are shortened to half an
-episode where an episode is shorter than two segments.
+VecEnv, ``vec_env_wrapper``, VecNormalize) and :class:`~sb3_sequel.PreferenceCallback` last under ``callback``,
+with the shared ``x-preference`` block of our YAML. Segments are shortened to half an episode where an episode is
+shorter than two segments.
 """
 
 from __future__ import annotations
