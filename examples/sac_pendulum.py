@@ -18,6 +18,7 @@ import sys
 
 import gymnasium as gym
 import numpy as np
+import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
@@ -51,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timesteps", type=int, default=20_000)
     parser.add_argument("--out", default=None, help="folder for sac_pendulum.csv (default: print only)")
     args = parser.parse_args(argv)
+    torch.set_num_threads(1)  # small networks: a second thread only waits
     rows = []
     for seed in args.seeds:
         for arm in ("true", "pref"):

@@ -7,15 +7,15 @@ process (``--gym-packages sb3_sequel``), plugs in its hooks.
 
 from __future__ import annotations
 
-import importlib
 import sys
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from sb3_sequel.headless import preload_triton
 
 preload_triton()  # before anything imports MuJoCo: see sb3_sequel.headless
 
 # ruff: noqa: E402  (the imports below come after the preload on purpose)
+from sb3_sequel._lazy import lazy_getattr
 from sb3_sequel.envs import register_envs
 from sb3_sequel.version import __version__
 
@@ -58,13 +58,7 @@ if TYPE_CHECKING:
     from sb3_sequel.wrapper import PreferenceRewardWrapper
 
 
-def __getattr__(name: str) -> Any:
-    module = _PUBLIC.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sb3_sequel' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_getattr(__name__, _PUBLIC, globals())
 
 
 def __dir__() -> list[str]:

@@ -6,18 +6,22 @@ no torch.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from sb3_sequel._lazy import lazy_getattr
 
 _PUBLIC = {
-    "PseudoLabeler": "pseudo_label",
-    "SynthesizedPool": "latent_interpolation",
-    "TemporalCrop": "temporal_crop",
-    "pseudo_labels": "pseudo_label",
-    "steps_to_keep": "latent_interpolation",
-    "synthesize": "latent_interpolation",
-    "uniform_pool": "pseudo_label",
-    "zeta_schedule": "latent_interpolation",
+    name: f"sb3_sequel.augment.{module}"
+    for name, module in (
+        ("PseudoLabeler", "pseudo_label"),
+        ("SynthesizedPool", "latent_interpolation"),
+        ("TemporalCrop", "temporal_crop"),
+        ("pseudo_labels", "pseudo_label"),
+        ("steps_to_keep", "latent_interpolation"),
+        ("synthesize", "latent_interpolation"),
+        ("uniform_pool", "pseudo_label"),
+        ("zeta_schedule", "latent_interpolation"),
+    )
 }
 
 __all__ = [
@@ -37,10 +41,4 @@ if TYPE_CHECKING:
     from sb3_sequel.augment.temporal_crop import TemporalCrop
 
 
-def __getattr__(name: str) -> Any:
-    module = _PUBLIC.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sb3_sequel.augment' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"sb3_sequel.augment.{module}"), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_getattr(__name__, _PUBLIC, globals())
