@@ -196,6 +196,8 @@ def test_verbosity_0_prints_one_hyperparameter_line_not_rl_zoo_s_dump(tmp_path):
     assert "Default hyperparameters for environment" not in out.stdout
     (line,) = [x for x in out.stdout.splitlines() if x.startswith("sb3-sequel: hyperparameters: n_timesteps=")]
     assert "config.yml (--verbose 1 prints them)" in line and "n_envs=" in line
+    # one rollout of 4 envs x 1,024 steps: one session, said so ("1 session", not "1 sessions")
+    assert ", in 1 session\n" in out.stdout and "1 sessions" not in out.stdout
 
 
 def test_an_algorithm_setting_rl_zoo_would_crash_on_is_one_line(tmp_path, capsys):
