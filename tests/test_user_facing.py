@@ -89,6 +89,9 @@ def test_import_sb3_sequel_imports_triton_before_mujoco_loads_mesa(gl, tmp_path)
     (tmp_path / "triton" / "__init__.py").write_text(FAKE_TRITON)
     code = "import sys, sb3_sequel, mujoco; print('triton' in sys.modules)"
     env = {**os.environ, "MUJOCO_GL": gl, "PYTHONPATH": f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    env.pop("PYOPENGL_PLATFORM", None)  # MuJoCo refuses a PyOpenGL platform other than its own backend
+    if gl != "glfw":
+        env["PYOPENGL_PLATFORM"] = gl
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == ("True" if gl in ("osmesa", "egl") else "False")
