@@ -71,12 +71,17 @@ def _gone(pid, seconds=10.0):
 @linux_only
 def test_a_sigkilled_agent_takes_its_worker_and_the_locks_with_it(tmp_path):
     proc, worker = _start_agent(tmp_path)
-    assert process_state(worker) not in (None, "Z", "T")  # alive
-    with pytest.raises(runlock.RunDirectoryLocked, match=f"pid {proc.pid}"):  # held while the agent runs
-        runlock.acquire(tmp_path)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=10)
-    assert _gone(worker), "the worker outlived the agent"
+    try:
+        assert process_state(worker) not in (None, "Z", "T")  # alive
+        with pytest.raises(runlock.RunDirectoryLocked, match=f"pid {proc.pid}"):  # held while the agent runs
+            runlock.acquire(tmp_path)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        assert _gone(worker), "the worker outlived the agent"
+    finally:  # a failed assertion above must not leave either process behind
+        proc.kill()
+        if process_state(worker) not in (None, "Z"):
+            os.kill(worker, signal.SIGKILL)
     # the run directory and human/.lock are free again: a resume and `sb3-sequel label` can start
     key = runlock.acquire(tmp_path)
     runlock.release(key)
